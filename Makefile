@@ -1,0 +1,36 @@
+# Two commands for a fresh machine: `make demo` (set up, run the main job) and `make test`.
+# Each creates .venv when it is missing or when requirements.txt / setup.py changed.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+PYTEST_ARGS ?=
+
+.PHONY: venv demo test test-fast bench clean
+
+venv: $(STAMP)
+
+$(STAMP): requirements.txt setup.py setup.cfg
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -r requirements.txt
+	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .
+	$(BIN)/python tools/install_ament_hook.py
+	touch $@
+
+demo: $(STAMP)
+	$(BIN)/magcla demo
+
+# The whole suite, slow end-to-end tests included (CI runs exactly this).
+test: $(STAMP)
+	$(BIN)/python -m pytest -q $(PYTEST_ARGS) test
+
+# Everything but the tests marked slow, for a quick loop while editing.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m 'not slow' $(PYTEST_ARGS) test
+
+bench: $(STAMP)
+	$(BIN)/python bench/bench_env.py
+
+clean:
+	rm -rf $(VENV) build install log

@@ -1,0 +1,58 @@
+"""The ``magcla`` command: everything a user does by hand, one subcommand per job.
+
+Each subcommand lives in ``magcla_ros/commands/<name>.py`` and provides ``add_parser``
+(register its arguments) and ``run`` (do the work). Heavy imports (torch, MuJoCo, rclpy) happen
+inside ``run`` so that ``magcla --help`` is instant.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Sequence
+
+# Subcommand name -> module under magcla_ros.commands, in the order --help lists them.
+COMMANDS: dict[str, str] = {
+    'demo': 'demo',
+    'train': 'train',
+    'eval': 'evaluate',
+    'compare': 'compare',
+    'plot': 'plot',
+    'launch': 'launch',
+    'fault': 'fault',
+    'bench': 'bench',
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the argument parser with every available subcommand."""
+    parser = argparse.ArgumentParser(
+        prog='magcla',
+        description='MAGCLA+SHER multi-agent in-hand manipulation: train, evaluate, run the '
+                    'ROS 2 graph, inject faults.')
+    subparsers = parser.add_subparsers(dest='command', metavar='COMMAND')
+    subparsers.required = True
+    for name, module_name in COMMANDS.items():
+        try:
+            module = importlib.import_module(f'magcla_ros.commands.{module_name}')
+        except ModuleNotFoundError as error:
+            if error.name != f'magcla_ros.commands.{module_name}':
+                raise
+            continue  # a subcommand not built yet in this checkout
+        module.add_parser(subparsers, name)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``magcla`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except KeyboardInterrupt:
+        print('interrupted', file=sys.stderr)
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,34 @@
+"""ament_python package setup for magcla_ros."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'magcla_ros'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*', 'bench']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='magcla_ros developers',
+    maintainer_email='magcla@example.com',
+    description='MAGCLA+SHER multi-agent in-hand manipulation as a ROS 2 node graph.',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'sim_node = magcla_ros.nodes.sim_node:main',
+            'agent_node = magcla_ros.nodes.agent_node:main',
+            'fault_node = magcla_ros.nodes.fault_node:main',
+            'recorder_node = magcla_ros.nodes.recorder_node:main',
+            'magcla = magcla_ros.cli:main',
+        ],
+    },
+)
