@@ -21,7 +21,6 @@ setup(
     maintainer_email='magcla@example.com',
     description='MAGCLA+SHER multi-agent in-hand manipulation as a ROS 2 node graph.',
     license='Apache-2.0',
-    tests_require=['pytest'],
     entry_points={
         'console_scripts': [
             'sim_node = magcla_ros.nodes.sim_node:main',

@@ -20,7 +20,6 @@ COMMANDS: dict[str, str] = {
     'plot': 'plot',
     'launch': 'launch',
     'fault': 'fault',
-    'bench': 'bench',
 }
 
 

@@ -66,7 +66,8 @@ def load_yaml(name: str, directory: pathlib.Path | None = None) -> dict[str, Any
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise ConfigError(f'{path}: expected a mapping at the top level, got {type(data).__name__}')
+        raise ConfigError(
+            f'{path}: expected a mapping at the top level, got {type(data).__name__}')
     return data
 
 

@@ -50,20 +50,20 @@ class HandPartition:
 
     @property
     def n_actuators(self) -> int:
-        """Length of the full action vector (20 on the Shadow hand)."""
+        """Return the length of the full action vector (20 on the Shadow hand)."""
         return len(self.actuator_names)
 
     @property
     def n_agents(self) -> int:
-        """Number of agents."""
+        """Return the number of agents."""
         return len(self.agents)
 
     def action_size(self, agent: str) -> int:
-        """Number of actuators agent ``agent`` commands."""
+        """Return the number of actuators agent ``agent`` commands."""
         return len(self.actuators_of(agent))
 
     def actuators_of(self, agent: str) -> np.ndarray:
-        """Indices into the action vector of the actuators ``agent`` commands."""
+        """Return the action-vector indices of the actuators ``agent`` commands."""
         self.check_agent(agent)
         return self.agent_actuators[agent]
 
@@ -78,14 +78,14 @@ class HandPartition:
                 f'unknown finger/agent {agent!r}; known: {", ".join(self.agents)}')
 
     def observed_agents(self, agent: str, with_neighbours: bool = True) -> tuple[str, ...]:
-        """Agents whose previous actions ``agent``'s actor sees: itself, then its neighbours."""
+        """Return the agents whose previous actions ``agent``'s actor sees: itself, neighbours."""
         self.check_agent(agent)
         if not with_neighbours:
             return (agent,)
         return (agent, *self.neighbours.get(agent, ()))
 
     def observed_actuators(self, agent: str, with_neighbours: bool = True) -> np.ndarray:
-        """Sorted action indices whose previous values ``agent``'s actor observes."""
+        """Return the sorted action indices whose previous values ``agent``'s actor observes."""
         indices = [self.actuators_of(a) for a in self.observed_agents(agent, with_neighbours)]
         return np.sort(np.concatenate(indices))
 
@@ -111,7 +111,7 @@ class HandPartition:
         return frozenset(items)
 
     def fault_mask(self, faults: Iterable[str]) -> np.ndarray:
-        """Boolean (n_actuators,) mask of the actuators overridden by ``faults``."""
+        """Return the boolean (n_actuators,) mask of the actuators overridden by ``faults``."""
         mask = np.zeros(self.n_actuators, dtype=bool)
         for agent in faults:
             mask[self.actuators_of(agent)] = True
@@ -134,7 +134,7 @@ class HandPartition:
         return out
 
     def single_agent(self) -> HandPartition:
-        """The single-policy view: one agent ``'all'`` commanding every actuator.
+        """Return the single-policy view: one agent ``'all'`` commanding every actuator.
 
         Used by the DDPG baseline; fault semantics keep using the finger partition.
         """
@@ -147,7 +147,7 @@ class HandPartition:
 
 
 def open_action_from_ctrlrange(ctrl_range: np.ndarray, open_pose: Sequence[float]) -> np.ndarray:
-    """Normalized action whose position targets are ``open_pose`` clipped into ``ctrl_range``."""
+    """Return the normalized action of position targets ``open_pose`` clipped to ``ctrl_range``."""
     ctrl_range = np.asarray(ctrl_range, dtype=np.float64)
     low, high = ctrl_range[:, 0], ctrl_range[:, 1]
     target = np.clip(np.asarray(open_pose, dtype=np.float64), low, high)

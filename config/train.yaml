@@ -1,0 +1,65 @@
+# Training hyperparameters (magcla_ros.core.train_config.TrainConfig documents every field).
+# load_train_config(preset) merges `defaults`, then `presets.<preset>`, then command-line
+# overrides. Unknown keys and bad values are errors that name the key.
+#
+# The defaults are the paper's: Plappert et al. 2018 / OpenAI baselines HER on the Shadow hand.
+defaults:
+  task: block
+  algo: magcla          # magcla | maddpg | ddpg
+  replay: sher          # sher | her
+  seed: 0
+  epochs: 400
+  cycles_per_epoch: 25
+  batches_per_cycle: 25
+  episodes_per_cycle: 2 # per worker
+  emulated_workers: 1
+  validate_every: 5     # epochs; 50 trials ~ one epoch of collection, see TrainConfig
+  validation_trials: 50
+  checkpoint_every: 1   # epochs; a killed run loses at most one epoch
+  batch_size: 256       # per worker
+  buffer_transitions: 1000000  # per worker
+  hidden_sizes: [256, 256, 256]
+  actor_lr: 0.001
+  critic_lr: 0.001
+  polyak: 0.95
+  gamma: null           # null: 1 - 1/T (0.99 for the hand's 100 steps)
+  clip_return: true
+  action_l2: 1.0
+  replay_k: 4
+  random_eps: 0.3
+  noise_eps: 0.2
+  clip_obs: 200.0
+  norm_clip: 5.0
+  norm_eps: 0.01
+  grad_clip: null
+  precision: auto       # fp32 | bf16 | auto (bf16 with AMX or a bf16 GPU)
+  device: cpu
+  threads: null
+
+presets:
+  # The paper's single-worker schedule.
+  paper: {}
+  # Four baselines workers emulated in one process: 8 episodes per cycle, batch 1024.
+  paper-4w:
+    emulated_workers: 4
+  # A budget of about 20-30 minutes on the development machine (2 shared cores): the paper's
+  # epoch structure, 25 of its 400 epochs. Measured there: a cycle (2 hand episodes, 25 bf16
+  # updates) takes about 1.5 s, a 50-trial validation about 20 s, so 25 x 25 cycles and 5
+  # validations are ~18 min on quiet cores. Enough to see the success rate leave zero on the
+  # hand, not to reach the paper's numbers.
+  short:
+    epochs: 25
+    validate_every: 5
+  # Seconds: a pipeline check for tests (tiny networks, one epoch).
+  smoke:
+    epochs: 1
+    cycles_per_epoch: 2
+    batches_per_cycle: 2
+    episodes_per_cycle: 1
+    validate_every: 1
+    validation_trials: 2
+    checkpoint_every: 1
+    batch_size: 16
+    buffer_transitions: 2000
+    hidden_sizes: [16, 16]
+    precision: fp32

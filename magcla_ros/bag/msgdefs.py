@@ -1,0 +1,131 @@
+"""ROS 2 message definitions for MCAP schemas, read from the installed ``.msg`` files.
+
+rosbag2 stores each topic's schema as encoding ``ros2msg``: the type's ``.msg`` text, then for
+every (transitive) dependency a separator line of 80 ``=``, ``MSG: <package>/<Type>`` and that
+type's ``.msg`` text, depth first in order of appearance, each type once. This module builds the
+same text from ``share/<package>/msg/<Type>.msg`` of the installed interface packages, and
+reads the type hash (``RIHS01_...``) from the ``.json`` type description next to it.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import os
+import pathlib
+import re
+import sys
+
+SEPARATOR = '=' * 80
+PRIMITIVES = frozenset({
+    'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16', 'uint16', 'int32',
+    'uint32', 'int64', 'uint64', 'string', 'wstring',
+})
+_FIELD_TYPE = re.compile(r'^\s*([A-Za-z][\w/]*)')
+_STRING_BOUND = re.compile(r'^w?string<=\d+$')
+
+
+class MessageDefinitionError(LookupError):
+    """A message type whose ``.msg`` file cannot be found or parsed."""
+
+
+def split_type_name(type_name: str) -> tuple[str, str]:
+    """Split ``'sensor_msgs/msg/JointState'`` or ``'sensor_msgs/JointState'`` in two."""
+    parts = type_name.split('/')
+    if len(parts) == 3 and parts[1] == 'msg':
+        return parts[0], parts[2]
+    if len(parts) == 2:
+        return parts[0], parts[1]
+    raise MessageDefinitionError(f'not a message type name: {type_name!r}')
+
+
+def share_directories() -> list[pathlib.Path]:
+    """List the ``share/`` folders to search: ``$AMENT_PREFIX_PATH``, then ``sys.prefix``."""
+    prefixes = [p for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
+    out: list[pathlib.Path] = []
+    for prefix in [*prefixes, sys.prefix]:
+        share = pathlib.Path(prefix) / 'share'
+        if share.is_dir() and share not in out:
+            out.append(share)
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def _interface_file(package: str, name: str, suffix: str) -> pathlib.Path:
+    for share in share_directories():
+        path = share / package / 'msg' / f'{name}{suffix}'
+        if path.is_file():
+            return path
+    raise MessageDefinitionError(
+        f'cannot find {package}/msg/{name}{suffix} under the share/ folders of '
+        f'AMENT_PREFIX_PATH or {sys.prefix}')
+
+
+def msg_text(type_name: str) -> str:
+    """Return the ``.msg`` file text of one type."""
+    package, name = split_type_name(type_name)
+    return _interface_file(package, name, '.msg').read_text()
+
+
+def dependencies(text: str, package: str) -> list[str]:
+    """List the message types (``pkg/Type``) a ``.msg`` text uses, in order, once each."""
+    out: list[str] = []
+    for line in text.splitlines():
+        line = line.split('#', 1)[0].strip()
+        if not line:
+            continue
+        match = _FIELD_TYPE.match(line)
+        if not match:
+            continue
+        field_type = match.group(1)
+        # A constant ("int32 X=1") has a primitive type; arrays and bounds are stripped here.
+        base = re.sub(r'\[.*$', '', line.split()[0])
+        if base in PRIMITIVES or _STRING_BOUND.match(base) or field_type in PRIMITIVES:
+            continue
+        if '/' in base:
+            dep_package, dep_name = split_type_name(base)
+        elif base == 'Header':  # the ROS 1 shorthand, still accepted by rosidl
+            dep_package, dep_name = 'std_msgs', 'Header'
+        else:
+            dep_package, dep_name = package, base
+        dep = f'{dep_package}/{dep_name}'
+        if dep not in out:
+            out.append(dep)
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def full_text(type_name: str) -> str:
+    """Return the concatenated ``ros2msg`` schema of ``type_name``, as rosbag2 writes it."""
+    package, name = split_type_name(type_name)
+    root = f'{package}/{name}'
+    parts = [msg_text(root)]
+    seen = {root}
+
+    def append(dep: str) -> None:
+        text = msg_text(dep)
+        parts.append(f'{SEPARATOR}\nMSG: {dep}\n{text}')
+        for sub in dependencies(text, split_type_name(dep)[0]):
+            if sub not in seen:
+                seen.add(sub)
+                append(sub)
+
+    for dep in dependencies(parts[0], package):
+        if dep not in seen:
+            seen.add(dep)
+            append(dep)
+    return '\n'.join(part.rstrip('\n') for part in parts) + '\n'
+
+
+@functools.lru_cache(maxsize=None)
+def type_hash(type_name: str) -> str:
+    """Return the RIHS01 type hash of ``type_name`` from its ``.json`` description or ''."""
+    package, name = split_type_name(type_name)
+    try:
+        path = _interface_file(package, name, '.json')
+        description = json.loads(path.read_text())
+    except (MessageDefinitionError, OSError, ValueError):
+        return ''
+    for entry in description.get('type_hashes', []):
+        if entry.get('type_name') == f'{package}/msg/{name}':
+            return str(entry.get('hash_string', ''))
+    return ''

@@ -1,0 +1,1 @@
+"""The `magcla` subcommands: one module each, with add_parser() and run()."""

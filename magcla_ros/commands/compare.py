@@ -1,0 +1,73 @@
+"""``magcla compare``: significance of the differences between evaluated configurations.
+
+Reads the JSON files ``magcla eval --json`` writes and prints the paper's Table II: N-1
+chi-squared two-tailed p-values between every pair of configurations of a task, for
+generalizability (test-set successes vs failures) and adaptability (the average finger
+performance reduction as a proportion of the trials); see ``magcla_ros.core.stats``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+
+def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
+    """Register ``magcla compare``."""
+    parser = subparsers.add_parser(
+        name, help='N-1 chi-squared tests between evaluated configurations (Table II)',
+        description='Table II from `magcla eval --json` outputs: p-values between every pair '
+                    'of configurations (labelled algorithm+replay from the manifests). Several '
+                    'models of one configuration: the one with the best test success rate '
+                    'counts, as in the paper, unless --per-seed.')
+    parser.add_argument('results', nargs='+', help='eval JSON files')
+    parser.add_argument('--per-seed', action='store_true',
+                        help='compare every model, not the best per configuration')
+    parser.add_argument('--json', metavar='FILE', help='write the p-values as JSON')
+    parser.add_argument('--markdown', metavar='FILE', help='write the table as markdown')
+    parser.set_defaults(run=run)
+    return parser
+
+
+def load_results(paths: list[str]) -> list[dict[str, Any]]:
+    """Every evaluation result in the files (a file holds one result or a list)."""
+    from magcla_ros.core.evaluate import EVAL_FORMAT
+
+    results = []
+    for path in paths:
+        try:
+            with open(path) as stream:
+                data = json.load(stream)
+        except (OSError, json.JSONDecodeError) as error:
+            raise ValueError(f'{path}: cannot read eval results: {error}') from None
+        for result in data if isinstance(data, list) else [data]:
+            if not isinstance(result, dict) or result.get('format') != EVAL_FORMAT:
+                raise ValueError(f'{path}: not a `magcla eval --json` output')
+            results.append(result)
+    return results
+
+
+def run(args: argparse.Namespace) -> int:
+    """Print Table II; write the files asked for."""
+    from magcla_ros.core.checkpoint import atomic_write_text
+    from magcla_ros.core.stats import pairwise_p_values, select_configurations
+    from magcla_ros.core.stats import table_ii_markdown
+
+    try:
+        results = load_results(args.results)
+    except ValueError as error:
+        print(f'magcla compare: {error}', file=sys.stderr)
+        return 2
+    table = table_ii_markdown(results, args.per_seed)
+    print(table, end='')
+    if args.json:
+        out = {}
+        for task, configurations in select_configurations(results, args.per_seed).items():
+            p_values = pairwise_p_values(configurations)
+            out[task] = {kind: [{'a': a, 'b': b, 'p': p} for (a, b), p in pairs.items()]
+                         for kind, pairs in p_values.items()}
+        atomic_write_text(args.json, json.dumps(out, indent=2) + '\n')
+    if args.markdown:
+        atomic_write_text(args.markdown, table)
+    return 0

@@ -1,0 +1,92 @@
+"""``magcla fault thumb`` / ``magcla fault index,middle`` / ``magcla fault none``.
+
+Publishes the request on ``/fault`` (std_msgs/String) of a running graph, as
+``ros2 topic pub --once /fault std_msgs/msg/String "{data: thumb}"`` would (reliable,
+transient-local profile), and waits until fault_node's latched ``/faults/active`` confirms it.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from typing import Any
+
+
+def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
+    """Register ``magcla fault``."""
+    parser = subparsers.add_parser(
+        name, help='disable fingers of a running graph (or clear with none)',
+        description='Publish a fault request on /fault: a finger (wrist, thumb, index, '
+                    'middle, ring, little), a comma list, or none to clear.')
+    parser.add_argument('faults', help="e.g. thumb, 'index,middle' or none")
+    parser.add_argument('--domain-id', type=int,
+                        help='ROS_DOMAIN_ID of the graph (default: $ROS_DOMAIN_ID or 0)')
+    parser.add_argument('--timeout', type=float, default=10.0,
+                        help='seconds to wait for fault_node (default: 10)')
+    parser.set_defaults(run=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    """Validate the names, publish once, wait for the acknowledgement."""
+    from magcla_ros.core.hand import partition_from_model
+    from magcla_ros.nodes.conversions import format_faults, load_hand_model
+
+    partition = partition_from_model(load_hand_model('block'))
+    try:
+        faults = partition.parse_faults(args.faults)
+    except ValueError as error:
+        print(f'magcla fault: {error}', file=sys.stderr)
+        return 2
+
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import String
+
+    from magcla_ros.nodes import topics
+
+    domain = args.domain_id if args.domain_id is not None else int(
+        os.environ.get('ROS_DOMAIN_ID', '0') or 0)
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    text = format_faults(faults, partition)
+    confirmed: list[str] = []
+
+    def on_state(message: DiagnosticStatus) -> None:
+        values = {kv.key: kv.value for kv in message.values}
+        if values.get('requested') == text:
+            confirmed.append(message.message)
+
+    context = Context()
+    rclpy.init(context=context, domain_id=domain)
+    try:
+        node = rclpy.create_node('magcla_fault', context=context)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        publisher = node.create_publisher(String, topics.FAULT_INPUT, topics.LATCHED_QOS)
+        # The end-to-end check: fault_node's latched state names the request.
+        node.create_subscription(DiagnosticStatus, topics.FAULT_STATE, on_state,
+                                 topics.LATCHED_QOS)
+        deadline = time.monotonic() + args.timeout
+        next_publish = 0.0
+        while not confirmed:
+            now = time.monotonic()
+            if now > deadline:
+                print(f'magcla fault: no fault_node answered on ROS_DOMAIN_ID={domain}',
+                      file=sys.stderr)
+                return 1
+            # Publish only once fault_node subscribes, and again until it confirms: another
+            # subscriber (the recorder) may have matched first.
+            fault_node_listens = any(info.node_name == 'fault_node' for info in
+                                     node.get_subscriptions_info_by_topic(topics.FAULT_INPUT))
+            if fault_node_listens and now >= next_publish:
+                publisher.publish(String(data=text))
+                next_publish = now + 0.5
+            executor.spin_once(timeout_sec=0.05)
+        print(f'fault request sent: {text} (active now: {confirmed[-1]})')
+        node.destroy_node()
+        return 0
+    finally:
+        rclpy.try_shutdown(context=context)

@@ -1,0 +1,223 @@
+"""``magcla launch``: run the whole ROS 2 graph as separate processes, on one domain.
+
+Processes: ``recorder`` (unless ``--no-record``), ``fault``, one agent per agent of the model
+(``wrist``, ``thumb``, ... or ``all``), and ``sim``. Parameters come from
+``config/graph.yaml``; the options here override them. The simulator runs ``--episodes``
+episodes and exits; then the launcher stops the rest (SIGINT, SIGTERM, SIGKILL) and prints
+the exit codes and a summary. Ctrl-C stops everything the same way.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import signal
+import sys
+import tempfile
+from typing import Any, Mapping
+
+from magcla_ros.launcher import (
+    describe_exit, free_domain_id, graph_environment, Launcher, node_command, ProcessSpec)
+
+
+def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
+    """Register ``magcla launch``."""
+    parser = subparsers.add_parser(
+        name, help='run the ROS 2 graph (sim, six agents, fault, recorder) as processes',
+        description='Start sim_node, one agent_node per agent of --model, fault_node and '
+                    'recorder_node on one ROS_DOMAIN_ID with parameters from '
+                    'config/graph.yaml; print every episode and a summary.')
+    parser.add_argument('--model', help='exported model folder (default: graph.yaml launch.model)')
+    parser.add_argument('--task', help="task (default: the model's)")
+    parser.add_argument('--episodes', type=int, default=None,
+                        help='episodes to run, then stop (default: graph.yaml, 0 = forever)')
+    parser.add_argument('--mode', choices=('lockstep', 'realtime'), help='stepping mode')
+    parser.add_argument('--seed', type=int, help='seed of the first episode (default: the '
+                                                 "evaluator's test set, 2**31)")
+    parser.add_argument('--record', action=argparse.BooleanOptionalAction, default=True,
+                        help='record every topic to an MCAP bag under --bag-dir')
+    parser.add_argument('--bag-dir', help='where bags go (default: bags)')
+    parser.add_argument('--faults', help='fingers disabled from the start, e.g. thumb')
+    parser.add_argument('--fault-schedule', metavar='STEP:FAULTS[;...]',
+                        help="disable fingers from a step of every episode, e.g. '30:thumb'")
+    parser.add_argument('--noise', type=float, help='exploration noise std of the agents')
+    parser.add_argument('--agent-timeout', type=float,
+                        help='seconds the simulator waits for an agent before holding its '
+                             'finger open')
+    parser.add_argument('--respawn-agents', action='store_true',
+                        help='restart an agent process that exits')
+    parser.add_argument('--domain-id', type=int,
+                        help='ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else a free one)')
+    parser.add_argument('--results', help='also keep the per-episode JSON lines here')
+    parser.set_defaults(run=run)
+    return parser
+
+
+@dataclasses.dataclass
+class GraphOptions:
+    """What to run; None means graph.yaml's value."""
+
+    model: str | None = None
+    task: str | None = None
+    episodes: int | None = None
+    mode: str | None = None
+    seed: int | None = None
+    record: bool = True
+    bag_dir: str | None = None
+    faults: str | None = None
+    fault_schedule: str | None = None
+    noise: float | None = None
+    agent_timeout: float | None = None
+    respawn_agents: bool = False
+    results_path: str | None = None
+    sim_overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Any other sim_node parameter (tests and the benchmark use this)."""
+
+
+def node_parameters(config: Mapping[str, Any], node: str) -> dict[str, Any]:
+    """Return the ``ros__parameters`` of one section of graph.yaml."""
+    section = config.get(node) or {}
+    return dict(section.get('ros__parameters') or {})
+
+
+def graph_specs(options: GraphOptions, config: Mapping[str, Any] | None = None
+                ) -> tuple[list[ProcessSpec], dict[str, Any]]:
+    """Build the graph's processes and a description (model, task, agents) for messages."""
+    from magcla_ros.core.config import ConfigError, load_yaml
+    from magcla_ros.core.policy import read_manifest
+
+    config = config if config is not None else load_yaml('graph.yaml')
+    launch = node_parameters(config, 'launch')
+    model = options.model or launch.get('model')
+    if not model:
+        raise ConfigError('no model: give --model or set launch.model in graph.yaml')
+    manifest = read_manifest(model)
+    task = options.task or manifest['task']
+    if task != manifest['task']:
+        raise ConfigError(f'--task {task} but the model {model} was trained on '
+                          f'{manifest["task"]}')
+    agents = list(manifest['agents'])
+
+    sim = node_parameters(config, 'sim_node')
+    sim.update(task=task, agents=','.join(agents))
+    for key, value in (('episodes', options.episodes), ('mode', options.mode),
+                       ('seed', options.seed), ('agent_timeout', options.agent_timeout),
+                       ('results_path', options.results_path)):
+        if value is not None:
+            sim[key] = value
+    sim.update(options.sim_overrides)
+    fault = node_parameters(config, 'fault_node')
+    fault['task'] = task
+    if options.faults is not None:
+        fault['faults'] = options.faults
+    if options.fault_schedule is not None:
+        fault['schedule'] = options.fault_schedule
+    agent = node_parameters(config, 'agent_node')
+    if options.noise is not None:
+        agent['noise'] = options.noise
+    recorder = node_parameters(config, 'recorder_node')
+    recorder.update(task=task, agents=','.join(agents))
+    if options.bag_dir is not None:
+        recorder['bag_dir'] = options.bag_dir
+
+    specs = []
+    if options.record:
+        specs.append(ProcessSpec('recorder', node_command('recorder_node', recorder)))
+    specs.append(ProcessSpec('fault', node_command('fault_node', fault)))
+    base_seed = int(agent.get('seed', 0))
+    for index, name in enumerate(agents):
+        parameters = {**agent, 'finger': name, 'model': str(model), 'seed': base_seed + index}
+        specs.append(ProcessSpec(name, node_command('agent_node', parameters, f'agent_{name}'),
+                                 respawn=options.respawn_agents))
+    specs.append(ProcessSpec('sim', node_command('sim_node', sim)))
+    return specs, {'model': str(model), 'task': task, 'agents': agents,
+                   'algo': manifest.get('algo'), 'stop_timeout': launch.get('stop_timeout', 5.0)}
+
+
+def read_results(path: pathlib.Path) -> tuple[list[dict[str, Any]], dict[str, Any] | None]:
+    """Read the episodes and the summary from the simulator's JSON lines."""
+    episodes, summary = [], None
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            if not line.strip():
+                continue
+            record = json.loads(line)
+            if 'summary' in record:
+                summary = record['summary']
+            else:
+                episodes.append(record)
+    return episodes, summary
+
+
+def print_summary(episodes: list[dict[str, Any]], summary: dict[str, Any] | None) -> None:
+    """Per-episode table and totals."""
+    if not episodes:
+        print('no episode finished')
+        return
+    print(f'{"episode":>7}  {"seed":>10}  {"success":>7}  {"faults":<16} stale agents')
+    for e in episodes:
+        print(f'{e["episode"] + 1:>7}  {e["seed"]:>10}  {"yes" if e["success"] else "no":>7}  '
+              f'{e["faults"]:<16} {",".join(e["stale_agents"]) or "none"}')
+    successes = sum(e['success'] for e in episodes)
+    line = (f'{successes}/{len(episodes)} episodes succeeded '
+            f'({100.0 * successes / len(episodes):.0f}%)')
+    if summary:
+        line += f'; {summary["steps"]} steps at {summary["steps_per_s"]:.0f} steps/s'
+        if 'period_ms_p50' in summary:
+            line += (f'; step period p50 {summary["period_ms_p50"]:.2f} ms, p99 '
+                     f'{summary["period_ms_p99"]:.2f} ms, {summary["late_steps"]} late')
+    print(line)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Start the graph, wait for the simulator, stop the rest, report."""
+    from magcla_ros.core.config import ConfigError
+    from magcla_ros.core.policy import PolicyError
+
+    with tempfile.TemporaryDirectory(prefix='magcla-launch-') as scratch:
+        results = pathlib.Path(args.results or pathlib.Path(scratch) / 'results.jsonl')
+        options = GraphOptions(
+            model=args.model, task=args.task, episodes=args.episodes, mode=args.mode,
+            seed=args.seed, record=args.record, bag_dir=args.bag_dir, faults=args.faults,
+            fault_schedule=args.fault_schedule, noise=args.noise,
+            agent_timeout=args.agent_timeout, respawn_agents=args.respawn_agents,
+            results_path=str(results))
+        try:
+            specs, about = graph_specs(options)
+        except (ConfigError, PolicyError) as error:
+            print(f'magcla launch: {error}', file=sys.stderr)
+            return 2
+        if args.domain_id is not None:
+            domain = args.domain_id
+        elif os.environ.get('ROS_DOMAIN_ID'):
+            domain = int(os.environ['ROS_DOMAIN_ID'])
+        else:
+            domain = free_domain_id()
+        print(f'magcla launch: model {about["model"]} ({about["algo"]}, task {about["task"]}), '
+              f'ROS_DOMAIN_ID={domain}, processes: {", ".join(s.name for s in specs)}')
+        launcher = Launcher(specs, graph_environment(domain),
+                            stop_timeout=float(about['stop_timeout']))
+        # SIGTERM (a service manager, a CI timeout) stops the graph like Ctrl-C does.
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+        interrupted = False
+        sim_code: int | None = None
+        try:
+            launcher.start()
+            sim_code = launcher.wait_for('sim')
+        except KeyboardInterrupt:
+            interrupted = True
+            print('magcla launch: stopping the graph')
+        finally:
+            codes = launcher.stop()
+            signal.signal(signal.SIGTERM, previous)
+        print('exit codes: ' + ', '.join(f'{n} {describe_exit(c)}' for n, c in codes.items()))
+        print_summary(*read_results(results))
+        if interrupted:
+            return 130
+        return 0 if sim_code == 0 else 1
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt

@@ -1,0 +1,32 @@
+"""``magcla plot``: learning curves of run folders, like the paper's Fig. 5."""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+
+def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
+    """Register ``magcla plot``."""
+    parser = subparsers.add_parser(
+        name, help='plot validation success vs epoch of training runs',
+        description='One panel per task, one color per configuration (algorithm + replay), '
+                    'the mean over seeds with a min-max band.')
+    parser.add_argument('runs', nargs='+', help='run folders (runs/*)')
+    parser.add_argument('--out', default='curves.png', help='PNG to write (default curves.png)')
+    parser.add_argument('--title', help='figure title')
+    parser.set_defaults(run=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    """Write the PNG."""
+    from magcla_ros.core.plots import plot_learning_curves
+
+    try:
+        path = plot_learning_curves(args.runs, args.out, args.title)
+    except ValueError as error:
+        print(f'magcla plot: {error}', file=sys.stderr)
+        return 2
+    print(f'wrote {path}')
+    return 0

@@ -1,0 +1,105 @@
+"""``magcla train``: train one configuration into a run folder, optionally export the policy.
+
+Under ``torchrun`` (``WORLD_SIZE`` set) every process runs this same command as one worker::
+
+    torchrun --nproc_per_node 4 -m magcla_ros.core.trainer --task block --run-dir runs/b4
+"""
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+# Command-line flag -> TrainConfig field, for the common overrides.
+OVERRIDE_FLAGS: dict[str, str] = {
+    'task': 'task', 'algo': 'algo', 'replay': 'replay', 'seed': 'seed',
+    'epochs': 'epochs', 'cycles': 'cycles_per_epoch', 'batches': 'batches_per_cycle',
+    'episodes': 'episodes_per_cycle', 'batch_size': 'batch_size',
+    'validate_every': 'validate_every', 'validation_trials': 'validation_trials',
+    'checkpoint_every': 'checkpoint_every', 'buffer_transitions': 'buffer_transitions',
+    'device': 'device', 'precision': 'precision', 'threads': 'threads',
+}
+
+
+def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
+    """Register ``magcla train``."""
+    parser = subparsers.add_parser(
+        name, help='train a configuration (MAGCLA/MADDPG/DDPG with SHER/HER)',
+        description='Train one configuration into --run-dir: progress.csv, TensorBoard events '
+                    'and a checkpoint; --resume continues a killed run exactly; --export '
+                    'writes the final policy.')
+    parser.add_argument('--task', choices=('block', 'egg', 'egg-xyz', 'toy'),
+                        help='task (default: the preset\'s, block)')
+    parser.add_argument('--algo', choices=('magcla', 'maddpg', 'ddpg'),
+                        help='algorithm (default: magcla)')
+    parser.add_argument('--replay', choices=('sher', 'her'), help='replay (default: sher)')
+    parser.add_argument('--seed', type=int, help='seed (default: 0)')
+    parser.add_argument('--preset', default='paper',
+                        help='config/train.yaml preset: paper, paper-4w, short, smoke')
+    parser.add_argument('--run-dir', required=True, help='run folder, for example runs/b0')
+    parser.add_argument('--resume', action='store_true',
+                        help='continue the run in --run-dir from its last checkpoint')
+    parser.add_argument('--export', metavar='DIR',
+                        help='write the final policy here, for example models/block-magcla')
+    group = parser.add_argument_group('overrides of the preset')
+    group.add_argument('--epochs', type=int)
+    group.add_argument('--cycles', type=int, help='cycles per epoch')
+    group.add_argument('--batches', type=int, help='updates per cycle')
+    group.add_argument('--episodes', type=int, help='episodes per cycle and worker')
+    group.add_argument('--batch-size', type=int)
+    group.add_argument('--validate-every', type=int)
+    group.add_argument('--validation-trials', type=int)
+    group.add_argument('--checkpoint-every', type=int)
+    group.add_argument('--buffer-transitions', type=int)
+    group.add_argument('--device', help="'cpu', 'cuda' or 'cuda:N'")
+    group.add_argument('--precision', choices=('fp32', 'bf16', 'auto'))
+    group.add_argument('--threads', type=int, help='torch intra-op threads')
+    group.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                       help='any TrainConfig field (YAML value), repeatable')
+    parser.add_argument('--env-threads', type=int,
+                        help='threads stepping the hand envs (default: all CPUs)')
+    parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+    parser.set_defaults(run=run)
+    return parser
+
+
+def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """Collect the TrainConfig overrides of the flags given (``--set`` last)."""
+    import yaml
+
+    overrides: dict[str, Any] = {}
+    for flag, field in OVERRIDE_FLAGS.items():
+        value = getattr(args, flag, None)
+        if value is not None:
+            overrides[field] = value
+    for item in args.set:
+        key, separator, text = item.partition('=')
+        if not separator or not key.strip():
+            raise SystemExit(f'magcla train: --set expects KEY=VALUE, got {item!r}')
+        overrides[key.strip()] = yaml.safe_load(text)
+    return overrides
+
+
+def run(args: argparse.Namespace) -> int:
+    """Train, print a one-line summary."""
+    from magcla_ros.core.checkpoint import CheckpointError
+    from magcla_ros.core.config import ConfigError
+    from magcla_ros.core.train_config import load_train_config
+    from magcla_ros.core.trainer import train
+
+    try:
+        config = load_train_config(args.preset, overrides_from_args(args))
+        result = train(config, args.run_dir, resume=args.resume, export_dir=args.export,
+                       preset=args.preset, progress_bar=not args.no_progress,
+                       env_threads=args.env_threads)
+    except (ConfigError, CheckpointError) as error:
+        print(f'magcla train: {error}')
+        return 2
+    validation = ('-' if result.validation_success is None
+                  else f'{result.validation_success:.3f}')
+    print(f'{result.run_dir}: {result.epochs_completed} epochs, {result.env_steps} env steps, '
+          f'{result.updates} updates in {result.wall_time_s:.1f} s '
+          f'({result.env_steps_per_s:.0f} env steps/s while collecting, '
+          f'{result.updates_per_s:.1f} updates/s while updating); '
+          f'validation success {validation}'
+          + (f'; exported {result.export_dir}' if result.export_dir else ''))
+    return 0

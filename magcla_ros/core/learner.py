@@ -1,0 +1,468 @@
+"""MultiAgentDDPG: MAGCLA, MADDPG and DDPG (Sec. III.B, eqs. 4-6) as one implementation.
+
+Every agent *i* has a deterministic actor ``mu_i`` and a critic ``Q_i`` on the global
+``[obs, goal, all actions]``; the :class:`~magcla_ros.core.layout.ObservationLayout` decides
+what the actors see (the only difference between the algorithms). All agents' actors run in
+one batched pass, and all critics in another (``networks.StackedMLP``).
+
+One update on a :class:`~magcla_ros.core.replay.TransitionBatch` (group axis G = 1 under SHER,
+G = n_agents under HER, where agent *i* learns from group *i* only):
+
+- critic target (eq. 5): ``y_i = clip(r + gamma * Q'_i(x', mu'_1(o'_1), ..., mu'_N(o'_N)),
+  -1/(1 - gamma), 0)``; every next action comes from the target actors, and the next actor
+  input uses the transition's executed actions as its 'previous actions';
+- critic loss: ``mean((y_i - Q_i(x, a))**2)``;
+- actor loss (eq. 4): ``-mean(Q_i(x, a_1, .., mu_i(o_i), .., a_N)) + action_l2 * mean(mu_i**2)``:
+  only agent *i*'s slot is replaced by its actor's output, the others come from the
+  transition, so agent *i*'s actor is moved by agent *i*'s critic alone;
+- both gradients are taken at the current parameters (as baselines does), averaged over workers
+  through ``all_reduce`` if given, optionally clipped per agent, then Adam steps;
+- :meth:`MultiAgentDDPG.update_targets` (eq. 6) is the polyak average
+  ``target = polyak * target + (1 - polyak) * main``, called after each cycle's batches.
+
+Losses are summed over agents: agent *i*'s parameters only receive the gradient of its own
+loss, unscaled.
+
+Precision: with ``precision`` bf16 (or 'auto' on an AMX CPU / bf16 GPU) the update's hidden
+layers run under ``torch.autocast`` in bf16 while the weights, Adam moments, normalizers, losses
+and every output layer stay fp32; measured on the 2-core AMX machine: 1.8-2.5x fp32 updates/s
+with 3 x 256 networks. :meth:`MultiAgentDDPG.act` always runs fp32.
+"""
+from __future__ import annotations
+
+import copy
+import functools
+import pathlib
+from typing import Literal
+
+import numpy as np
+import torch
+
+from magcla_ros.core.config import ConfigError
+from magcla_ros.core.layout import ObservationLayout
+from magcla_ros.core.networks import AgentMLP, BoundMLP, load_layer_tensors_, make_mlp
+from magcla_ros.core.normalizer import AllReduce, Normalizer
+from magcla_ros.core.replay import (EpisodeBatch, future_probability, sample_hindsight_indices,
+                                    TransitionBatch)
+from magcla_ros.core.train_config import TrainConfig
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_has_amx() -> bool:
+    """Whether this CPU has AMX bf16 tiles (torch's capability or ``/proc/cpuinfo`` flags)."""
+    if 'AMX' in str(torch.backends.cpu.get_cpu_capability()).upper():
+        return True
+    try:
+        flags = pathlib.Path('/proc/cpuinfo').read_text()
+    except OSError:
+        return False
+    return 'amx_bf16' in flags
+
+
+def resolve_precision(precision: str, device: torch.device | str) -> torch.dtype | None:
+    """Autocast dtype for ``precision`` on ``device``: bf16, or None for plain fp32.
+
+    'auto' picks bf16 on CPUs with AMX (measured 7-10x fp32 for the batched matmuls here) and
+    on GPUs that support bf16, fp32 elsewhere.
+    """
+    device = torch.device(device)
+    if precision == 'fp32':
+        return None
+    if precision == 'bf16':
+        return torch.bfloat16
+    if precision != 'auto':
+        raise ConfigError(f"precision: {precision!r} is not one of ['fp32', 'bf16', 'auto']")
+    if device.type == 'cuda':
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
+    return torch.bfloat16 if cpu_has_amx() else None
+
+
+def configure_torch(config: TrainConfig) -> None:
+    """Apply process-wide torch settings of ``config`` (intra-op threads)."""
+    if config.threads is not None:
+        torch.set_num_threads(config.threads)
+
+
+class MultiAgentDDPG:
+    """Actors, critics, their targets, optimizers and normalizers of all agents.
+
+    Args:
+        layout: what each network sees (algorithm and partition).
+        config: hyperparameters (lr, polyak, gamma, action_l2, exploration, precision, ...).
+        device: torch device; None means ``config.device``.
+        horizon: the task's episode length T, for gamma = 1 - 1/T when ``config.gamma`` is None.
+        network: 'stacked' (batched, the default) or 'loop' (reference per-agent modules, for
+            tests and the benchmark).
+    """
+
+    def __init__(self, layout: ObservationLayout, config: TrainConfig,
+                 device: str | torch.device | None = None, horizon: int = 100,
+                 network: Literal['stacked', 'loop'] = 'stacked'):
+        self.layout = layout
+        self.config = config
+        self.device = torch.device(device if device is not None else config.device)
+        if self.device.type == 'cuda' and not torch.cuda.is_available():
+            raise ConfigError(f'device: {self.device} requested but torch sees no CUDA device')
+        self.network = network
+        self.amp_dtype = resolve_precision(config.precision, self.device)
+        self.gamma = config.discount(horizon)
+        self.clip_return = 1.0 / (1.0 - self.gamma) if config.clip_return else float('inf')
+        self.action_l2 = config.action_l2
+        self.n_updates = 0
+
+        # A private generator: building a learner never touches torch's global RNG, and the
+        # same seed gives the same networks.
+        generator = torch.Generator().manual_seed(config.seed)
+        n, hidden = layout.n_agents, tuple(config.hidden_sizes)
+        self.actor: AgentMLP = make_mlp(network, n, layout.actor_input_dim, hidden,
+                                        layout.max_action_size, 'tanh', generator).to(self.device)
+        self.critic: AgentMLP = make_mlp(network, n, layout.critic_input_dim, hidden, 1,
+                                         'none', generator).to(self.device)
+        self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)
+        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        # Adam is element-wise: one optimizer over the stacked tensors is one per agent.
+        # fused: one kernel for all tensors (4x less optimizer time than the default on CPU).
+        self.actor_optim = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr,
+                                            fused=True)
+        self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr,
+                                             fused=True)
+
+        norm_args = dict(eps=config.norm_eps, clip_range=config.norm_clip,
+                         clip_obs=config.clip_obs, device=self.device)
+        self.obs_norm = Normalizer(layout.obs_dim, **norm_args)
+        self.goal_norm = Normalizer(layout.goal_dim, **norm_args)
+        self.future_p = future_probability(config.replay_k)
+        # Draws the hindsight samples the normalizers learn from (see update_normalizers).
+        self.normalizer_rng = np.random.default_rng([config.seed, 1])
+
+        def as_tensor(array: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+            return torch.as_tensor(np.array(array), dtype=dtype, device=self.device)
+
+        self._prev_mask = as_tensor(layout.prev_action_mask)[:, None, :]      # (n, 1, A)
+        self._own_mask = as_tensor(layout.own_action_mask)[:, None, :]        # (n, 1, A)
+        self._valid = as_tensor(layout.action_valid)[:, None, :]              # (n, 1, max_a)
+        self._action_sizes = as_tensor(np.array(layout.action_sizes))         # (n,)
+        self._owner_agent = as_tensor(layout.owner_agent, torch.int64)        # (A,)
+        self._owner_slot = as_tensor(layout.owner_slot, torch.int64)          # (A,)
+        self._owner_agent_np = np.asarray(layout.owner_agent)
+        # (weight versions, bound target networks): see _bound_targets.
+        self._target_cache: tuple[tuple[int, ...], tuple[BoundMLP, BoundMLP]] | None = None
+
+    # ----------------------------------------------------------------------------------------
+    # Inputs and outputs of the stacked networks
+
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(array, dtype=torch.float32, device=self.device)
+
+    def _obs_goal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """Return ``[normalized obs, normalized goal]`` along the last axis."""
+        return torch.cat([self.obs_norm.normalize(obs), self.goal_norm.normalize(goal)], -1)
+
+    def _actor_input(self, obs_goal: torch.Tensor, prev_actions: torch.Tensor) -> torch.Tensor:
+        """Stacked actor input ``(n_agents, N, actor_input_dim)``.
+
+        ``obs_goal`` (1 or n_agents, N, obs + goal) and ``prev_actions`` (1 or n_agents, N, A):
+        a leading 1 is shared by every agent. Previous actions enter as the full action vector
+        times the agent's mask, so unobserved columns are exact zeros.
+        """
+        n = self.layout.n_agents
+        obs_goal = obs_goal.expand(n, *obs_goal.shape[1:])
+        if not self.layout.observes_actions:
+            return obs_goal
+        return torch.cat([obs_goal, prev_actions * self._prev_mask], -1)
+
+    def _critic_input(self, obs_goal: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Stacked critic input ``(n_agents, N, critic_input_dim)`` (leading 1s broadcast)."""
+        n = self.layout.n_agents
+        actions = actions.expand(n, *actions.shape[1:])
+        return torch.cat([obs_goal.expand(n, *obs_goal.shape[1:]), actions], -1)
+
+    def _full_actions(self, padded: torch.Tensor) -> torch.Tensor:
+        """Map padded per-agent outputs ``(n_agents, N, max_a)`` to action vectors ``(N, A)``."""
+        return padded[self._owner_agent, :, self._owner_slot].t()
+
+    # ----------------------------------------------------------------------------------------
+    # Acting
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, goal: np.ndarray, prev_actions: np.ndarray, explore: bool,
+            rng: np.random.Generator | None = None) -> np.ndarray:
+        """Actions ``(n, A)`` float32 of every agent for ``n`` envs (1-D inputs give ``(A,)``).
+
+        ``prev_actions`` are the actions each env executed at the previous step (zeros at
+        t = 0). With ``explore``, as baselines: Gaussian noise ``noise_eps`` on the actor
+        output, clipped to [-1, 1], then with probability ``random_eps`` a uniform random
+        action instead; that choice is drawn per env *and per agent* (each agent explores on
+        its own). ``rng`` draws all exploration noise (reproducible with a seeded generator).
+        Acting runs in fp32 whatever ``config.precision`` (only updates use bf16).
+        """
+        single = np.ndim(obs) == 1
+        obs, goal, prev_actions = (np.atleast_2d(np.asarray(v, dtype=np.float32))
+                                   for v in (obs, goal, prev_actions))
+        obs_goal = self._obs_goal(self._tensor(obs), self._tensor(goal))[None]
+        # Always fp32: a few envs gain nothing from bf16, and acting then computes exactly
+        # what an exported actor (agent_actor_tensors, fp32) computes.
+        padded = self.actor(self._actor_input(obs_goal, self._tensor(prev_actions)[None]))
+        actions = self._full_actions(padded).cpu().numpy()
+        if explore:
+            if rng is None:
+                raise ValueError('act(explore=True) needs a numpy Generator for the noise')
+            n = actions.shape[0]
+            noise = rng.normal(0.0, self.config.noise_eps, size=actions.shape)
+            random_actions = rng.uniform(-1.0, 1.0, size=actions.shape)
+            take_random = rng.random(size=(n, self.layout.n_agents)) < self.config.random_eps
+            take_random = take_random[:, self._owner_agent_np]    # agent choice -> actuators
+            actions = np.clip(actions + noise, -1.0, 1.0)
+            actions = np.where(take_random, random_actions, actions)
+        actions = actions.astype(np.float32)
+        return actions[0] if single else actions
+
+    # ----------------------------------------------------------------------------------------
+    # Learning
+
+    def update_normalizers(self, episodes: EpisodeBatch,
+                           all_reduce: AllReduce | None = None) -> None:
+        """Update obs / goal statistics from newly collected episodes, as baselines.
+
+        Baselines feeds its normalizers ``T x n_episodes`` hindsight-relabelled transitions of
+        the new episodes, so the goal statistics describe the goals the networks are trained
+        on (80 % achieved goals), not only the desired ones; we do the same, drawing from
+        ``normalizer_rng`` (seeded from ``config.seed``).
+        """
+        n, horizon = episodes.n_episodes, episodes.horizon
+        index = sample_hindsight_indices(self.normalizer_rng, n, horizon, (n * horizon,),
+                                         self.future_p)
+        obs = episodes.obs[index.episode, index.t]
+        goal = np.where(index.relabelled[:, None],
+                        episodes.achieved_goal[index.episode, index.future_t],
+                        episodes.desired_goal[index.episode, index.t])
+        self.obs_norm.update(obs, all_reduce)
+        self.goal_norm.update(goal, all_reduce)
+
+    def _losses(self, batch: TransitionBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per-agent critic and actor losses ``(n_agents,)`` and the mean Q of the batch."""
+        obs, goal, actions, prev_actions, next_obs = (
+            self._tensor(v) for v in (batch.obs, batch.goal, batch.actions, batch.prev_actions,
+                                      batch.next_obs))
+        rewards = self._tensor(batch.rewards)                     # (G, B)
+        n, groups = self.layout.n_agents, rewards.shape[0]
+        if groups not in (1, n):
+            raise ValueError(f'batch has {groups} groups; expected 1 (SHER) or {n} (HER)')
+        return self._loss_graph(obs, goal, actions, prev_actions, next_obs, rewards)
+
+    def _bound_targets(self) -> tuple[BoundMLP, BoundMLP]:
+        """Target actor and critic in the compute dtype, cast again only once they changed.
+
+        The targets move once per cycle (:meth:`update_targets`) but are read every update;
+        any in-place change of their weights (polyak, loading, a test) bumps the tensors'
+        version counters, which invalidates the cast copies.
+        """
+        nets = (self.target_actor, self.target_critic)
+        versions = tuple(p._version for net in nets for p in net.parameters())
+        if self._target_cache is None or self._target_cache[0] != versions:
+            with torch.no_grad():
+                bound = tuple(net.bind(self.amp_dtype) for net in nets)
+            self._target_cache = (versions, bound)
+        return self._target_cache[1]
+
+    def _loss_graph(self, obs: torch.Tensor, goal: torch.Tensor, actions: torch.Tensor,
+                    prev_actions: torch.Tensor, next_obs: torch.Tensor, rewards: torch.Tensor
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`_losses` on tensors ``(G, B, ...)``."""
+        groups, batch_size = rewards.shape
+        obs_goal = self._obs_goal(obs, goal)                      # (G, B, o + g)
+        next_obs_goal = self._obs_goal(next_obs, goal)
+        # Each network's weights cast to the compute dtype once for this update (bf16 or fp32).
+        actor, critic = self.actor.bind(self.amp_dtype), self.critic.bind(self.amp_dtype)
+
+        target_actor, target_critic = self._bound_targets()
+        with torch.no_grad():
+            # Every agent's target actor acts on every group's next state: the next actor
+            # input's 'previous actions' are the actions executed at t.
+            flat = (1, groups * batch_size)
+            next_padded = target_actor(self._actor_input(next_obs_goal.reshape(*flat, -1),
+                                                         actions.reshape(*flat, -1)))
+            next_actions = self._full_actions(next_padded)
+            next_actions = next_actions.reshape(groups, batch_size, -1)
+            next_q = target_critic(self._critic_input(next_obs_goal, next_actions))
+            target = rewards + self.gamma * next_q.squeeze(-1)   # (n, B)
+            target = target.clamp(-self.clip_return, 0.0)
+
+        q = critic(self._critic_input(obs_goal, actions)).squeeze(-1)
+        critic_losses = (target - q).pow(2).mean(1)
+        policy = actor(self._actor_input(obs_goal, prev_actions))
+        # eq. 4: agent i's slots get its actor's output, the others the executed actions.
+        own = policy[:, :, self._owner_slot] * self._own_mask
+        actor_actions = actions * (1.0 - self._own_mask) + own
+        # The critics as constants: the actor loss moves the actors only, so one backward
+        # pass of the summed losses gives both gradients.
+        q_policy = critic.detached()(self._critic_input(obs_goal, actor_actions))
+        action_penalty = ((policy * self._valid).pow(2).sum((1, 2))
+                          / (batch_size * self._action_sizes))
+        actor_losses = -q_policy.squeeze(-1).mean(1) + self.action_l2 * action_penalty
+        return critic_losses, actor_losses, q.mean()
+
+    def update(self, batch: TransitionBatch, all_reduce: AllReduce | None = None
+               ) -> dict[str, float]:
+        """One gradient step of every actor and critic on ``batch``; returns the losses.
+
+        ``all_reduce`` (sums a tensor in place across workers) averages the gradients, as
+        baselines' MpiAdam. Returned keys: ``losses/critic``, ``losses/actor``,
+        ``values/q_mean`` and per agent ``losses/critic/<agent>``, ``losses/actor/<agent>``.
+        """
+        critic_losses, actor_losses, q_mean = self._losses(batch)
+        critic_params = list(self.critic.parameters())
+        actor_params = list(self.actor.parameters())
+        # Both gradients at the current parameters, in one backward pass: the critic loss does
+        # not depend on the actors, and the actor loss sees the critics as constants.
+        params = critic_params + actor_params
+        grads = torch.autograd.grad(critic_losses.sum() + actor_losses.sum(), params)
+        for param, grad in zip(params, grads):
+            param.grad = grad
+        if all_reduce is not None:
+            self._average_grads(critic_params + actor_params, all_reduce)
+        if self.config.grad_clip is not None:
+            for net in (self.critic, self.actor):
+                norms = net.per_agent_grad_norms()
+                net.scale_grads_((self.config.grad_clip / (norms + 1e-6)).clamp(max=1.0))
+        self.critic_optim.step()
+        self.actor_optim.step()
+        self.n_updates += 1
+
+        values = torch.cat([critic_losses.detach(), actor_losses.detach(),
+                            q_mean.detach().view(1)]).tolist()
+        n = self.layout.n_agents
+        stats = {'losses/critic': float(np.mean(values[:n])),
+                 'losses/actor': float(np.mean(values[n:2 * n])),
+                 'values/q_mean': values[-1]}
+        for i, agent in enumerate(self.layout.agents):
+            stats[f'losses/critic/{agent}'] = values[i]
+            stats[f'losses/actor/{agent}'] = values[n + i]
+        return stats
+
+    @staticmethod
+    def _average_grads(params: list[torch.Tensor], all_reduce: AllReduce) -> None:
+        """Sum gradients across workers with one call and divide by the number of workers."""
+        grads = [p.grad for p in params]
+        # A trailing 1 counts the workers in the same all_reduce call.
+        flat = torch.cat([g.reshape(-1) for g in grads] + [grads[0].new_ones(1)])
+        all_reduce(flat)
+        flat = flat[:-1] / flat[-1]
+        offset = 0
+        for g in grads:
+            g.copy_(flat[offset:offset + g.numel()].view_as(g))
+            offset += g.numel()
+
+    @torch.no_grad()
+    def update_targets(self) -> None:
+        """Polyak-average the target networks towards the main ones (eq. 6)."""
+        weight = 1.0 - self.config.polyak
+        for main, target in ((self.actor, self.target_actor), (self.critic, self.target_critic)):
+            torch._foreach_lerp_(list(target.parameters()), list(main.parameters()), weight)
+
+    # ----------------------------------------------------------------------------------------
+    # Checkpoints and export
+
+    def _networks(self) -> dict[str, AgentMLP]:
+        return {'actor': self.actor, 'critic': self.critic,
+                'target_actor': self.target_actor, 'target_critic': self.target_critic}
+
+    def _dims(self) -> torch.Tensor:
+        layout = self.layout
+        return torch.tensor([layout.n_agents, layout.actor_input_dim, layout.critic_input_dim,
+                             layout.max_action_size, *self.config.hidden_sizes])
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Return every learner tensor as a flat ``name -> tensor`` dict (CPU, contiguous).
+
+        Loadable by safetensors or ``torch.load(weights_only=True)`` (no pickled objects).
+        Holds every network and target (stacked ``<net>.<k>.weight`` (n, in, out) /
+        ``<net>.<k>.bias`` (n, 1, out)), both optimizers' Adam moments and steps
+        (``<optim>.<param>.<key>``), the normalizers' running sums and ``meta.*``.
+        """
+        state: dict[str, torch.Tensor] = {'meta.dims': self._dims(),
+                                          'meta.n_updates': torch.tensor([self.n_updates])}
+        for name, net in self._networks().items():
+            for k, (weight, bias) in enumerate(net.layer_tensors()):
+                state[f'{name}.{k}.weight'] = weight.detach().cpu().clone().contiguous()
+                state[f'{name}.{k}.bias'] = bias.detach().cpu().clone().contiguous()
+        for name, optim in (('actor_optim', self.actor_optim),
+                            ('critic_optim', self.critic_optim)):
+            for index, param_state in optim.state_dict()['state'].items():
+                for key, value in param_state.items():
+                    state[f'{name}.{index}.{key}'] = torch.as_tensor(value).cpu().clone()
+        for name, normalizer in (('obs_norm', self.obs_norm), ('goal_norm', self.goal_norm)):
+            for key, value in normalizer.state_dict().items():
+                state[f'{name}.{key}'] = value.cpu().clone()
+        return state
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore :meth:`state_dict`; ``ValueError`` if the layout or sizes differ.
+
+        Adam moments transfer between learners of the same ``network`` kind only (a fresh
+        learner has none, so weights alone move between 'stacked' and 'loop').
+        """
+        dims = state.get('meta.dims')
+        if dims is None or not torch.equal(dims.cpu(), self._dims()):
+            raise ValueError(f'checkpoint dims {None if dims is None else dims.tolist()} do not '
+                             f'match this learner {self._dims().tolist()} '
+                             '(n_agents, actor in, critic in, max action, hidden sizes)')
+        self.n_updates = int(state['meta.n_updates'][0])
+        for name, net in self._networks().items():
+            tensors = [(state[f'{name}.{k}.weight'].to(self.device),
+                        state[f'{name}.{k}.bias'].to(self.device))
+                       for k in range(len(net.layer_tensors()))]
+            load_layer_tensors_(net, tensors)
+        for name, optim in (('actor_optim', self.actor_optim),
+                            ('critic_optim', self.critic_optim)):
+            optim_state = optim.state_dict()
+            per_param: dict[int, dict[str, torch.Tensor]] = {}
+            for key, value in state.items():
+                parts = key.split('.')
+                if parts[0] == name:
+                    per_param.setdefault(int(parts[1]), {})[parts[2]] = value
+            optim_state['state'] = per_param
+            optim.load_state_dict(optim_state)
+        for name, normalizer in (('obs_norm', self.obs_norm), ('goal_norm', self.goal_norm)):
+            normalizer.load_state_dict({key: state[f'{name}.{key}']
+                                        for key in ('sum', 'sumsq', 'count')})
+
+    def agent_actor_tensors(self, agent: str) -> dict[str, torch.Tensor]:
+        """Agent ``agent``'s actor as plain ``nn.Linear`` tensors, sliced to what it observes.
+
+        Keys ``layer{k}.weight`` (out, in) and ``layer{k}.bias`` (out,), ReLU between layers and
+        tanh at the end (``networks.actor_from_tensors`` runs it). Layer 0 keeps only the input
+        columns of ``layout.agent_actor_input_columns(agent)`` (obs, goal, then the observed
+        previous actions in index order); the last layer keeps only the agent's own action
+        size. The unobserved columns only ever multiply exact zeros and the padded outputs are
+        never used, so this is exactly the local-observation actor.
+        """
+        i = self.layout.agent_index(agent)
+        columns = torch.as_tensor(self.layout.agent_actor_input_columns(agent))
+        size = self.layout.action_sizes[i]
+        layers = self.actor.layer_tensors()
+        tensors: dict[str, torch.Tensor] = {}
+        for k, (weight, bias) in enumerate(layers):
+            weight, bias = weight[i].detach().cpu(), bias[i, 0].detach().cpu()
+            if k == 0:
+                weight = weight[columns]
+            if k == len(layers) - 1:
+                weight, bias = weight[:, :size], bias[:size]
+            tensors[f'layer{k}.weight'] = weight.t().contiguous().clone()
+            tensors[f'layer{k}.bias'] = bias.contiguous().clone()
+        return tensors
+
+    def normalizer_tensors(self) -> dict[str, torch.Tensor]:
+        """``obs_mean``, ``obs_std``, ``goal_mean``, ``goal_std`` and the clip values.
+
+        An exported actor's input is
+        ``clip((clip(x, +-clip_obs) - mean) / std, +-norm_clip)`` for obs and goal.
+        """
+        return {
+            'obs_mean': self.obs_norm.mean.cpu().clone(),
+            'obs_std': self.obs_norm.std.cpu().clone(),
+            'goal_mean': self.goal_norm.mean.cpu().clone(),
+            'goal_std': self.goal_norm.std.cpu().clone(),
+            'clip_obs': torch.tensor(self.config.clip_obs, dtype=torch.float32),
+            'norm_clip': torch.tensor(self.config.norm_clip, dtype=torch.float32),
+        }

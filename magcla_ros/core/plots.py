@@ -1,0 +1,132 @@
+"""Learning curves like the paper's Fig. 5: validation success vs epoch, mean and spread.
+
+A run folder (written by :mod:`magcla_ros.core.trainer`) holds ``run.json`` (task, algorithm,
+replay, seed) and ``progress.csv`` (one row per epoch). Runs with the same task, algorithm and
+replay are one configuration; its curve is the mean over seeds with a min-max band, one color
+per configuration (the paper's colors for its four), one panel per task.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import os
+import pathlib
+from typing import Iterable, Sequence
+
+import numpy as np
+
+RUN_FILE = 'run.json'
+PROGRESS_FILE = 'progress.csv'
+
+# The paper's Fig. 5 colors, so our curves read like it.
+CONFIGURATION_COLORS: dict[str, str] = {
+    'MAGCLA+SHER': 'tab:blue',
+    'MAGCLA+HER': 'gold',
+    'MADDPG+SHER': 'tab:green',
+    'DDPG+HER': 'tab:red',
+}
+
+
+def configuration_label(algo: str, replay: str) -> str:
+    """Return the paper's name of a configuration, for example ``MAGCLA+SHER``."""
+    return f'{algo.upper()}+{replay.upper()}'
+
+
+@dataclasses.dataclass
+class RunCurve:
+    """The validation curve of one training run."""
+
+    run_dir: pathlib.Path
+    task: str
+    label: str
+    seed: int
+    epochs: np.ndarray
+    """(n,) epochs (1-based) that have a validation success rate."""
+    success: np.ndarray
+    """(n,) validation success rate at those epochs."""
+
+
+def read_run(run_dir: str | os.PathLike[str]) -> RunCurve:
+    """Read one run folder's configuration and validation curve."""
+    run_dir = pathlib.Path(run_dir)
+    try:
+        run = json.loads((run_dir / RUN_FILE).read_text())
+        with open(run_dir / PROGRESS_FILE, newline='') as stream:
+            rows = list(csv.DictReader(stream))
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f'{run_dir}: not a training run folder ({error})') from error
+    epochs, success = [], []
+    for row in rows:
+        value = row.get('validation_success', '')
+        if value not in ('', None):
+            epochs.append(int(row['epoch']))
+            success.append(float(value))
+    return RunCurve(run_dir, str(run['task']), configuration_label(run['algo'], run['replay']),
+                    int(run['seed']), np.asarray(epochs, dtype=np.int64),
+                    np.asarray(success, dtype=np.float64))
+
+
+def group_curves(curves: Iterable[RunCurve]) -> dict[str, dict[str, list[RunCurve]]]:
+    """Group runs by task, then by configuration label (insertion order kept)."""
+    groups: dict[str, dict[str, list[RunCurve]]] = {}
+    for curve in curves:
+        groups.setdefault(curve.task, {}).setdefault(curve.label, []).append(curve)
+    return groups
+
+
+def mean_and_spread(curves: Sequence[RunCurve]) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                         np.ndarray]:
+    """Return ``(epochs, mean, min, max)`` over the epochs every run has."""
+    common = set(curves[0].epochs.tolist())
+    for curve in curves[1:]:
+        common &= set(curve.epochs.tolist())
+    epochs = np.asarray(sorted(common), dtype=np.int64)
+    values = np.stack([
+        np.asarray([curve.success[curve.epochs == e][0] for e in epochs]) for curve in curves
+    ]) if len(epochs) else np.zeros((len(curves), 0))
+    return epochs, values.mean(axis=0), values.min(axis=0), values.max(axis=0)
+
+
+def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]],
+                         out_path: str | os.PathLike[str], title: str | None = None
+                         ) -> pathlib.Path:
+    """Write a PNG of validation success vs epoch for the given run folders."""
+    import matplotlib
+    matplotlib.use('Agg')  # files only; never needs a display
+    import matplotlib.pyplot as plt
+
+    from magcla_ros.core.checkpoint import atomic_write_bytes
+
+    curves = [read_run(d) for d in run_dirs]
+    if not curves:
+        raise ValueError('no runs to plot')
+    groups = group_curves(curves)
+    figure, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 4.0),
+                                squeeze=False)
+    spare_colors = iter(['tab:purple', 'tab:orange', 'tab:brown', 'tab:pink', 'tab:gray',
+                         'tab:olive', 'tab:cyan'] * 10)
+    colors: dict[str, str] = {}
+    for axis, (task, by_label) in zip(axes[0], groups.items()):
+        for label, runs in by_label.items():
+            color = colors.setdefault(label, CONFIGURATION_COLORS.get(label)
+                                      or next(spare_colors))
+            epochs, mean, low, high = mean_and_spread(runs)
+            axis.plot(epochs, mean, color=color, label=f'{label} (n={len(runs)})',
+                      marker='o' if len(epochs) < 30 else None, markersize=3)
+            if len(runs) > 1:
+                axis.fill_between(epochs, low, high, color=color, alpha=0.2, linewidth=0)
+        axis.set_title(f'{task}: validation success (mean, min-max over seeds)')
+        axis.set_xlabel('epoch')
+        axis.set_ylabel('success rate')
+        axis.set_ylim(-0.02, 1.02)
+        axis.grid(True, alpha=0.3)
+        axis.legend(loc='lower right', fontsize='small')
+    if title:
+        figure.suptitle(title)
+    figure.tight_layout()
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format='png', dpi=120)
+    plt.close(figure)
+    return atomic_write_bytes(out_path, buffer.getvalue())

@@ -1,0 +1,182 @@
+"""Training hyperparameters: one typed dataclass, loaded from ``config/train.yaml``.
+
+The defaults are the paper's, which are those of Plappert et al. 2018 and OpenAI baselines' HER
+for the Shadow hand (3 x 256 ReLU, Adam 1e-3, batch 256 per worker, 1e6 transitions, polyak
+0.95, gamma 1 - 1/T, 'future' relabelling with k = 4, 400 epochs x 25 cycles x 25 batches).
+``config/train.yaml`` holds ``defaults:`` and named ``presets:`` (``paper``, ``paper-4w``,
+``short``, ``smoke``); :func:`load_train_config` merges defaults, a preset and overrides, in
+that order, and every wrong value raises :class:`ConfigError` naming its key.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Literal, Mapping
+
+from magcla_ros.core.config import ConfigError, from_mapping, load_yaml
+
+ALGOS: tuple[str, ...] = ('magcla', 'maddpg', 'ddpg')
+REPLAYS: tuple[str, ...] = ('sher', 'her')
+PRECISIONS: tuple[str, ...] = ('fp32', 'bf16', 'auto')
+DEFAULT_PRESET = 'paper'
+TRAIN_YAML = 'train.yaml'
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Every hyperparameter of a training run; the defaults are the paper's."""
+
+    task: str = 'block'
+    """Task name: 'block', 'egg', 'egg-xyz' (the hand) or 'toy' (the cheap test task)."""
+    algo: Literal['magcla', 'maddpg', 'ddpg'] = 'magcla'
+    """magcla: actors see neighbours' previous actions; maddpg: obs + goal; ddpg: one agent."""
+    replay: Literal['sher', 'her'] = 'sher'
+    """sher: one relabelled minibatch shared by all agents; her: one per agent."""
+    seed: int = 0
+    """Seed of network initialization, exploration noise and replay sampling."""
+
+    epochs: int = 400
+    """Training epochs."""
+    cycles_per_epoch: int = 25
+    """Collect-then-train cycles per epoch."""
+    batches_per_cycle: int = 25
+    """Gradient updates per cycle; target networks move once after them (eq. 6)."""
+    episodes_per_cycle: int = 2
+    """Episodes collected per cycle per worker (baselines' rollout_batch_size)."""
+    emulated_workers: int = 1
+    """N baselines MPI workers emulated in one process: N x episodes per cycle, N x batch."""
+    validate_every: int = 5
+    """Epochs between validations. 5: 50 trials of 100 steps cost about as much collection as
+    a whole epoch (50 training episodes), so validating every epoch would double the collection
+    time; every 5 epochs gives 80 points on a 400-epoch curve for 10 % more collection."""
+    validation_trials: int = 50
+    """Deterministic (noise-free) episodes per validation."""
+    checkpoint_every: int = 1
+    """Epochs between checkpoints (the trainer also writes one at the end)."""
+
+    batch_size: int = 256
+    """Minibatch size per worker and per update."""
+    buffer_transitions: int = 1_000_000
+    """Replay capacity per worker, in transitions (whole episodes are stored)."""
+    hidden_sizes: tuple[int, ...] = (256, 256, 256)
+    """Hidden layer widths of every actor and critic (ReLU)."""
+    actor_lr: float = 1e-3
+    """Adam learning rate of the actors."""
+    critic_lr: float = 1e-3
+    """Adam learning rate of the critics."""
+    polyak: float = 0.95
+    """Soft target update: target = polyak * target + (1 - polyak) * main (eq. 6)."""
+    gamma: float | None = None
+    """Discount; None means 1 - 1/T for the task's horizon T (0.99 on the hand)."""
+    clip_return: bool = True
+    """Clip critic targets to [-1/(1 - gamma), 0], the range of the sparse 0/-1 returns."""
+    action_l2: float = 1.0
+    """Weight of the penalty mean(actor output ** 2) on each actor's own (tanh) output."""
+    replay_k: int = 4
+    """'future' relabelling ratio: a goal is replaced with p = 1 - 1/(1 + k) (0.8)."""
+    random_eps: float = 0.3
+    """Exploration: probability of a uniform random action, drawn per env and per agent."""
+    noise_eps: float = 0.2
+    """Exploration: std of the Gaussian noise added to the actor output."""
+    clip_obs: float = 200.0
+    """Observations and goals are clipped to +-clip_obs before normalization."""
+    norm_clip: float = 5.0
+    """Normalized observations and goals are clipped to +-norm_clip."""
+    norm_eps: float = 0.01
+    """Lower bound of the normalizers' std."""
+    grad_clip: float | None = None
+    """If set, each agent's actor and critic gradient norm (its own slice) is clipped to it."""
+
+    precision: Literal['fp32', 'bf16', 'auto'] = 'auto'
+    """Matmul precision: bf16 autocast (fp32 master weights) or fp32; auto: bf16 on CPUs with
+    AMX and on GPUs with bf16, fp32 elsewhere."""
+    device: str = 'cpu'
+    """Torch device of the learner: 'cpu', 'cuda' or 'cuda:N'."""
+    threads: int | None = None
+    """torch intra-op threads; None keeps torch's default. On cores shared with other work use
+    1: two OpenMP threads stalled at barriers made updates 5-15x slower here under load."""
+
+    @property
+    def total_batch_size(self) -> int:
+        """Minibatch size of one update over all emulated workers."""
+        return self.batch_size * self.emulated_workers
+
+    @property
+    def total_episodes_per_cycle(self) -> int:
+        """Episodes collected per cycle over all emulated workers."""
+        return self.episodes_per_cycle * self.emulated_workers
+
+    @property
+    def total_buffer_transitions(self) -> int:
+        """Replay capacity over all emulated workers (each baselines worker has its own)."""
+        return self.buffer_transitions * self.emulated_workers
+
+    def discount(self, horizon: int) -> float:
+        """Return gamma: the configured value, or 1 - 1/horizon as in baselines' HER."""
+        return self.gamma if self.gamma is not None else 1.0 - 1.0 / horizon
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` naming the first invalid field."""
+        choices = {'algo': ALGOS, 'replay': REPLAYS, 'precision': PRECISIONS}
+        for key, allowed in choices.items():
+            if getattr(self, key) not in allowed:
+                raise ConfigError(f'{key}: {getattr(self, key)!r} is not one of {list(allowed)}')
+        positive = ('epochs', 'cycles_per_epoch', 'batches_per_cycle', 'episodes_per_cycle',
+                    'emulated_workers', 'validate_every', 'checkpoint_every', 'batch_size',
+                    'buffer_transitions', 'actor_lr', 'critic_lr', 'clip_obs', 'norm_clip',
+                    'norm_eps')
+        for key in positive:
+            if getattr(self, key) <= 0:
+                raise ConfigError(f'{key}: must be positive, got {getattr(self, key)!r}')
+        non_negative = ('replay_k', 'validation_trials', 'action_l2', 'noise_eps')
+        for key in non_negative:
+            if getattr(self, key) < 0:
+                raise ConfigError(f'{key}: must not be negative, got {getattr(self, key)!r}')
+        if not self.hidden_sizes or any(size <= 0 for size in self.hidden_sizes):
+            raise ConfigError(f'hidden_sizes: expected positive widths, got {self.hidden_sizes}')
+        if not 0.0 <= self.polyak <= 1.0:
+            raise ConfigError(f'polyak: must lie in [0, 1], got {self.polyak}')
+        if not 0.0 <= self.random_eps <= 1.0:
+            raise ConfigError(f'random_eps: must lie in [0, 1], got {self.random_eps}')
+        if self.gamma is not None and not 0.0 <= self.gamma < 1.0:
+            raise ConfigError(f'gamma: must lie in [0, 1), got {self.gamma}')
+        if self.grad_clip is not None and self.grad_clip <= 0:
+            raise ConfigError(f'grad_clip: must be positive or null, got {self.grad_clip}')
+        if self.threads is not None and self.threads <= 0:
+            raise ConfigError(f'threads: must be positive or null, got {self.threads}')
+        if not (self.device == 'cpu' or self.device == 'cuda' or self.device.startswith('cuda:')):
+            raise ConfigError(f"device: expected 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
+        if not self.task:
+            raise ConfigError('task: must not be empty')
+
+
+def load_train_config(preset: str | None = None, overrides: Mapping[str, Any] | None = None,
+                      path: str | None = None) -> TrainConfig:
+    """Load ``train.yaml``: ``defaults``, then ``presets[preset]``, then ``overrides``.
+
+    ``preset`` None means :data:`DEFAULT_PRESET`. ``path`` replaces ``config/train.yaml``.
+    Unknown presets, unknown keys and bad values raise :class:`ConfigError` naming the key.
+    """
+    name = path or TRAIN_YAML
+    data = load_yaml(name)
+    unknown = sorted(set(data) - {'defaults', 'presets'})
+    if unknown:
+        raise ConfigError(f'{name}: unknown top-level key(s) {unknown}; '
+                          "expected 'defaults' and 'presets'")
+    defaults = data.get('defaults') or {}
+    presets = data.get('presets') or {}
+    if not isinstance(defaults, dict):
+        raise ConfigError(f'{name}: defaults: expected a mapping')
+    if not isinstance(presets, dict):
+        raise ConfigError(f'{name}: presets: expected a mapping of name -> settings')
+    preset = preset or DEFAULT_PRESET
+    if preset not in presets:
+        raise ConfigError(f'{name}: presets: unknown preset {preset!r}; '
+                          f'known: {", ".join(sorted(presets))}')
+    chosen = presets[preset] or {}
+    if not isinstance(chosen, dict):
+        raise ConfigError(f'{name}: presets.{preset}: expected a mapping')
+    # Each layer is checked on its own first, so that a bad key names the layer that holds it.
+    from_mapping(TrainConfig, {**defaults}, f'{name}:defaults')
+    from_mapping(TrainConfig, {**defaults, **chosen}, f'{name}:presets.{preset}')
+    merged = {**defaults, **chosen, **dict(overrides or {})}
+    return from_mapping(TrainConfig, merged, 'overrides' if overrides else f'{name}:{preset}')

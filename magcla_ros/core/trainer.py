@@ -1,0 +1,675 @@
+"""The training loop: collect, store, normalize, sample, update, validate, log, checkpoint.
+
+:func:`train` reads top to bottom in the order it runs (Algorithm 1, with baselines' HER
+schedule): per epoch, per cycle, every worker collects ``episodes_per_cycle`` exploring
+episodes (actors fed the actions executed at the previous step), stores them, updates the
+normalizers, runs ``batches_per_cycle`` x (hindsight sample, update) and moves the targets once.
+Every ``validate_every`` epochs the deterministic policy runs the 50 validation trials.
+
+A run folder holds::
+
+    run.json                       task, algorithm, replay, seed, the whole config
+    progress.csv                   one row per epoch (rank 0)
+    tb/                            TensorBoard events: charts/, losses/, eval/ (rank 0)
+    checkpoint.safetensors         learner state + metadata of the last checkpoint (rank 0)
+    replay/rank<r>/<epoch>.safetensors
+                                   episodes worker r added since the previous checkpoint, and
+                                   its RNG states at that checkpoint (append-only chunks)
+
+Resuming (``resume=True``) gives bit-identical results to an uninterrupted run with the same
+seed: the learner (networks, targets, Adam, normalizers), every RNG and the replay contents are
+restored, and no env state has to be: each cycle starts from fresh resets seeded by
+``(seed, rank, epoch, cycle)`` (:func:`~magcla_ros.core.evaluate.training_seeds`). Every file is
+written atomically (:mod:`~magcla_ros.core.checkpoint`), the main checkpoint last, so a crash
+at any moment leaves the previous consistent checkpoint; rows, events and chunks written after
+it are discarded on resume.
+
+Several workers (``torchrun --nproc_per_node N -m magcla_ros.core.trainer ...``, or
+``magcla train`` under torchrun) each collect their own episodes with their own seeds and keep
+their own replay buffer, as baselines' MPI workers; gradients are averaged and normalizer sums
+added with ``torch.distributed.all_reduce`` (gloo on CPU, nccl on CUDA), so every worker holds
+the same parameters. Rank 0 logs, checkpoints and exports.
+"""
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import pathlib
+import shutil
+import sys
+import time
+from typing import Any, Callable, Iterator, Mapping, Sequence
+
+import numpy as np
+import torch
+
+import magcla_ros
+from magcla_ros.core import evaluate
+from magcla_ros.core.checkpoint import (
+    atomic_write_json,
+    atomic_write_text,
+    CheckpointError,
+    flatten_state,
+    generator_state,
+    load_metadata,
+    load_tensors,
+    save_tensors,
+    set_generator_state,
+    unflatten_state,
+)
+from magcla_ros.core.layout import ObservationLayout
+from magcla_ros.core.learner import configure_torch, MultiAgentDDPG
+from magcla_ros.core.replay import EpisodeBatch, EpisodeReplayBuffer, HindsightSampler
+from magcla_ros.core.train_config import TrainConfig
+
+RUN_FILE = 'run.json'
+PROGRESS_FILE = 'progress.csv'
+CHECKPOINT_FILE = 'checkpoint.safetensors'
+TENSORBOARD_DIR = 'tb'
+REPLAY_DIR = 'replay'
+CHECKPOINT_FORMAT = 'magcla-checkpoint/1'
+CSV_FIELDS = ('epoch', 'episodes', 'env_steps', 'updates', 'wall_time_s', 'train_success',
+              'validation_success', 'critic_loss', 'actor_loss', 'q_mean')
+"""progress.csv columns; everything but wall_time_s is identical for a resumed run."""
+# Config fields a resumed run may change: how far to train, how often to log, where to run.
+RESUMABLE_CHANGES = ('epochs', 'validate_every', 'checkpoint_every', 'device', 'threads')
+AllReduce = Callable[[torch.Tensor], None]
+
+
+# ------------------------------------------------------------------------ reproducibility
+
+def fix_cpu_thread_count() -> None:
+    """Keep MKL from choosing its thread count per call (``MKL_DYNAMIC``), for repeatability.
+
+    With dynamic threading on (MKL's default) a busy machine makes MKL split a matmul over
+    fewer threads, which changes the summation order, so two runs with the same seed drift
+    apart in the last bits (observed on the 2-core machine while others were busy). The
+    environment variable only works before MKL starts, so it is also switched off through
+    MKL's C API in the MKL that torch links.
+    """
+    os.environ.setdefault('MKL_DYNAMIC', 'FALSE')  # for child processes
+    try:
+        import ctypes
+
+        library = pathlib.Path(torch.__file__).parent / 'lib' / 'libtorch_cpu.so'
+        if torch.backends.mkl.is_available() and library.exists():
+            ctypes.CDLL(str(library)).MKL_Set_Dynamic(ctypes.c_int(0))
+    except (OSError, AttributeError):
+        pass  # another build of torch: nothing to switch off, or nothing we can reach
+
+
+# ------------------------------------------------------------------------ distributed setup
+
+@dataclasses.dataclass
+class Workers:
+    """This process's place among the training workers."""
+
+    rank: int = 0
+    world_size: int = 1
+    device: torch.device = dataclasses.field(default_factory=lambda: torch.device('cpu'))
+
+    @property
+    def distributed(self) -> bool:
+        """Whether there is more than one worker."""
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        """Rank 0 logs, checkpoints and exports."""
+        return self.rank == 0
+
+    def all_reduce(self, tensor: torch.Tensor) -> None:
+        """Sum ``tensor`` in place over all workers (the learner's hook; it divides itself)."""
+        if not self.distributed:
+            return
+        import torch.distributed as dist
+
+        if tensor.device == self.device:
+            dist.all_reduce(tensor)
+            return
+        # nccl only reduces device tensors: round-trip through the device.
+        on_device = tensor.to(self.device)
+        dist.all_reduce(on_device)
+        tensor.copy_(on_device.to(tensor.device))
+
+    def sum(self, values: Sequence[float]) -> list[float]:
+        """Sum a few numbers over all workers (float64)."""
+        tensor = torch.tensor(list(values), dtype=torch.float64)
+        self.all_reduce(tensor)
+        return tensor.tolist()
+
+    def barrier(self) -> None:
+        """Wait for every worker."""
+        if self.distributed:
+            import torch.distributed as dist
+
+            dist.barrier()
+
+    def broadcast_state(self, state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Rank 0's tensors, on every worker."""
+        if not self.distributed:
+            return state
+        import torch.distributed as dist
+
+        out = {}
+        for name in sorted(state):
+            tensor = state[name].to(self.device).contiguous()
+            dist.broadcast(tensor, 0)
+            out[name] = tensor.cpu()
+        return out
+
+
+def init_workers(device: str) -> Workers:
+    """Join the torchrun process group if ``WORLD_SIZE`` > 1 (gloo on CPU, nccl on CUDA)."""
+    world_size = int(os.environ.get('WORLD_SIZE', '1'))
+    torch_device = torch.device(device)
+    if world_size <= 1:
+        return Workers(0, 1, torch_device)
+    import torch.distributed as dist
+
+    if torch_device.type == 'cuda':
+        local_rank = int(os.environ.get('LOCAL_RANK', '0'))
+        torch_device = torch.device('cuda', local_rank)
+        torch.cuda.set_device(torch_device)
+    if not dist.is_initialized():
+        dist.init_process_group('nccl' if torch_device.type == 'cuda' else 'gloo')
+    return Workers(dist.get_rank(), dist.get_world_size(), torch_device)
+
+
+# ------------------------------------------------------------------------------- collection
+
+@contextlib.contextmanager
+def single_torch_thread() -> Iterator[None]:
+    """Run torch on one intra-op thread inside the block (restored afterwards).
+
+    Acting on a handful of envs gains nothing from threads, and torch's OpenMP threads spin
+    against the env stepping threads for the same cores: on the 2-core machine one act()
+    took 45 ms with 2 threads and 1 ms with 1.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def collect_episodes(env: Any, learner: MultiAgentDDPG, seeds: Sequence[int], steps: int,
+                     explore: bool, rng: np.random.Generator | None
+                     ) -> tuple[EpisodeBatch, np.ndarray]:
+    """Run one episode per env from seeded resets; returns the episodes and last-step success.
+
+    The actors see the actions executed at the previous step (zeros at t = 0).
+    """
+    with single_torch_thread():
+        return _collect(env, learner, seeds, steps, explore, rng)
+
+
+def _collect(env: Any, learner: MultiAgentDDPG, seeds: Sequence[int], steps: int,
+             explore: bool, rng: np.random.Generator | None) -> tuple[EpisodeBatch, np.ndarray]:
+    obs = env.reset(list(seeds))
+    n = len(seeds)
+    observations = np.zeros((n, steps + 1, env.obs_dim), dtype=np.float32)
+    achieved = np.zeros((n, steps + 1, env.goal_dim), dtype=np.float32)
+    desired = np.zeros((n, steps, env.goal_dim), dtype=np.float32)
+    actions = np.zeros((n, steps, env.action_dim), dtype=np.float32)
+    previous = np.zeros((n, env.action_dim), dtype=np.float32)
+    success = np.zeros(n, dtype=np.float32)
+    for t in range(steps):
+        observations[:, t] = obs['observation']
+        achieved[:, t] = obs['achieved_goal']
+        desired[:, t] = obs['desired_goal']
+        action = learner.act(obs['observation'], obs['desired_goal'], previous, explore, rng)
+        obs, _, _, _, info = env.step(action)
+        actions[:, t] = action
+        previous = action
+        success = np.asarray(info['is_success'], dtype=np.float32)
+    observations[:, steps] = obs['observation']
+    achieved[:, steps] = obs['achieved_goal']
+    return EpisodeBatch(observations, achieved, desired, actions), success
+
+
+# ------------------------------------------------------------------------------- the run
+
+@dataclasses.dataclass
+class TrainResult:
+    """What a training run did."""
+
+    run_dir: pathlib.Path
+    epochs_completed: int
+    episodes: int
+    env_steps: int
+    updates: int
+    wall_time_s: float
+    validation_success: float | None
+    export_dir: pathlib.Path | None
+    collect_time_s: float
+    """Seconds this process spent collecting training episodes."""
+    update_time_s: float
+    """Seconds this process spent storing, normalizing, sampling and updating."""
+    steps_collected: int
+    """Env steps this process collected (this worker; a resumed run counts from its start)."""
+    updates_done: int
+    """Updates this process ran."""
+    learner: MultiAgentDDPG | None = dataclasses.field(default=None, repr=False)
+    """The trained learner (this worker's copy)."""
+
+    @property
+    def env_steps_per_s(self) -> float:
+        """Env steps per second of collection (this worker)."""
+        return self.steps_collected / self.collect_time_s if self.collect_time_s else math.nan
+
+    @property
+    def updates_per_s(self) -> float:
+        """Updates per second of update time."""
+        return self.updates_done / self.update_time_s if self.update_time_s else math.nan
+
+
+@dataclasses.dataclass
+class _Progress:
+    """Counters that a checkpoint carries over."""
+
+    epoch: int = 0                 # epochs completed
+    episodes: int = 0              # episodes collected, all workers
+    env_steps: int = 0             # env steps, all workers
+    wall_time_s: float = 0.0       # training time before this process started
+    validation_success: float | None = None
+    episodes_stored: int = 0       # episodes this worker ever stored
+    chunk_start: int = 0           # first episode this worker stored after the last checkpoint
+
+
+def _rng(seed: int, rank: int, purpose: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence((seed, rank, purpose)))
+
+
+EXPLORE_RNG, SAMPLE_RNG = 11, 12
+
+
+def _run_manifest(config: TrainConfig, preset: str | None, workers: Workers) -> dict[str, Any]:
+    return {
+        'task': config.task, 'algo': config.algo, 'replay': config.replay, 'seed': config.seed,
+        'preset': preset, 'world_size': workers.world_size,
+        'package_version': magcla_ros.__version__,
+        'config': json.loads(json.dumps(dataclasses.asdict(config))),
+    }
+
+
+def _check_resumable(saved: Mapping[str, Any], config: TrainConfig, workers: Workers,
+                     run_dir: pathlib.Path) -> None:
+    if saved.get('world_size') != workers.world_size:
+        raise CheckpointError(f'{run_dir}: the run had {saved.get("world_size")} workers, '
+                              f'this one has {workers.world_size}; resume with the same number')
+    now = json.loads(json.dumps(dataclasses.asdict(config)))
+    for key, value in saved.get('config', {}).items():
+        if key not in RESUMABLE_CHANGES and now.get(key) != value:
+            raise CheckpointError(f'{run_dir}: cannot resume with {key}={now.get(key)!r}, the '
+                                  f'run was started with {key}={value!r}')
+
+
+def _chunk_path(run_dir: pathlib.Path, rank: int, epoch: int) -> pathlib.Path:
+    return run_dir / REPLAY_DIR / f'rank{rank}' / f'{epoch:06d}.safetensors'
+
+
+def _rng_states(explore_rng: np.random.Generator, sample_rng: np.random.Generator,
+                learner: MultiAgentDDPG) -> dict[str, Any]:
+    return {'explore': generator_state(explore_rng), 'sample': generator_state(sample_rng),
+            'normalizer': generator_state(learner.normalizer_rng)}
+
+
+def _save_checkpoint(run_dir: pathlib.Path, workers: Workers, learner: MultiAgentDDPG,
+                     buffer: EpisodeReplayBuffer, progress: _Progress,
+                     explore_rng: np.random.Generator, sample_rng: np.random.Generator,
+                     wall_time_s: float) -> None:
+    """Write this worker's replay chunk, then (rank 0, after all chunks) the main checkpoint."""
+    # 1. The episodes stored since the last checkpoint, and this worker's RNGs.
+    first, stored = progress.chunk_start, buffer.episodes_stored
+    episodes = _newest_episodes(buffer, first, stored)
+    rng_tensors, rng_skeleton = flatten_state({'torch': torch.get_rng_state()}, 'rng')
+    save_tensors(_chunk_path(run_dir, workers.rank, progress.epoch),
+                 {**{f'episodes.{k}': v for k, v in episodes.items()}, **rng_tensors},
+                 {'epoch': progress.epoch, 'first_episode': first, 'end_episode': stored,
+                  'rng': _rng_states(explore_rng, sample_rng, learner),
+                  'torch_rng': rng_skeleton})
+    workers.barrier()
+    # 2. The learner and the counters: written last, so it only ever names complete chunks.
+    if workers.is_main:
+        metadata = {
+            'format': CHECKPOINT_FORMAT, 'epoch': progress.epoch,
+            'episodes': progress.episodes, 'env_steps': progress.env_steps,
+            'wall_time_s': wall_time_s, 'validation_success': progress.validation_success,
+            'episodes_stored': stored, 'world_size': workers.world_size,
+        }
+        save_tensors(run_dir / CHECKPOINT_FILE,
+                     {f'learner.{k}': v for k, v in learner.state_dict().items()}, metadata)
+    workers.barrier()
+    progress.chunk_start = stored
+    # 3. Chunks wholly overwritten in the ring are never needed again (the current one holds
+    # the RNG states, so it stays).
+    oldest_kept = stored - buffer.capacity
+    if oldest_kept > 0:
+        for path in _chunks(run_dir, workers.rank):
+            meta = load_metadata(path)
+            if meta['end_episode'] <= oldest_kept and meta['epoch'] < progress.epoch:
+                path.unlink()
+
+
+def _chunks(run_dir: pathlib.Path, rank: int) -> list[pathlib.Path]:
+    """List this worker's replay chunk files in epoch order (temporary files left out)."""
+    folder = run_dir / REPLAY_DIR / f'rank{rank}'
+    return sorted(p for p in folder.glob('*.safetensors') if not p.name.startswith('.'))
+
+
+def _newest_episodes(buffer: EpisodeReplayBuffer, first: int, end: int
+                     ) -> dict[str, np.ndarray]:
+    """Episodes ``[first, end)`` (numbered in storing order) still in the ring, in order."""
+    first = max(first, end - buffer.capacity)
+    slots = np.arange(first, end) % buffer.capacity
+    return {'obs': buffer.obs[slots], 'achieved_goal': buffer.achieved_goal[slots],
+            'desired_goal': buffer.desired_goal[slots], 'actions': buffer.actions[slots],
+            'numbers': np.arange(first, end, dtype=np.int64)}
+
+
+def _restore_checkpoint(run_dir: pathlib.Path, workers: Workers, learner: MultiAgentDDPG,
+                        buffer: EpisodeReplayBuffer, explore_rng: np.random.Generator,
+                        sample_rng: np.random.Generator) -> _Progress:
+    """Load the main checkpoint, rebuild this worker's ring from its chunks, restore RNGs."""
+    tensors, meta = load_tensors(run_dir / CHECKPOINT_FILE)
+    if not isinstance(meta, dict) or meta.get('format') != CHECKPOINT_FORMAT:
+        raise CheckpointError(f'{run_dir / CHECKPOINT_FILE}: not a {CHECKPOINT_FORMAT} file')
+    learner.load_state_dict({k[len('learner.'):]: v for k, v in tensors.items()
+                             if k.startswith('learner.')})
+    epoch, stored = int(meta['epoch']), int(meta['episodes_stored'])
+    # The ring after storing episodes 0..stored-1 holds episode e in slot e % capacity.
+    covered = max(0, stored - buffer.capacity)
+    last_meta: dict[str, Any] | None = None
+    last_tensors: dict[str, torch.Tensor] = {}
+    for path in _chunks(run_dir, workers.rank):
+        chunk_meta = load_metadata(path)
+        if chunk_meta['epoch'] > epoch:
+            path.unlink()  # written after the checkpoint by a run that was then killed
+            continue
+        if chunk_meta['end_episode'] <= covered and chunk_meta['epoch'] < epoch:
+            continue  # wholly overwritten in the ring
+        chunk_tensors, _ = load_tensors(path)
+        if chunk_meta['epoch'] == epoch:
+            last_meta, last_tensors = chunk_meta, chunk_tensors
+        numbers = chunk_tensors['episodes.numbers'].numpy()
+        keep = numbers >= covered
+        if not keep.any():
+            continue
+        if numbers[keep][0] != covered:
+            raise CheckpointError(f'{path}: replay chunks leave a gap at episode {covered}')
+        slots = numbers[keep] % buffer.capacity
+        for name in ('obs', 'achieved_goal', 'desired_goal', 'actions'):
+            getattr(buffer, name)[slots] = chunk_tensors[f'episodes.{name}'].numpy()[keep]
+        covered = int(numbers[keep][-1]) + 1
+    if covered != stored or last_meta is None:
+        raise CheckpointError(f'{run_dir}: replay chunks of rank {workers.rank} cover episodes '
+                              f'up to {covered}, the checkpoint needs {stored} '
+                              f'(chunk of epoch {epoch} {"found" if last_meta else "missing"})')
+    buffer.n_episodes = min(stored, buffer.capacity)
+    buffer.next_slot = stored % buffer.capacity
+    buffer.episodes_stored = stored
+    set_generator_state(explore_rng, last_meta['rng']['explore'])
+    set_generator_state(sample_rng, last_meta['rng']['sample'])
+    set_generator_state(learner.normalizer_rng, last_meta['rng']['normalizer'])
+    torch.set_rng_state(unflatten_state(last_meta['torch_rng'], last_tensors)['torch'])
+    return _Progress(epoch=epoch, episodes=int(meta['episodes']),
+                     env_steps=int(meta['env_steps']), wall_time_s=float(meta['wall_time_s']),
+                     validation_success=meta.get('validation_success'),
+                     episodes_stored=stored, chunk_start=stored)
+
+
+def _truncate_progress_csv(path: pathlib.Path, epoch: int) -> None:
+    """Keep the header and the rows of epochs <= ``epoch`` (later ones were never saved)."""
+    if not path.exists():
+        return
+    with open(path, newline='') as stream:
+        rows = [row for row in csv.DictReader(stream) if int(row['epoch']) <= epoch]
+    atomic_write_text(path, _csv_text(rows, header=True))
+
+
+def _csv_text(rows: Sequence[Mapping[str, Any]], header: bool) -> str:
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=CSV_FIELDS, lineterminator='\n')
+    if header:
+        writer.writeheader()
+    for row in rows:
+        writer.writerow({k: row.get(k, '') for k in CSV_FIELDS})
+    return buffer.getvalue()
+
+
+def _append_csv_row(path: pathlib.Path, row: Mapping[str, Any]) -> None:
+    new = not path.exists()
+    with open(path, 'a', newline='') as stream:
+        stream.write(_csv_text([row], header=new))
+        stream.flush()
+        os.fsync(stream.fileno())
+
+
+def _format(value: float | None, digits: int = 6) -> str:
+    return '' if value is None or (isinstance(value, float) and math.isnan(value)) \
+        else f'{value:.{digits}g}'
+
+
+def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = False,
+          export_dir: str | os.PathLike[str] | None = None, preset: str | None = None,
+          progress_bar: bool = True, stop_after_epoch: int | None = None,
+          env_threads: int | None = None) -> TrainResult:
+    """Train ``config`` into ``run_dir``; see the module docstring for the files and resume.
+
+    ``stop_after_epoch`` ends the run after that epoch's checkpoint as if the process were
+    killed there (no export): the resume tests use it. ``env_threads`` sets the hand envs'
+    stepping threads (default: all CPUs).
+    """
+    run_dir = pathlib.Path(run_dir)
+    workers = init_workers(config.device)
+    fix_cpu_thread_count()
+    configure_torch(config)
+    task = config.task
+    horizon = evaluate.episode_steps(task)
+
+    # Envs, layout, learner, buffer, sampler.
+    n_episodes = config.total_episodes_per_cycle
+    env = evaluate.make_batched_env(task, n_episodes, env_threads)
+    layout = ObservationLayout(env.partition, config.algo, env.obs_dim, env.goal_dim)
+    torch.manual_seed(config.seed)
+    learner = MultiAgentDDPG(layout, config, device=workers.device, horizon=horizon)
+    buffer = EpisodeReplayBuffer(config.total_buffer_transitions, horizon, env.obs_dim,
+                                 env.goal_dim, env.action_dim)
+    sampler = HindsightSampler(evaluate.reward_function(task), config.replay_k,
+                               synchronized=config.replay == 'sher', n_agents=layout.n_agents)
+    explore_rng = _rng(config.seed, workers.rank, EXPLORE_RNG)
+    sample_rng = _rng(config.seed, workers.rank, SAMPLE_RNG)
+    all_validation = evaluate.validation_seeds(config.validation_trials) \
+        if config.validation_trials else []
+    my_validation = all_validation[workers.rank::workers.world_size]
+    validation_env = None
+
+    # The run folder: fresh, or resumed from its last checkpoint.
+    run_manifest = _run_manifest(config, preset, workers)
+    checkpoint_exists = (run_dir / CHECKPOINT_FILE).exists()
+    if resume and checkpoint_exists:
+        saved = json.loads((run_dir / RUN_FILE).read_text())
+        _check_resumable(saved, config, workers, run_dir)
+        state = _restore_checkpoint(run_dir, workers, learner, buffer, explore_rng, sample_rng)
+    else:
+        if checkpoint_exists and not resume:
+            raise CheckpointError(f'{run_dir} already holds a run; pass --resume to continue '
+                                  'it or choose a new --run-dir')
+        state = _Progress()
+        if workers.distributed:
+            # Every worker starts from rank 0's parameters (equal by seeding; made sure here).
+            learner.load_state_dict(workers.broadcast_state(learner.state_dict()))
+        if workers.is_main:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            if (run_dir / RUN_FILE).exists():
+                # A run killed before its first checkpoint: start it over, from nothing.
+                (run_dir / PROGRESS_FILE).unlink(missing_ok=True)
+                shutil.rmtree(run_dir / REPLAY_DIR, ignore_errors=True)
+                shutil.rmtree(run_dir / TENSORBOARD_DIR, ignore_errors=True)
+            atomic_write_json(run_dir / RUN_FILE, run_manifest)
+        workers.barrier()
+
+    writer = None
+    bar = None
+    if workers.is_main:
+        from torch.utils.tensorboard import SummaryWriter
+
+        _truncate_progress_csv(run_dir / PROGRESS_FILE, state.epoch)
+        # purge_step drops events a killed run wrote after its last checkpoint.
+        writer = SummaryWriter(str(run_dir / TENSORBOARD_DIR),
+                               purge_step=state.epoch + 1 if state.epoch else None)
+        if progress_bar:
+            from tqdm import tqdm
+
+            bar = tqdm(total=config.epochs * config.cycles_per_epoch,
+                       initial=state.epoch * config.cycles_per_epoch, unit='cycle',
+                       desc=f'{task} {config.algo}+{config.replay} s{config.seed}',
+                       dynamic_ncols=True, file=sys.stderr)
+
+    started = time.perf_counter()
+    collect_time = update_time = 0.0
+    steps_collected = 0
+    updates_at_start = learner.n_updates
+    last_epoch = config.epochs if stop_after_epoch is None else min(config.epochs,
+                                                                    stop_after_epoch)
+    try:
+        for epoch in range(state.epoch, last_epoch):
+            epoch_successes, losses = [], {}
+            for cycle in range(config.cycles_per_epoch):
+                # Collect: fresh seeded resets, so no env state outlives a cycle.
+                tick = time.perf_counter()
+                seeds = evaluate.training_seeds(config.seed, workers.rank, epoch, cycle,
+                                                n_episodes)
+                episodes, success = collect_episodes(env, learner, seeds, horizon, True,
+                                                     explore_rng)
+                collect_time += time.perf_counter() - tick
+                steps_collected += n_episodes * horizon
+                # Store and normalize.
+                tick = time.perf_counter()
+                buffer.store(episodes)
+                learner.update_normalizers(episodes, workers.all_reduce)
+                epoch_successes.extend(success.tolist())
+                # Sample and update; the targets move once per cycle.
+                for _ in range(config.batches_per_cycle):
+                    batch = sampler.sample(buffer, config.total_batch_size, sample_rng)
+                    for key, value in learner.update(batch, workers.all_reduce).items():
+                        losses.setdefault(key, []).append(value)
+                learner.update_targets()
+                update_time += time.perf_counter() - tick
+                state.episodes += n_episodes * workers.world_size
+                state.env_steps += n_episodes * horizon * workers.world_size
+                if bar is not None:
+                    bar.update(1)
+            state.epoch = epoch + 1
+
+            # Validate: deterministic actions on the fixed validation trials.
+            validation = None
+            if all_validation and (state.epoch % config.validate_every == 0
+                                   or state.epoch == config.epochs):
+                if validation_env is None and my_validation:
+                    validation_env = evaluate.make_batched_env(task, len(my_validation),
+                                                               env_threads)
+                successes = 0.0
+                if my_validation:
+                    _, final = collect_episodes(validation_env, learner, my_validation,
+                                                horizon, False, None)
+                    successes = float(final.sum())
+                total, count = workers.sum([successes, len(my_validation)])
+                validation = total / count
+                state.validation_success = validation
+            train_total, train_count = workers.sum([sum(epoch_successes), len(epoch_successes)])
+            train_success = train_total / train_count
+            wall_time = state.wall_time_s + time.perf_counter() - started
+
+            # Log (rank 0).
+            if workers.is_main:
+                mean_losses = {k: float(np.mean(v)) for k, v in losses.items()}
+                row = {
+                    'epoch': state.epoch, 'episodes': state.episodes,
+                    'env_steps': state.env_steps, 'updates': learner.n_updates,
+                    'wall_time_s': f'{wall_time:.3f}', 'train_success': _format(train_success),
+                    'validation_success': _format(validation),
+                    'critic_loss': _format(mean_losses.get('losses/critic'), 10),
+                    'actor_loss': _format(mean_losses.get('losses/actor'), 10),
+                    'q_mean': _format(mean_losses.get('values/q_mean'), 10),
+                }
+                _append_csv_row(run_dir / PROGRESS_FILE, row)
+                step = state.epoch
+                writer.add_scalar('charts/train_success', train_success, step)
+                writer.add_scalar('charts/env_steps', state.env_steps, step)
+                writer.add_scalar('charts/updates', learner.n_updates, step)
+                writer.add_scalar('charts/wall_time_s', wall_time, step)
+                if collect_time:
+                    writer.add_scalar('charts/env_steps_per_s',
+                                      state.env_steps / max(wall_time, 1e-9), step)
+                if update_time:
+                    writer.add_scalar('charts/updates_per_s',
+                                      learner.n_updates / max(wall_time, 1e-9), step)
+                for key, value in mean_losses.items():
+                    tag = key if key.startswith('losses/') else 'charts/' + key.split('/')[-1]
+                    writer.add_scalar(tag, value, step)
+                if validation is not None:
+                    writer.add_scalar('eval/validation_success', validation, step)
+                writer.flush()
+                if bar is not None:
+                    bar.set_postfix(epoch=state.epoch, steps=state.env_steps,
+                                    upd_s=f'{learner.n_updates / max(wall_time, 1e-9):.1f}',
+                                    train=f'{train_success:.2f}',
+                                    val='-' if state.validation_success is None
+                                    else f'{state.validation_success:.2f}')
+
+            # Checkpoint.
+            if state.epoch % config.checkpoint_every == 0 or state.epoch == last_epoch:
+                _save_checkpoint(run_dir, workers, learner, buffer, state, explore_rng,
+                                 sample_rng, wall_time)
+    finally:
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close()
+        env.close()
+        if validation_env is not None:
+            validation_env.close()
+
+    wall_time = state.wall_time_s + time.perf_counter() - started
+    exported = None
+    if export_dir is not None and state.epoch == config.epochs and workers.is_main:
+        from magcla_ros.core.policy import export_policy
+
+        exported = export_policy(learner, export_dir, {
+            'task': task, 'replay': config.replay, 'seed': config.seed, 'preset': preset,
+            'validation_success': state.validation_success,
+            'run_dir': str(run_dir),
+            'training': {
+                'epochs': state.epoch, 'cycles_per_epoch': config.cycles_per_epoch,
+                'batches_per_cycle': config.batches_per_cycle,
+                'episodes_per_cycle': n_episodes * workers.world_size,
+                'episodes': state.episodes, 'env_steps': state.env_steps,
+                'updates': learner.n_updates, 'wall_time_s': round(wall_time, 3),
+                'workers': workers.world_size, 'emulated_workers': config.emulated_workers,
+                'batch_size': config.total_batch_size,
+            },
+        })
+    workers.barrier()
+    return TrainResult(run_dir, state.epoch, state.episodes, state.env_steps,
+                       learner.n_updates, wall_time, state.validation_success, exported,
+                       collect_time, update_time, steps_collected,
+                       learner.n_updates - updates_at_start, learner)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m magcla_ros.core.trainer ...`` (what torchrun runs): ``magcla train ...``."""
+    from magcla_ros.cli import main as cli_main
+
+    return cli_main(['train', *(sys.argv[1:] if argv is None else argv)])
+
+
+if __name__ == '__main__':
+    sys.exit(main())

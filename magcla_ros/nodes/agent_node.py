@@ -1,0 +1,189 @@
+"""agent_node: one finger's actor (one process per agent), answering every simulator step.
+
+``agent_node --ros-args -p finger:=thumb -p model:=models/<name>`` loads only the thumb's
+actor (``load_agent_policy``). For each step it collects the state (``/hand/joint_states``,
+``/object/odom``, ``/object/goal_pose``) and, for MAGCLA, the effective actions of itself and
+its neighbours at the previous step (``/agents/<finger>/effective``, zeros at step 0), runs the
+actor and publishes ``/agents/<finger>/command``: its actuators' normalized actions, stamped
+with the step it answers. ``finger:=all`` runs a single-policy model (DDPG) in one node.
+
+Parameters: ``finger``, ``model``, ``noise`` (std of Gaussian exploration noise added to the
+actions, clipped to [-1, 1]; 0 for evaluation), ``seed`` (of that noise).
+
+A message that fails validation is dropped with a throttled warning (if the step's real one
+never comes, the simulator holds the finger open). A simulator that restarts (its ticks go
+back) is followed: buffers are reset.
+"""
+from __future__ import annotations
+
+import collections
+import sys
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import JointState
+
+from magcla_ros.core.hand import partition_from_model
+from magcla_ros.core.hand_env import EPISODE_STEPS
+from magcla_ros.core.policy import load_agent_policy, PolicyError
+from magcla_ros.nodes import conversions, topics
+
+BUFFERED_TICKS = 64
+"""Steps of partial input kept; older ones are dropped (a step that never completed)."""
+RESTART_TICKS = 3
+"""A state this many ticks older than the newest seen means the simulator restarted."""
+STATE_PARTS = ('joints', 'odom', 'goal')
+
+
+def _subscription_qos(profile: QoSProfile, depth: int = 10) -> QoSProfile:
+    """Copy the publisher's profile with a short reader history (late joiners need the latest)."""
+    return QoSProfile(history=profile.history, depth=depth, reliability=profile.reliability,
+                      durability=profile.durability)
+
+
+class AgentNode(Node):
+    """One agent: its actor, its inputs, its command publisher."""
+
+    def __init__(self) -> None:
+        super().__init__('agent_node')
+        self.finger = self.declare_parameter('finger', '').value
+        model_dir = self.declare_parameter('model', '').value
+        noise = float(self.declare_parameter('noise', 0.0).value)
+        seed = int(self.declare_parameter('seed', 0).value)
+        if not self.finger or not model_dir:
+            raise ValueError('parameters finger and model are required, e.g. '
+                             '--ros-args -p finger:=thumb -p model:=models/magcla_block')
+        if noise < 0:
+            raise ValueError(f'noise must not be negative, got {noise}')
+        self.policy = load_agent_policy(model_dir, self.finger)
+        self.noise = noise
+        self.rng = np.random.default_rng(seed)
+        task = self.policy.manifest['task']
+        hand_model = conversions.load_hand_model(task)
+        self.partition = partition_from_model(hand_model)
+        self.joint_names = conversions.HandNames.from_model(hand_model).joints
+        observed = set(self.policy.observed_actuators.tolist())
+        # Whose effective actions the actor reads: the fingers owning an observed actuator.
+        self.observed_fingers = tuple(
+            f for f in self.partition.agents
+            if observed & set(self.partition.actuators_of(f).tolist()))
+        self.states: collections.OrderedDict[int, dict[str, np.ndarray]] = \
+            collections.OrderedDict()
+        self.effective: collections.OrderedDict[int, dict[str, np.ndarray]] = \
+            collections.OrderedDict()
+        self.newest_tick = -1
+
+        state_qos = _subscription_qos(topics.STEP_QOS)
+        self.create_subscription(JointState, topics.JOINT_STATES,
+                                 lambda m: self.on_state('joints', m), state_qos)
+        self.create_subscription(Odometry, topics.OBJECT_ODOM,
+                                 lambda m: self.on_state('odom', m), state_qos)
+        self.create_subscription(PoseStamped, topics.GOAL_POSE,
+                                 lambda m: self.on_state('goal', m), state_qos)
+        for finger in self.observed_fingers:
+            self.create_subscription(
+                JointState, topics.effective_topic(finger),
+                lambda m, finger=finger: self.on_effective(finger, m), state_qos)
+        self.command_pub = self.create_publisher(
+            JointState, topics.command_topic(self.finger), topics.COMMAND_QOS)
+        self.get_logger().info(
+            f'{self.finger}: {self.policy.manifest["algo"]} actor of {model_dir} '
+            f'({len(self.policy.actuators)} actuators; previous actions of '
+            f'{", ".join(self.observed_fingers) or "nobody"}; noise {noise})')
+
+    def on_state(self, part: str, message: JointState | Odometry | PoseStamped) -> None:
+        """Take one of the three state messages of a step: check it now, use it when all are in."""
+        try:
+            tick = conversions.stamp_to_tick(message.header.stamp)
+            if part == 'joints':
+                values = conversions.joints_from_message(message, self.joint_names)
+            elif part == 'odom':
+                values = conversions.object_from_message(message)
+            else:
+                values = conversions.goal_from_message(message)
+        except conversions.MessageError as error:
+            self.get_logger().warning(f'dropped {part} message: {error}',
+                                      throttle_duration_sec=1.0)
+            return
+        if tick < self.newest_tick - RESTART_TICKS:
+            self.get_logger().info('the simulator restarted (its time went back); following')
+            self.states.clear()
+            self.effective.clear()
+            self.newest_tick = tick
+        self.newest_tick = max(self.newest_tick, tick)
+        self._bounded_entry(self.states, tick, {})[part] = values
+        self.try_act(tick)
+
+    def on_effective(self, finger: str, message: JointState) -> None:
+        """Take a neighbour's (or our own) executed action of a step."""
+        try:
+            actions, tick = conversions.actions_from_message(
+                message, self.partition.actuator_names_of(finger))
+        except conversions.MessageError as error:
+            self.get_logger().warning(f'dropped effective action of {finger}: {error}',
+                                      throttle_duration_sec=1.0)
+            return
+        self._bounded_entry(self.effective, tick, {})[finger] = actions
+        self.try_act(tick + 1)
+
+    @staticmethod
+    def _bounded_entry(buffer: collections.OrderedDict, tick: int, empty: dict) -> dict:
+        if tick not in buffer:
+            buffer[tick] = empty
+            while len(buffer) > BUFFERED_TICKS:
+                buffer.popitem(last=False)
+        return buffer[tick]
+
+    def try_act(self, tick: int) -> None:
+        """Answer ``tick`` if its state and the previous step's actions are all here."""
+        parts = self.states.get(tick)
+        if parts is None or any(p not in parts for p in STATE_PARTS):
+            return
+        _, step = conversions.split_tick(tick)
+        if step >= EPISODE_STEPS:  # the terminal state of an episode: nothing to answer
+            del self.states[tick]
+            return
+        previous = np.zeros(self.partition.n_actuators, dtype=np.float32)
+        if step > 0 and self.observed_fingers:
+            executed = self.effective.get(tick - 1, {})
+            if any(f not in executed for f in self.observed_fingers):
+                return  # wait for the rest of the previous step's actions
+            for finger in self.observed_fingers:
+                previous[self.partition.actuators_of(finger)] = executed[finger]
+        del self.states[tick]
+        self.effective.pop(tick - 1, None)
+        obs = np.concatenate([parts['joints'], parts['odom']])
+        actions = self.policy(obs, parts['goal'], previous)
+        if self.noise > 0:
+            actions = np.clip(actions + self.rng.normal(0.0, self.noise, actions.shape),
+                              -1.0, 1.0).astype(np.float32)
+        self.command_pub.publish(
+            conversions.action_message(self.policy.actuator_names, actions, tick))
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run one agent until SIGINT/SIGTERM."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = AgentNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, PolicyError) as error:  # bad parameters or model: say why, exit 2
+        print(f'agent_node: {error}', file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,529 @@
+"""Messages <-> numpy for the graph, with validation; pure functions, no node, no graph.
+
+The observation travels bit for bit (every field is float64 and copied, never recomputed):
+
+| obs slice | message field |
+|---|---|
+| 0:24 robot joint positions | ``/hand/joint_states`` ``position`` (24 names, model order) |
+| 24:48 robot joint velocities | ``/hand/joint_states`` ``velocity`` |
+| 48:51 object linear velocity | ``/object/odom`` ``twist.twist.linear`` |
+| 51:54 object angular velocity | ``/object/odom`` ``twist.twist.angular`` |
+| 54:57 object position | ``/object/odom`` ``pose.pose.position`` |
+| 57:61 object quaternion w, x, y, z | ``/object/odom`` ``pose.pose.orientation`` (x, y, z, w) |
+
+The goal (7) is ``/object/goal_pose`` the same way. Commands and effective actions are
+``sensor_msgs/JointState`` with the agent's actuator names (without ``robot0:``) and the
+*normalized* action in ``position`` (in [-1, 1], the policy's output, not radians).
+
+Every message is stamped with its step: a *tick* counts steps over the whole run,
+``tick = episode * TICKS_PER_EPISODE + step`` (step 0..100; step 100 is the terminal state of an
+episode), and ``stamp = tick * 0.04 s`` exactly in integer nanoseconds. So ``/clock`` never
+goes backwards, and the stamp alone says the episode and the step.
+
+Every ``*_from_*`` function raises :class:`MessageError` on anything that must not reach
+MuJoCo: wrong names or count, NaN/inf, out-of-range actions, a stamp that is no step or not the
+expected one.
+"""
+from __future__ import annotations
+
+import array
+import dataclasses
+import json
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from visualization_msgs.msg import Marker, MarkerArray
+
+from magcla_ros.core.hand import HandPartition, NO_FAULT
+from magcla_ros.core.tasks import CONTROL_DT, EPISODE_STEPS
+
+STEP_NS = int(round(CONTROL_DT * 1e9))
+"""Nanoseconds of simulated time per step (40 ms)."""
+TICKS_PER_EPISODE = EPISODE_STEPS + 1
+"""Ticks reserved per episode: steps 0..EPISODE_STEPS (the last is the terminal state)."""
+N_ROBOT_JOINTS = 24
+OBS_DIM = 2 * N_ROBOT_JOINTS + 6 + 7
+GOAL_DIM = 7
+WORLD_FRAME = 'world'
+OBJECT_FRAME = 'object'
+MAX_ABS_STATE = 1e6
+"""A state entry beyond this is no physical value (a corrupted message)."""
+
+
+class MessageError(ValueError):
+    """A message that must be rejected; the text says what is wrong with it."""
+
+
+# ---------------------------------------------------------------- ticks and stamps
+
+def tick_of(episode: int, step: int) -> int:
+    """Tick of ``step`` (0..EPISODE_STEPS) of episode ``episode`` (0-based)."""
+    if episode < 0 or not 0 <= step <= EPISODE_STEPS:
+        raise ValueError(f'no tick for episode {episode} step {step}')
+    return episode * TICKS_PER_EPISODE + step
+
+
+def split_tick(tick: int) -> tuple[int, int]:
+    """(episode, step) of a tick."""
+    return divmod(int(tick), TICKS_PER_EPISODE)
+
+
+def tick_to_stamp(tick: int) -> Time:
+    """``builtin_interfaces/Time`` of a tick: ``tick * 0.04 s``, exact."""
+    sec, nanosec = divmod(int(tick) * STEP_NS, 1_000_000_000)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def stamp_to_tick(stamp: Time) -> int:
+    """Tick of a stamp; :class:`MessageError` if it is negative or not on a step boundary."""
+    total = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    tick, rest = divmod(total, STEP_NS)
+    if total < 0 or rest:
+        raise MessageError(
+            f'stamp {stamp.sec}.{stamp.nanosec:09d} s is not a step (a multiple of '
+            f'{CONTROL_DT} s)')
+    return tick
+
+
+def clock_message(tick: int) -> Clock:
+    """``/clock`` at ``tick``."""
+    return Clock(clock=tick_to_stamp(tick))
+
+
+# ---------------------------------------------------------------- names
+
+@dataclasses.dataclass(frozen=True)
+class HandNames:
+    """The names the messages carry, read once from the MuJoCo model.
+
+    Attributes:
+        joints: the 24 robot joint names (``robot0:WRJ1`` ...), in observation order.
+        bodies: robot body names (for markers), in model order.
+        body_ids: their MuJoCo body ids.
+        body_parents: the parent body id of each (for the link lines).
+        object_body: MuJoCo id of the object body.
+    """
+
+    joints: tuple[str, ...]
+    bodies: tuple[str, ...]
+    body_ids: tuple[int, ...]
+    body_parents: tuple[int, ...]
+    object_body: int
+
+    @classmethod
+    def from_model(cls, model: Any) -> HandNames:
+        """Read the names of a ``mujoco.MjModel`` (what ``HandEnv.model`` is)."""
+        import mujoco  # local: conversions import without MuJoCo for message-only users
+
+        def name(kind: Any, index: int) -> str:
+            return mujoco.mj_id2name(model, kind, index) or ''
+
+        # The same selection as the observation (gymnasium-robotics' robot_get_obs).
+        joints = tuple(name(mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt)
+                       if name(mujoco.mjtObj.mjOBJ_JOINT, j).startswith('robot'))
+        if len(joints) != N_ROBOT_JOINTS:
+            raise ValueError(f'expected {N_ROBOT_JOINTS} robot joints, got {len(joints)}')
+        bodies = [(b, name(mujoco.mjtObj.mjOBJ_BODY, b)) for b in range(model.nbody)]
+        robot = [(b, n) for b, n in bodies if n.startswith('robot')]
+        object_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, 'object')
+        return cls(
+            joints=joints,
+            bodies=tuple(n for _, n in robot),
+            body_ids=tuple(b for b, _ in robot),
+            body_parents=tuple(int(model.body_parentid[b]) for b, _ in robot),
+            object_body=int(object_body),
+        )
+
+
+# ---------------------------------------------------------------- helpers
+
+def _float_array(values: np.ndarray) -> array.array:
+    """``array('d')`` with the exact float64 bytes of ``values`` (fast field assignment)."""
+    out = array.array('d')
+    out.frombytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
+    return out
+
+
+def _doubles(field: Any, what: str, count: int) -> np.ndarray:
+    """Return the float64 entries of a sequence field; check count and finiteness."""
+    values = np.array(field, dtype=np.float64)
+    if values.shape != (count,):
+        raise MessageError(f'{what}: expected {count} values, got {values.size}')
+    if not np.isfinite(values).all():
+        bad = np.flatnonzero(~np.isfinite(values)).tolist()
+        raise MessageError(f'{what}: NaN or inf at indices {bad}')
+    return values
+
+
+def _order(names: Sequence[str], expected: Sequence[str], what: str) -> np.ndarray | None:
+    """Index array that sorts ``names`` into ``expected`` order (None: already in order)."""
+    names = list(names)
+    if names == list(expected):
+        return None
+    if len(names) != len(expected) or sorted(names) != sorted(expected):
+        missing = sorted(set(expected) - set(names))
+        extra = sorted(set(names) - set(expected))
+        raise MessageError(
+            f'{what}: names do not match (expected {len(expected)}: {", ".join(expected)}; '
+            f'got {len(names)}; missing {missing}, unexpected {extra})')
+    index = {n: i for i, n in enumerate(names)}
+    return np.array([index[n] for n in expected], dtype=np.int64)
+
+
+def _check_tick(stamp: Time, expected_tick: int | None, what: str) -> int:
+    tick = stamp_to_tick(stamp)
+    if expected_tick is not None and tick != expected_tick:
+        episode, step = split_tick(tick)
+        want_episode, want_step = split_tick(expected_tick)
+        raise MessageError(
+            f'{what}: stamp is episode {episode} step {step}, expected episode '
+            f'{want_episode} step {want_step}')
+    return tick
+
+
+def _check_pose_vector(values: np.ndarray, what: str) -> None:
+    if not np.isfinite(values).all():
+        raise MessageError(f'{what}: NaN or inf')
+    if np.abs(values).max() > MAX_ABS_STATE:
+        raise MessageError(f'{what}: value beyond {MAX_ABS_STATE:g}')
+    norm = float(np.linalg.norm(values[3:7]))
+    if not 0.5 < norm < 1.5:  # a rotation quaternion is unit; anything far off is corrupt
+        raise MessageError(f'{what}: quaternion norm {norm:.3g} is not 1')
+
+
+# ---------------------------------------------------------------- state (sim -> agents)
+
+def state_messages(observation: np.ndarray, goal: np.ndarray, tick: int,
+                   joint_names: Sequence[str]) -> tuple[JointState, Odometry, PoseStamped]:
+    """Build the three state messages of one step: joint state, object odometry, goal pose."""
+    observation = np.asarray(observation, dtype=np.float64)
+    goal = np.asarray(goal, dtype=np.float64)
+    if observation.shape != (OBS_DIM,) or goal.shape != (GOAL_DIM,):
+        raise ValueError(f'expected obs ({OBS_DIM},) and goal ({GOAL_DIM},), got '
+                         f'{observation.shape} and {goal.shape}')
+    n = len(joint_names)
+    if n != N_ROBOT_JOINTS:
+        raise ValueError(f'expected {N_ROBOT_JOINTS} joint names, got {n}')
+    stamp = tick_to_stamp(tick)
+    joints = JointState()
+    joints.header.stamp = stamp
+    joints.header.frame_id = WORLD_FRAME
+    joints.name = list(joint_names)
+    joints.position = _float_array(observation[0:n])
+    joints.velocity = _float_array(observation[n:2 * n])
+    odom = Odometry()
+    odom.header.stamp = stamp
+    odom.header.frame_id = WORLD_FRAME
+    odom.child_frame_id = OBJECT_FRAME
+    velocity = observation[2 * n:2 * n + 6]
+    _write_pose(odom.pose.pose, observation[2 * n + 6:])
+    twist = odom.twist.twist
+    twist.linear.x, twist.linear.y, twist.linear.z = (float(v) for v in velocity[0:3])
+    twist.angular.x, twist.angular.y, twist.angular.z = (float(v) for v in velocity[3:6])
+    goal_pose = PoseStamped()
+    goal_pose.header.stamp = stamp
+    goal_pose.header.frame_id = WORLD_FRAME
+    _write_pose(goal_pose.pose, goal)
+    return joints, odom, goal_pose
+
+
+def _write_pose(pose: Any, vector: np.ndarray) -> None:
+    """Position + MuJoCo quaternion (w, x, y, z) -> geometry_msgs/Pose (x, y, z, w)."""
+    p, q = pose.position, pose.orientation
+    p.x, p.y, p.z = float(vector[0]), float(vector[1]), float(vector[2])
+    q.w, q.x, q.y, q.z = float(vector[3]), float(vector[4]), float(vector[5]), float(vector[6])
+
+
+def _read_pose(pose: Any) -> np.ndarray:
+    p, q = pose.position, pose.orientation
+    return np.array([p.x, p.y, p.z, q.w, q.x, q.y, q.z], dtype=np.float64)
+
+
+def joints_from_message(joints: JointState, joint_names: Sequence[str]) -> np.ndarray:
+    """obs[0:48] (positions, then velocities) of a joint state, checked."""
+    n = len(joint_names)
+    order = _order(joints.name, joint_names, 'joint state')
+    positions = _doubles(joints.position, 'joint state position', n)
+    velocities = _doubles(joints.velocity, 'joint state velocity', n)
+    if order is not None:
+        positions, velocities = positions[order], velocities[order]
+    if max(np.abs(positions).max(), np.abs(velocities).max()) > MAX_ABS_STATE:
+        raise MessageError(f'joint state: value beyond {MAX_ABS_STATE:g}')
+    return np.concatenate([positions, velocities])
+
+
+def object_from_message(odom: Odometry) -> np.ndarray:
+    """obs[48:61] (velocity 6, then pose 7 with w first) of the object odometry, checked."""
+    twist = odom.twist.twist
+    velocity = np.array([twist.linear.x, twist.linear.y, twist.linear.z,
+                         twist.angular.x, twist.angular.y, twist.angular.z], dtype=np.float64)
+    if not np.isfinite(velocity).all() or np.abs(velocity).max() > MAX_ABS_STATE:
+        raise MessageError('object odometry twist: NaN, inf or huge value')
+    pose = _read_pose(odom.pose.pose)
+    _check_pose_vector(pose, 'object odometry pose')
+    return np.concatenate([velocity, pose])
+
+
+def goal_from_message(goal_pose: PoseStamped) -> np.ndarray:
+    """Return the goal (7) of a goal pose, checked."""
+    goal = _read_pose(goal_pose.pose)
+    _check_pose_vector(goal, 'goal pose')
+    return goal
+
+
+def observation_from_messages(joints: JointState, odom: Odometry, goal_pose: PoseStamped,
+                              joint_names: Sequence[str], expected_tick: int | None = None
+                              ) -> tuple[np.ndarray, np.ndarray, int]:
+    """(obs (61,), goal (7,), tick) from the three state messages of one step.
+
+    All three must carry the same step (and ``expected_tick`` if given).
+    """
+    tick = _check_tick(joints.header.stamp, expected_tick, 'joint state')
+    _check_tick(odom.header.stamp, tick, 'object odometry')
+    _check_tick(goal_pose.header.stamp, tick, 'goal pose')
+    observation = np.concatenate([joints_from_message(joints, joint_names),
+                                  object_from_message(odom)])
+    return observation, goal_from_message(goal_pose), tick
+
+
+# ---------------------------------------------------------------- actions (agents <-> sim)
+
+def action_message(actuator_names: Sequence[str], actions: np.ndarray, tick: int) -> JointState:
+    """Build an agent's command or an effective action: its actuators' normalized actions."""
+    actions = np.asarray(actions, dtype=np.float64)
+    if actions.shape != (len(actuator_names),):
+        raise ValueError(f'expected {len(actuator_names)} actions, got shape {actions.shape}')
+    message = JointState()
+    message.header.stamp = tick_to_stamp(tick)
+    message.name = list(actuator_names)
+    message.position = _float_array(actions)
+    return message
+
+
+def actions_from_message(message: JointState, actuator_names: Sequence[str],
+                         expected_tick: int | None = None) -> tuple[np.ndarray, int]:
+    """(actions in ``actuator_names`` order, tick) of a command or effective action.
+
+    Rejects wrong names or count, NaN/inf, values outside [-1, 1] and a wrong stamp.
+    """
+    tick = _check_tick(message.header.stamp, expected_tick, 'command')
+    order = _order(message.name, actuator_names, 'command')
+    actions = _doubles(message.position, 'command position', len(actuator_names))
+    if order is not None:
+        actions = actions[order]
+    outside = np.flatnonzero(np.abs(actions) > 1.0)
+    if outside.size:
+        names = [actuator_names[i] for i in outside]
+        raise MessageError(
+            f'command: normalized actions must lie in [-1, 1]; {names} are '
+            f'{actions[outside].tolist()}')
+    return actions, tick
+
+
+# ---------------------------------------------------------------- faults
+
+FaultSchedule = tuple[tuple[int, frozenset[str]], ...]
+"""(episode step, fault set) entries sorted by step: from that step on, that set is disabled."""
+
+
+def parse_fault_schedule(entries: Iterable[str], partition: HandPartition) -> FaultSchedule:
+    """Parse ``['30:thumb', '60:none']`` (or one string ``'30:thumb;60:none'``).
+
+    Each entry ``STEP:FAULTS`` disables ``FAULTS`` (a finger, a comma list, or ``none``) from
+    episode step ``STEP`` on, in every episode; before the first entry nothing is scheduled.
+    Raises ``ValueError`` naming the bad entry.
+    """
+    if isinstance(entries, str):
+        entries = entries.split(';')
+    schedule: dict[int, frozenset[str]] = {}
+    for entry in entries:
+        entry = entry.strip()
+        if not entry:
+            continue
+        step_text, sep, spec = entry.partition(':')
+        try:
+            step = int(step_text)
+        except ValueError:
+            step = -1
+        if not sep or not 0 <= step <= EPISODE_STEPS:
+            raise ValueError(
+                f'fault schedule entry {entry!r}: expected STEP:FAULTS with STEP in '
+                f'0..{EPISODE_STEPS}, e.g. 30:thumb or 60:none')
+        schedule[step] = partition.parse_faults(spec)
+    return tuple(sorted(schedule.items()))
+
+
+def format_fault_schedule(schedule: FaultSchedule) -> str:
+    """``'30:thumb;60:none'``: the inverse of :func:`parse_fault_schedule`."""
+    return ';'.join(f'{step}:{format_faults(faults)}' for step, faults in schedule)
+
+
+def format_faults(faults: Iterable[str], partition: HandPartition | None = None) -> str:
+    """``'thumb,index'`` in partition order (alphabetical without one) or ``'none'``."""
+    faults = set(faults)
+    if not faults:
+        return NO_FAULT
+    order = list(partition.agents) if partition is not None else sorted(faults)
+    return ','.join(a for a in order if a in faults)
+
+
+def scheduled_faults(schedule: FaultSchedule, step: int) -> frozenset[str]:
+    """Return the fault set the schedule asks for at episode step ``step``."""
+    active: frozenset[str] = frozenset()
+    for start, faults in schedule:
+        if start > step:
+            break
+        active = faults
+    return active
+
+
+def fault_state_message(requested: Iterable[str], schedule: FaultSchedule,
+                        active: Iterable[str], partition: HandPartition) -> DiagnosticStatus:
+    """Build the latched fault state: ``message`` is the active set; values hold the parts.
+
+    ``requested`` is what ``/fault`` (or the parameter) asks for, ``schedule`` the per-episode
+    schedule, ``active`` their union at the current step (for people and the recorder; the
+    simulator recomputes it from the other two at every step).
+    """
+    active_text = format_faults(active, partition)
+    return DiagnosticStatus(
+        level=DiagnosticStatus.OK if active_text == NO_FAULT else DiagnosticStatus.WARN,
+        name='faults',
+        message=active_text,
+        values=[KeyValue(key='active', value=active_text),
+                KeyValue(key='requested', value=format_faults(requested, partition)),
+                KeyValue(key='schedule', value=format_fault_schedule(schedule))])
+
+
+def faults_from_state_message(message: DiagnosticStatus, partition: HandPartition
+                              ) -> tuple[frozenset[str], FaultSchedule]:
+    """Return (requested set, schedule) of a fault state; :class:`MessageError` if bad."""
+    values = {kv.key: kv.value for kv in message.values}
+    if 'requested' not in values:
+        raise MessageError("fault state: no 'requested' value")
+    try:
+        requested = partition.parse_faults(values['requested'])
+        schedule = parse_fault_schedule(values.get('schedule', ''), partition)
+    except ValueError as error:
+        raise MessageError(f'fault state: {error}') from None
+    return requested, schedule
+
+
+# ---------------------------------------------------------------- episode status
+
+def episode_status_message(tick: int, values: Mapping[str, Any],
+                           level: bytes = DiagnosticStatus.OK) -> DiagnosticArray:
+    """``/episode/status``: one DiagnosticStatus 'episode' with key-values, stamped ``tick``.
+
+    Values are written as JSON scalars (``true``, ``3``, ``"thumb"`` -> ``thumb``).
+    """
+    episode, step = split_tick(tick)
+    items = {'episode': episode, 'step': step, 'tick': tick, **values}
+    status = DiagnosticStatus(
+        level=level, name='episode',
+        message=f'episode {episode} step {step}',
+        values=[KeyValue(key=k, value=v if isinstance(v, str) else json.dumps(v))
+                for k, v in items.items()])
+    array_msg = DiagnosticArray(status=[status])
+    array_msg.header.stamp = tick_to_stamp(tick)
+    return array_msg
+
+
+def episode_status_values(message: DiagnosticArray) -> dict[str, Any]:
+    """Key-values of an ``/episode/status`` message, JSON scalars decoded."""
+    if len(message.status) != 1 or message.status[0].name != 'episode':
+        raise MessageError("episode status: expected one status named 'episode'")
+    out: dict[str, Any] = {}
+    for kv in message.status[0].values:
+        try:
+            out[kv.key] = json.loads(kv.value)
+        except ValueError:
+            out[kv.key] = kv.value
+    return out
+
+
+def agent_diagnostics(stamp: Time, agents: Mapping[str, tuple[bool, str]]) -> DiagnosticArray:
+    """``/diagnostics``: one status per agent, OK when alive, STALE with the reason if not."""
+    message = DiagnosticArray()
+    message.header.stamp = stamp
+    for agent, (alive, text) in agents.items():
+        message.status.append(DiagnosticStatus(
+            level=DiagnosticStatus.OK if alive else DiagnosticStatus.STALE,
+            name=f'magcla/agent/{agent}', hardware_id=agent, message=text))
+    return message
+
+
+# ---------------------------------------------------------------- markers
+
+LINK_RADIUS = 0.008
+BODY_RADIUS = 0.012
+OBJECT_SIZE = 0.05
+
+
+class MarkerBuilder:
+    """Builds the hand's MarkerArray once and refreshes only the poses each step.
+
+    Spheres at the robot bodies (``data.xpos``), a line list along the kinematic chain, the
+    object as a cube at its pose and the goal as a translucent cube at the goal pose: enough to
+    see the scene in Foxglove or RViz without a URDF.
+    """
+
+    def __init__(self, names: HandNames) -> None:
+        self.names = names
+        self._body_ids = np.asarray(names.body_ids, dtype=np.int64)
+        self._links = [(p, b) for b, p in zip(names.body_ids, names.body_parents)
+                       if p in set(names.body_ids)]
+        bodies = Marker(ns='hand', id=0, type=Marker.SPHERE_LIST, action=Marker.ADD)
+        bodies.scale.x = bodies.scale.y = bodies.scale.z = 2 * BODY_RADIUS
+        bodies.color.r, bodies.color.g, bodies.color.b, bodies.color.a = 0.8, 0.7, 0.6, 1.0
+        links = Marker(ns='hand', id=1, type=Marker.LINE_LIST, action=Marker.ADD)
+        links.scale.x = LINK_RADIUS
+        links.color.r, links.color.g, links.color.b, links.color.a = 0.5, 0.5, 0.55, 1.0
+        obj = Marker(ns='object', id=2, type=Marker.CUBE, action=Marker.ADD)
+        obj.scale.x = obj.scale.y = obj.scale.z = OBJECT_SIZE
+        obj.color.r, obj.color.g, obj.color.b, obj.color.a = 0.2, 0.5, 0.9, 1.0
+        goal = Marker(ns='goal', id=3, type=Marker.CUBE, action=Marker.ADD)
+        goal.scale.x = goal.scale.y = goal.scale.z = OBJECT_SIZE
+        goal.color.r, goal.color.g, goal.color.b, goal.color.a = 0.2, 0.9, 0.3, 0.35
+        for marker in (bodies, links, obj, goal):
+            marker.header.frame_id = WORLD_FRAME
+            marker.pose.orientation.w = 1.0
+        self._markers = (bodies, links, obj, goal)
+        self.message = MarkerArray(markers=list(self._markers))
+
+    def update(self, body_positions: np.ndarray, object_pose: np.ndarray, goal: np.ndarray,
+               tick: int) -> MarkerArray:
+        """Refresh from ``data.xpos`` (nbody, 3), the object pose (7) and goal (7)."""
+        from geometry_msgs.msg import Point
+
+        bodies, links, obj, goal_marker = self._markers
+        stamp = tick_to_stamp(tick)
+        xpos = np.asarray(body_positions, dtype=np.float64)
+        bodies.points = [Point(x=float(p[0]), y=float(p[1]), z=float(p[2]))
+                         for p in xpos[self._body_ids]]
+        points = []
+        for parent, child in self._links:
+            for body in (parent, child):
+                p = xpos[body]
+                points.append(Point(x=float(p[0]), y=float(p[1]), z=float(p[2])))
+        links.points = points
+        _write_pose(obj.pose, object_pose)
+        _write_pose(goal_marker.pose, goal)
+        for marker in self._markers:
+            marker.header.stamp = stamp
+        return self.message
+
+
+def load_hand_model(task: str) -> Any:
+    """Load the task's ``mujoco.MjModel`` (names, partition) for a node without an env."""
+    import mujoco
+
+    from magcla_ros.core.tasks import get_task
+
+    return mujoco.MjModel.from_xml_path(str(get_task(task).model_path))

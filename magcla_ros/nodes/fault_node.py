@@ -1,0 +1,123 @@
+"""fault_node: takes fault requests on ``/fault``, keeps the fault set and publishes it latched.
+
+``ros2 topic pub --once /fault std_msgs/msg/String "{data: thumb}"`` (or ``magcla fault thumb``)
+disables the thumb; ``index,middle`` disables two fingers; ``none`` clears. An unknown name is
+refused with a warning and changes nothing. The ``schedule`` parameter (``'30:thumb;60:none'``)
+disables fingers from a given step of every episode.
+
+Design (one direction): this node decides *what* is disabled; ``sim_node`` applies it. The
+latched ``/faults/active`` message carries the requested set and the schedule; the simulator
+computes ``requested | schedule(step)`` at every step itself, so a scheduled fault lands on
+exactly its step (also in lockstep, where timing over the network would race), and forces those
+fingers open (``HandPartition.apply_faults``) before MuJoCo sees the command. ``message`` of the
+latched status is the set active at the current step, kept current from ``/episode/status``,
+for people and late joiners (``ros2 topic echo /faults/active``).
+
+Parameters: ``task`` (for the hand's agent names), ``faults`` (initial set, ``none``),
+``schedule`` (``''``).
+"""
+from __future__ import annotations
+
+import sys
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from std_msgs.msg import String
+
+from magcla_ros.core.hand import partition_from_model
+from magcla_ros.nodes import conversions, topics
+
+
+class FaultNode(Node):
+    """Keeps the requested fault set and the schedule; publishes them latched."""
+
+    def __init__(self) -> None:
+        super().__init__('fault_node')
+        task = self.declare_parameter('task', 'block').value
+        initial = self.declare_parameter('faults', 'none').value
+        schedule_text = self.declare_parameter('schedule', '').value
+        self.partition = partition_from_model(conversions.load_hand_model(task))
+        # Bad parameters are a start-up error: better than running a test without its fault.
+        self.requested = self.partition.parse_faults(initial)
+        self.schedule = conversions.parse_fault_schedule(schedule_text, self.partition)
+        self.step = 0
+        self.state_publisher = self.create_publisher(
+            DiagnosticStatus, topics.FAULT_STATE, topics.LATCHED_QOS)
+        self.create_subscription(String, topics.FAULT_INPUT, self.on_fault,
+                                 topics.FAULT_INPUT_QOS)
+        self.create_subscription(DiagnosticArray, topics.EPISODE_STATUS, self.on_status,
+                                 topics.STEP_QOS)
+        self.published_active: frozenset[str] | None = None
+        self.publish_state(force=True)
+        self.get_logger().info(
+            f'faults: {conversions.format_faults(self.requested, self.partition)}; schedule: '
+            f'{conversions.format_fault_schedule(self.schedule) or "none"}')
+
+    def active(self) -> frozenset[str]:
+        """Return the fault set at the current episode step."""
+        return self.requested | conversions.scheduled_faults(self.schedule, self.step)
+
+    def publish_state(self, force: bool = False) -> None:
+        """Publish the latched state if the active set changed (or ``force``)."""
+        active = self.active()
+        if not force and active == self.published_active:
+            return
+        self.published_active = active
+        self.state_publisher.publish(conversions.fault_state_message(
+            self.requested, self.schedule, active, self.partition))
+
+    def on_fault(self, message: String) -> None:
+        """Take a request on ``/fault``: a finger, a comma list or ``none``."""
+        try:
+            requested = self.partition.parse_faults(message.data)
+        except ValueError as error:
+            self.get_logger().warning(f'ignored /fault {message.data!r}: {error}')
+            return
+        self.requested = requested
+        self.get_logger().info(
+            f'fault set now {conversions.format_faults(requested, self.partition)}')
+        self.publish_state(force=True)
+
+    def on_status(self, message: DiagnosticArray) -> None:
+        """Follow the episode step, so the published active set includes the schedule."""
+        if not self.schedule:
+            return
+        try:
+            values = conversions.episode_status_values(message)
+            step = int(values['step'])
+        except (conversions.MessageError, KeyError, TypeError, ValueError):
+            self.get_logger().warning('malformed /episode/status ignored',
+                                      throttle_duration_sec=5.0)
+            return
+        before = self.active()
+        self.step = step
+        if self.active() != before:
+            self.get_logger().info(
+                f'schedule: step {step}: '
+                f'{conversions.format_faults(self.active(), self.partition)} disabled')
+        self.publish_state()
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the fault node until SIGINT/SIGTERM."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = FaultNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as error:  # a bad parameter: say which, no traceback
+        print(f'fault_node: {error}', file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,161 @@
+"""recorder_node: writes every topic of the graph to one MCAP bag that ``ros2 bag`` reads.
+
+The bag is ``<bag_dir>/magcla_<task>_<YYYYmmdd-HHMMSS>.mcap`` (or ``path``), in the ROS 2
+profile (:mod:`magcla_ros.bag.writer`). Messages are stored as the CDR bytes that arrived
+(raw subscriptions: nothing is deserialized), stamped with the receive time. The graph's topics
+(:func:`magcla_ros.nodes.topics.graph_topics`) are subscribed at start, so the first steps are
+in the bag; any other topic that appears is added within ``discover_period`` s, with QoS
+adapted to its publishers as rosbag2 does. Chunks are flushed every ``flush_period`` s, so a
+``kill -9`` loses at most that much; SIGINT/SIGTERM finalize the file.
+
+Parameters: ``task`` (for the file name), ``bag_dir`` (``bags``), ``path`` (overrides the
+name), ``agents`` (command topics to subscribe up front; ``''``: the six fingers),
+``compression`` (``zstd``/``none``), ``flush_period`` (1.0), ``discover_period`` (1.0).
+"""
+from __future__ import annotations
+
+import importlib
+import pathlib
+import sys
+import time
+from typing import Any
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from magcla_ros.bag.writer import BagWriter, qos_dict
+from magcla_ros.core.hand import AGENT_NAMES
+from magcla_ros.nodes import topics
+
+RECORDER_DEPTH = 100
+"""Reader history: the recorder may fall behind a few steps under load and loses nothing."""
+SKIPPED_TOPICS = ('/rosout', '/parameter_events')
+
+
+def bag_path(bag_dir: str, task: str) -> pathlib.Path:
+    """Return a new ``<bag_dir>/magcla_<task>_<YYYYmmdd-HHMMSS>.mcap`` (never existing)."""
+    stem = f'magcla_{task}_{time.strftime("%Y%m%d-%H%M%S")}'
+    path = pathlib.Path(bag_dir) / f'{stem}.mcap'
+    suffix = 1
+    while path.exists():
+        path = pathlib.Path(bag_dir) / f'{stem}-{suffix}.mcap'
+        suffix += 1
+    return path
+
+
+def message_class(type_name: str) -> Any:
+    """Import the Python message class of ``'pkg/msg/Type'``."""
+    package, kind, name = type_name.split('/')
+    return getattr(importlib.import_module(f'{package}.{kind}'), name)
+
+
+def profile_dict(profile: QoSProfile) -> dict[str, Any]:
+    """Convert a QoS profile to rosbag2's offered_qos_profiles layout."""
+    def name(policy: Any) -> str:
+        return policy.name.lower()
+
+    return qos_dict(history=name(profile.history), depth=profile.depth,
+                    reliability=name(profile.reliability), durability=name(profile.durability),
+                    liveliness=name(profile.liveliness))
+
+
+class RecorderNode(Node):
+    """Subscribes to every topic (raw) and writes the bytes to the bag."""
+
+    def __init__(self) -> None:
+        super().__init__('recorder_node')
+        task = self.declare_parameter('task', 'block').value
+        bag_dir = self.declare_parameter('bag_dir', 'bags').value
+        path = self.declare_parameter('path', '').value
+        agents_text = self.declare_parameter('agents', '').value
+        compression = self.declare_parameter('compression', 'zstd').value
+        flush_period = float(self.declare_parameter('flush_period', 1.0).value)
+        discover_period = float(self.declare_parameter('discover_period', 1.0).value)
+        agents = tuple(a.strip() for a in agents_text.split(',') if a.strip()) or AGENT_NAMES
+        self.writer = BagWriter(path or bag_path(bag_dir, task), compression=compression,
+                                flush_period_s=flush_period)
+        self.subscribed: dict[str, str] = {}
+        self.declared_qos: dict[str, QoSProfile] = {}
+        self.messages = 0
+        graph = topics.graph_topics(agents, AGENT_NAMES)
+        for topic, (type_name, profile) in graph.items():
+            self.subscribe(topic, type_name, profile)
+        self.create_timer(discover_period, self.discover)
+        self.create_timer(min(flush_period, 0.5), self.writer.maybe_flush)
+        self.get_logger().info(f'recording to {self.writer.path}')
+
+    def subscribe(self, topic: str, type_name: str, profile: QoSProfile) -> None:
+        """Subscribe (raw) to ``topic`` with ``profile``'s reliability and durability."""
+        reader_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=RECORDER_DEPTH,
+                                reliability=profile.reliability, durability=profile.durability)
+        self.create_subscription(message_class(type_name), topic,
+                                 lambda data, topic=topic: self.on_message(topic, data),
+                                 reader_qos, raw=True)
+        self.subscribed[topic] = type_name
+        self.declared_qos[topic] = profile
+
+    def discover(self) -> None:
+        """Subscribe to topics that appeared since (QoS adapted to their publishers)."""
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self.subscribed or topic in SKIPPED_TOPICS or len(types) != 1:
+                continue
+            infos = self.get_publishers_info_by_topic(topic)
+            if not infos:
+                continue
+            profiles = [info.qos_profile for info in infos]
+            # As rosbag2: only what every publisher offers (else some would not match).
+            reliable = all(p.reliability == ReliabilityPolicy.RELIABLE for p in profiles)
+            latched = all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in profiles)
+            profile = QoSProfile(
+                depth=RECORDER_DEPTH,
+                reliability=ReliabilityPolicy.RELIABLE if reliable
+                else ReliabilityPolicy.BEST_EFFORT,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL if latched
+                else DurabilityPolicy.VOLATILE)
+            try:
+                self.subscribe(topic, types[0], profile)
+            except (ImportError, AttributeError, ValueError) as error:
+                self.get_logger().warning(f'cannot record {topic} ({types[0]}): {error}')
+                self.subscribed[topic] = types[0]  # do not retry every period
+                continue
+            self.get_logger().info(f'recording {topic} ({types[0]})')
+
+    def on_message(self, topic: str, data: bytes) -> None:
+        """Append one message; the channel is registered with its first message."""
+        if topic not in self.writer.topics:
+            infos = self.get_publishers_info_by_topic(topic)
+            offered = [profile_dict(i.qos_profile) for i in infos] or \
+                [profile_dict(self.declared_qos[topic])]
+            self.writer.add_topic(topic, self.subscribed[topic], offered)
+        self.writer.write(topic, data, time.time_ns())
+        self.messages += 1
+
+    def close(self) -> None:
+        """Finalize the bag."""
+        if not self.writer.closed:
+            self.writer.close()
+            # print: the node's logger may already be gone with the context (SIGINT).
+            print(f'wrote {self.messages} messages to {self.writer.path}', flush=True)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Record until SIGINT/SIGTERM, then finalize the bag."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = RecorderNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,578 @@
+"""sim_node: steps the MuJoCo task (HandEnv) and publishes every control step.
+
+Per step (``tick``, see :mod:`magcla_ros.nodes.conversions`), in this order: the effective
+actions of the step just executed (``/agents/<finger>/effective``), then ``/clock``, the state
+(``/hand/joint_states``, ``/object/odom``, ``/object/goal_pose``), ``/episode/status`` and
+``/hand/markers``. Agents answer a state with ``/agents/<agent>/command`` stamped with its tick.
+
+Modes (parameter ``mode``):
+
+- ``lockstep``: a step waits for every live agent's command for that tick, at most
+  ``agent_timeout`` s; an agent that misses it is a malfunction (its finger held open) and is
+  marked stale (``/diagnostics``) and not waited for until a command of it arrives again. The
+  first step waits up to ``startup_timeout`` s for all agents. Bit for bit the evaluator.
+- ``realtime``: steps every ``period`` s with the latest command of each agent; one older than
+  ``agent_timeout`` counts as missing (finger open).
+
+The executed action is ``apply_faults(commands, requested | schedule(step))`` cast to float32,
+exactly what :func:`magcla_ros.core.evaluate.run_trial` executes; the fault set comes latched
+from ``fault_node`` (``/faults/active``). Services: ``/sim/reset`` (Trigger: end the episode),
+``/sim/pause`` (SetBool), ``/sim/step`` (Trigger: one step while paused).
+
+Other parameters: ``task``, ``seed`` (episode i uses ``seed + i``; default the test set's
+first seed), ``episodes`` (0: run until stopped), ``agents`` (``''``: the six fingers, ``all``:
+one single-policy agent), ``wait_for_faults`` (lockstep: wait for the latched fault state before
+the first step), ``markers_every``, ``late_threshold`` (realtime: a step starting later than
+this after its deadline is late), ``results_path`` (JSON lines: one per episode, then a
+summary).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import pathlib
+import sys
+import threading
+import time
+import traceback
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool, Trigger
+from visualization_msgs.msg import MarkerArray
+
+from magcla_ros.core.evaluate import TEST_SEED_BASE
+from magcla_ros.core.hand import SINGLE_AGENT
+from magcla_ros.core.hand_env import EPISODE_STEPS, HandEnv, is_success
+from magcla_ros.nodes import conversions, topics
+
+MODES = ('lockstep', 'realtime')
+
+
+@dataclasses.dataclass
+class AgentLink:
+    """What the simulator knows of one agent: its actuators and whether it answers."""
+
+    name: str
+    actuators: np.ndarray
+    actuator_names: tuple[str, ...]
+    alive: bool = True
+    """True while the simulator waits for (or uses) its commands."""
+    joined: bool = False
+    reason: str = 'waiting for its first command'
+    last_seen: float = 0.0
+    timeouts: int = 0
+    rejected: int = 0
+
+
+@dataclasses.dataclass
+class Command:
+    """A valid command: actions of the agent's actuators, the tick it answers, when it came."""
+
+    actions: np.ndarray
+    tick: int
+    received: float
+
+
+class SimNode(Node):
+    """The simulator: one HandEnv, stepped in lockstep with the agents or in real time."""
+
+    def __init__(self) -> None:
+        super().__init__('sim_node')
+        self.task = self.declare_parameter('task', 'block').value
+        self.seed_base = int(self.declare_parameter('seed', TEST_SEED_BASE).value)
+        self.episodes = int(self.declare_parameter('episodes', 0).value)
+        self.mode = self.declare_parameter('mode', 'lockstep').value
+        agents_text = self.declare_parameter('agents', '').value
+        self.agent_timeout = float(self.declare_parameter('agent_timeout', 0.5).value)
+        self.startup_timeout = float(self.declare_parameter('startup_timeout', 60.0).value)
+        self.wait_for_faults = bool(self.declare_parameter('wait_for_faults', False).value)
+        self.period = float(self.declare_parameter('period', conversions.CONTROL_DT).value)
+        self.late_threshold = float(self.declare_parameter('late_threshold', 0.005).value)
+        self.markers_every = int(self.declare_parameter('markers_every', 1).value)
+        results_path = self.declare_parameter('results_path', '').value
+        if self.mode not in MODES:
+            raise ValueError(f'mode must be one of {MODES}, got {self.mode!r}')
+        if self.seed_base < 0 or self.episodes < 0:
+            raise ValueError('seed and episodes must not be negative')
+
+        self.env = HandEnv(self.task)
+        self.partition = self.env.partition
+        self.names = conversions.HandNames.from_model(self.env.model)
+        self.markers = conversions.MarkerBuilder(self.names)
+        command_partition = (self.partition.single_agent() if agents_text.strip() == SINGLE_AGENT
+                             else self.partition)
+        agents = ([a.strip() for a in agents_text.split(',') if a.strip()]
+                  or list(command_partition.agents))
+        for agent in agents:
+            command_partition.check_agent(agent)
+        covered = sorted(np.concatenate([command_partition.actuators_of(a) for a in agents]))
+        if covered != list(range(self.partition.n_actuators)):
+            raise ValueError(f'agents {agents} do not command every actuator exactly once')
+        self.links = {a: AgentLink(a, command_partition.actuators_of(a),
+                                   command_partition.actuator_names_of(a)) for a in agents}
+        self.results_path = pathlib.Path(results_path) if results_path else None
+
+        # Shared between the executor thread (callbacks) and the stepping thread.
+        self.cond = threading.Condition()
+        self.waiting_tick: int | None = None
+        self.current_tick = 0
+        self.pending: dict[str, np.ndarray] = {}
+        self.latest: dict[str, Command] = {}
+        self.requested_faults: frozenset[str] = frozenset()
+        self.schedule: conversions.FaultSchedule = ()
+        self.fault_state_received = False
+        self.paused = False
+        self.step_budget = 0
+        self.reset_requested = False
+        self.stopping = threading.Event()
+        self.done = threading.Event()
+        self.exit_code = 0
+
+        self.clock_pub = self.create_publisher(Clock, topics.CLOCK, topics.CLOCK_QOS)
+        self.joints_pub = self.create_publisher(JointState, topics.JOINT_STATES, topics.STEP_QOS)
+        self.odom_pub = self.create_publisher(Odometry, topics.OBJECT_ODOM, topics.STEP_QOS)
+        self.goal_pub = self.create_publisher(PoseStamped, topics.GOAL_POSE, topics.STEP_QOS)
+        self.status_pub = self.create_publisher(DiagnosticArray, topics.EPISODE_STATUS,
+                                                topics.STEP_QOS)
+        self.markers_pub = self.create_publisher(MarkerArray, topics.MARKERS, topics.STEP_QOS)
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS,
+                                                     topics.COMMAND_QOS)
+        self.effective_pubs = {
+            finger: self.create_publisher(JointState, topics.effective_topic(finger),
+                                          topics.STEP_QOS)
+            for finger in self.partition.agents}
+        for agent in self.links:
+            self.create_subscription(
+                JointState, topics.command_topic(agent),
+                lambda message, agent=agent: self.on_command(agent, message),
+                topics.COMMAND_QOS)
+        self.create_subscription(DiagnosticStatus, topics.FAULT_STATE, self.on_fault_state,
+                                 topics.LATCHED_QOS)
+        self.create_service(Trigger, topics.RESET_SERVICE, self.on_reset)
+        self.create_service(SetBool, topics.PAUSE_SERVICE, self.on_pause)
+        self.create_service(Trigger, topics.STEP_SERVICE, self.on_step)
+        self.create_timer(1.0, self.publish_diagnostics)
+
+        self.step_thread = threading.Thread(target=self.run_loop, name='sim-steps', daemon=True)
+        self.get_logger().info(
+            f'task {self.task}, mode {self.mode}, agents {", ".join(self.links)}, '
+            f'episodes {self.episodes or "unlimited"} from seed {self.seed_base}')
+
+    # ------------------------------------------------------------ callbacks (executor thread)
+
+    def on_command(self, agent: str, message: JointState) -> None:
+        """Take an agent's command: validate, then hand it to the stepping thread."""
+        link = self.links[agent]
+        try:
+            actions, tick = conversions.actions_from_message(message, link.actuator_names)
+        except conversions.MessageError as error:
+            link.rejected += 1
+            self.get_logger().warning(f'rejected command of {agent}: {error}',
+                                      throttle_duration_sec=1.0)
+            return
+        now = time.monotonic()
+        changed = False
+        with self.cond:
+            link.last_seen = now
+            rejoined = not link.alive
+            if rejoined or not link.joined:
+                link.alive, link.joined, link.reason = True, True, 'ok'
+                changed = True
+                if rejoined:
+                    self.get_logger().info(f'agent {agent} is back')
+            if self.mode == 'lockstep':
+                if tick == self.waiting_tick:
+                    self.pending[agent] = actions
+                    self.cond.notify_all()
+                elif not rejoined:
+                    episode, step = conversions.split_tick(tick)
+                    link.rejected += 1
+                    self.get_logger().warning(
+                        f'rejected command of {agent} for episode {episode} step {step}: '
+                        f'not the step being executed', throttle_duration_sec=1.0)
+            elif tick > self.current_tick:
+                link.rejected += 1
+                self.get_logger().warning(f'rejected command of {agent} from a future step',
+                                          throttle_duration_sec=1.0)
+            else:
+                self.latest[agent] = Command(actions, tick, now)
+        if changed:
+            self.publish_diagnostics()
+
+    def on_fault_state(self, message: DiagnosticStatus) -> None:
+        """Take the latched fault state of fault_node: requested set and schedule."""
+        try:
+            requested, schedule = conversions.faults_from_state_message(message, self.partition)
+        except conversions.MessageError as error:
+            self.get_logger().warning(f'ignored fault state: {error}', throttle_duration_sec=1.0)
+            return
+        with self.cond:
+            self.requested_faults, self.schedule = requested, schedule
+            self.fault_state_received = True
+            self.cond.notify_all()
+
+    def on_reset(self, request: Trigger.Request, response: Trigger.Response
+                 ) -> Trigger.Response:
+        """End the current episode at the next step and start the next one."""
+        with self.cond:
+            self.reset_requested = True
+            self.cond.notify_all()
+        response.success, response.message = True, 'the episode ends at the next step'
+        return response
+
+    def on_pause(self, request: SetBool.Request, response: SetBool.Response
+                 ) -> SetBool.Response:
+        """Pause (true) or resume (false) stepping."""
+        with self.cond:
+            self.paused = bool(request.data)
+            self.step_budget = 0
+            self.cond.notify_all()
+        response.success, response.message = True, 'paused' if request.data else 'running'
+        return response
+
+    def on_step(self, request: Trigger.Request, response: Trigger.Response
+                ) -> Trigger.Response:
+        """While paused, allow exactly one more step."""
+        with self.cond:
+            if not self.paused:
+                response.success, response.message = False, 'not paused: call /sim/pause first'
+                return response
+            self.step_budget += 1
+            self.cond.notify_all()
+        response.success, response.message = True, 'one step'
+        return response
+
+    def publish_diagnostics(self) -> None:
+        """``/diagnostics``: OK or STALE per agent."""
+        now = time.monotonic()
+        with self.cond:
+            states = {}
+            for agent, link in self.links.items():
+                text = link.reason
+                if link.alive and link.joined:
+                    text = f'ok, last command {now - link.last_seen:.2f} s ago'
+                states[agent] = (link.alive and link.joined, text)
+            tick = self.current_tick
+        self.diagnostics_pub.publish(
+            conversions.agent_diagnostics(conversions.tick_to_stamp(tick), states))
+
+    # ------------------------------------------------------------ stepping thread
+
+    def run_loop(self) -> None:
+        """Run the episodes; sets ``done`` at the end (or on error, with exit code 1)."""
+        try:
+            self.run_episodes()
+        except Exception:  # noqa: B902 - the thread must report, not die silently
+            if not self.stopping.is_set():
+                self.get_logger().error(f'simulation stopped: {traceback.format_exc()}')
+                self.exit_code = 1
+        finally:
+            self.done.set()
+
+    def run_episodes(self) -> None:
+        """Wait for the fault state (if asked), then run ``episodes`` episodes."""
+        if self.wait_for_faults:
+            with self.cond:
+                while not self.fault_state_received and not self.stopping.is_set():
+                    self.cond.wait(0.1)
+        self.results: list[dict[str, Any]] = []
+        self.step_starts: list[float] = []
+        self.late_steps = 0
+        self.started = time.monotonic()
+        self.timing_start: float | None = None
+        self.timed_steps = 0
+        self.first_step = True
+        episode = 0
+        while not self.stopping.is_set() and (self.episodes == 0 or episode < self.episodes):
+            result = self.run_episode(episode)
+            if result is None:
+                break
+            self.results.append(result)
+            self.report_episode(result)
+            episode += 1
+        if not self.stopping.is_set():
+            self.report_summary()
+
+    def run_episode(self, episode: int) -> dict[str, Any] | None:
+        """One seeded episode; None if stopped midway."""
+        seed = self.seed_base + episode
+        obs = self.env.reset(seed)
+        faults_seen: set[str] = set()
+        stale_seen: set[str] = set()
+        executed_rows: list[np.ndarray] = []
+        reset_early = False
+        step = 0
+        with self.cond:
+            self.reset_requested = False
+        if self.mode == 'realtime':
+            self.deadline = time.monotonic() + self.period
+        while True:
+            tick = conversions.tick_of(episode, step)
+            faults = self.faults_at(step)
+            self.publish_state(tick, obs, faults, seed, done=step == EPISODE_STEPS)
+            if step == EPISODE_STEPS:
+                break
+            if not self.wait_while_paused():
+                return None
+            with self.cond:
+                if self.reset_requested:
+                    reset_early = True
+                    break
+            commands, missing = self.gather(tick)
+            if self.stopping.is_set():
+                return None
+            stale_seen.update(missing)
+            faults_seen.update(faults)
+            executed = self.compose(commands, faults)
+            obs, _, _, _, _ = self.env.step(executed)
+            # Speed is timed from the first executed step: start-up waits are not stepping.
+            if self.timing_start is None:
+                self.timing_start = time.monotonic()
+            else:
+                self.timed_steps += 1
+            executed_rows.append(executed)
+            self.publish_effective(tick, executed)
+            step += 1
+        success = bool(is_success(obs['achieved_goal'], obs['desired_goal']) > 0.5)
+        actions = (np.stack(executed_rows) if executed_rows
+                   else np.zeros((0, self.partition.n_actuators), np.float32))
+        return {
+            'episode': episode, 'seed': seed, 'success': success, 'steps': step,
+            'faults': conversions.format_faults(faults_seen, self.partition),
+            'stale_agents': sorted(stale_seen), 'reset_early': reset_early,
+            'actions_sha256': hashlib.sha256(actions.tobytes()).hexdigest(),
+            'final_achieved_goal': obs['achieved_goal'].tolist(),
+        }
+
+    def faults_at(self, step: int) -> frozenset[str]:
+        """Return the requested and scheduled faults at ``step`` (snapshot for this step)."""
+        with self.cond:
+            return self.requested_faults | conversions.scheduled_faults(self.schedule, step)
+
+    def wait_while_paused(self) -> bool:
+        """Block while paused (a /sim/step lets one step through); False if stopping."""
+        waited = False
+        with self.cond:
+            while self.paused and self.step_budget == 0 and not self.stopping.is_set():
+                waited = True
+                self.cond.wait(0.1)
+            if self.paused and self.step_budget:
+                self.step_budget -= 1
+                waited = True
+        if waited and self.mode == 'realtime':
+            self.deadline = time.monotonic()  # step now; do not catch up the pause
+        return not self.stopping.is_set()
+
+    def gather(self, tick: int) -> tuple[dict[str, np.ndarray], list[str]]:
+        """Commands for ``tick`` per agent and the agents that had none (malfunction)."""
+        if self.mode == 'lockstep':
+            return self.gather_lockstep(tick)
+        return self.gather_realtime(tick)
+
+    def gather_lockstep(self, tick: int) -> tuple[dict[str, np.ndarray], list[str]]:
+        """Wait for every live agent's command for ``tick``, at most the timeout."""
+        timeout = self.startup_timeout if self.first_step else self.agent_timeout
+        deadline = time.monotonic() + timeout
+        self.first_step = False
+        changed = False
+        with self.cond:
+            while not self.stopping.is_set():
+                waiting = [a for a, link in self.links.items()
+                           if link.alive and a not in self.pending]
+                remaining = deadline - time.monotonic()
+                if not waiting:
+                    break
+                if remaining <= 0:
+                    for agent in waiting:
+                        self.mark_stale(agent, tick, timeout)
+                    changed = True
+                    break
+                self.cond.wait(remaining)
+            commands = dict(self.pending)
+            self.waiting_tick = None
+        if changed:
+            self.publish_diagnostics()
+        return commands, [a for a in self.links if a not in commands]
+
+    def gather_realtime(self, tick: int) -> tuple[dict[str, np.ndarray], list[str]]:
+        """Sleep until the step's deadline, then take each agent's latest command."""
+        if self.first_step:
+            self.first_step = False
+            self.wait_for_first_commands()
+            self.deadline = time.monotonic()
+        delay = self.deadline - time.monotonic()
+        if delay > 0:
+            self.stopping.wait(delay)
+        start = time.monotonic()
+        if start - self.deadline > self.late_threshold:
+            self.late_steps += 1
+        self.step_starts.append(start)
+        # Absolute deadlines: a late step does not shift the ones after it.
+        self.deadline = max(self.deadline + self.period, start - self.period)
+        commands: dict[str, np.ndarray] = {}
+        changed = False
+        with self.cond:
+            self.current_tick = tick
+            for agent, link in self.links.items():
+                command = self.latest.get(agent)
+                if command is not None and start - command.received <= self.agent_timeout:
+                    commands[agent] = command.actions
+                elif link.alive:
+                    self.mark_stale(agent, tick, self.agent_timeout)
+                    changed = True
+        if changed:
+            self.publish_diagnostics()
+        return commands, [a for a in self.links if a not in commands]
+
+    def wait_for_first_commands(self) -> None:
+        """Realtime start: wait (up to startup_timeout) until every agent has answered."""
+        deadline = time.monotonic() + self.startup_timeout
+        with self.cond:
+            while not self.stopping.is_set() and time.monotonic() < deadline:
+                if all(a in self.latest for a in self.links):
+                    return
+                self.cond.wait(0.05)
+
+    def mark_stale(self, agent: str, tick: int, timeout: float) -> None:
+        """(Lock held.) The agent missed ``tick``: hold its finger open, stop waiting for it."""
+        link = self.links[agent]
+        episode, step = conversions.split_tick(tick)
+        link.alive = False
+        link.timeouts += 1
+        link.reason = f'stale: no command for episode {episode} step {step} within {timeout} s'
+        self.get_logger().warning(f'agent {agent} {link.reason}; its finger is held open')
+
+    def compose(self, commands: dict[str, np.ndarray], faults: frozenset[str]) -> np.ndarray:
+        """Compose the executed action: commands, missing agents and faults open, float32."""
+        actions = np.array(self.partition.open_action, dtype=np.float64)
+        for agent, values in commands.items():
+            actions[self.links[agent].actuators] = values
+        missing = [a for a in self.links if a not in commands]
+        if missing:
+            mask = np.zeros(self.partition.n_actuators, dtype=bool)
+            for agent in missing:
+                mask[self.links[agent].actuators] = True
+            actions[mask] = self.partition.open_action[mask]
+        # float32 as in the evaluator and the replay buffer: the bits the hand executes.
+        return self.partition.apply_faults(actions, faults).astype(np.float32)
+
+    def publish_state(self, tick: int, obs: dict[str, np.ndarray], faults: frozenset[str],
+                      seed: int, done: bool) -> None:
+        """Clock, state, status and markers of ``tick`` (commands for it are awaited first)."""
+        with self.cond:
+            # Before publishing: an agent's answer may arrive before this function returns.
+            self.waiting_tick = None if done else tick
+            self.pending = {}
+            self.current_tick = tick
+            stale = sorted(a for a, link in self.links.items() if not link.alive)
+        joints, odom, goal = conversions.state_messages(
+            obs['observation'], obs['desired_goal'], tick, self.names.joints)
+        episode, step = conversions.split_tick(tick)
+        success = bool(is_success(obs['achieved_goal'], obs['desired_goal']) > 0.5)
+        status = conversions.episode_status_message(tick, {
+            'seed': seed, 'success': success, 'done': done, 'mode': self.mode,
+            'faults': conversions.format_faults(faults, self.partition),
+            'stale_agents': ','.join(stale) or 'none',
+        }, DiagnosticStatus.WARN if faults or stale else DiagnosticStatus.OK)
+        self.clock_pub.publish(conversions.clock_message(tick))
+        self.joints_pub.publish(joints)
+        self.odom_pub.publish(odom)
+        self.goal_pub.publish(goal)
+        self.status_pub.publish(status)
+        if self.markers_every > 0 and step % self.markers_every == 0:
+            self.markers_pub.publish(self.markers.update(
+                self.env.data.xpos, obs['achieved_goal'], obs['desired_goal'], tick))
+
+    def publish_effective(self, tick: int, executed: np.ndarray) -> None:
+        """Publish what each finger executed at ``tick`` (after timeouts and faults)."""
+        for finger, publisher in self.effective_pubs.items():
+            indices = self.partition.actuators_of(finger)
+            publisher.publish(conversions.action_message(
+                self.partition.actuator_names_of(finger), executed[indices], tick))
+
+    def report_episode(self, result: dict[str, Any]) -> None:
+        """Log one episode (the launcher shows these lines) and append it to results_path."""
+        total = f'/{self.episodes}' if self.episodes else ''
+        stale = ','.join(result['stale_agents']) or 'none'
+        self.get_logger().info(
+            f'episode {result["episode"] + 1}{total} seed {result["seed"]}: '
+            f'{"success" if result["success"] else "failure"}, faults {result["faults"]}, '
+            f'stale agents {stale}, steps {result["steps"]}')
+        self.append_result(result)
+
+    def report_summary(self) -> None:
+        """Log and store the run's summary: success rate, speed, realtime jitter."""
+        now = time.monotonic()
+        wall = now - self.started
+        stepping = now - self.timing_start if self.timing_start is not None else 0.0
+        steps = sum(r['steps'] for r in self.results)
+        successes = sum(r['success'] for r in self.results)
+        summary: dict[str, Any] = {
+            'episodes': len(self.results), 'successes': successes,
+            'success_rate': successes / len(self.results) if self.results else 0.0,
+            'steps': steps, 'wall_s': wall,
+            'steps_per_s': self.timed_steps / stepping if stepping > 0 else 0.0,
+            'mode': self.mode,
+            'timeouts': {a: link.timeouts for a, link in self.links.items()},
+            'rejected_commands': {a: link.rejected for a, link in self.links.items()},
+        }
+        if self.mode == 'realtime' and len(self.step_starts) > 1:
+            periods = np.diff(np.asarray(self.step_starts)) * 1e3
+            summary.update(period_ms_p50=float(np.percentile(periods, 50)),
+                           period_ms_p99=float(np.percentile(periods, 99)),
+                           period_ms_max=float(periods.max()), late_steps=self.late_steps,
+                           late_threshold_ms=self.late_threshold * 1e3)
+        self.get_logger().info(
+            f'summary: {successes}/{len(self.results)} episodes succeeded, {steps} steps in '
+            f'{wall:.1f} s ({summary["steps_per_s"]:.0f} steps/s after the first)')
+        self.append_result({'summary': summary})
+
+    def append_result(self, record: dict[str, Any]) -> None:
+        """Append one JSON line to ``results_path`` (if set)."""
+        if self.results_path is None:
+            return
+        self.results_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.results_path, 'a') as stream:
+            stream.write(json.dumps(record) + '\n')
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the simulator until its episodes are done or SIGINT/SIGTERM."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = SimNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        node.step_thread.start()
+        while rclpy.ok() and not node.done.is_set():
+            executor.spin_once(timeout_sec=0.1)
+        return node.exit_code
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    except ValueError as error:  # a bad parameter: say which, no traceback
+        print(f'sim_node: {error}', file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.stopping.set()
+            with node.cond:
+                node.cond.notify_all()
+            if node.step_thread.is_alive():
+                node.step_thread.join(timeout=2.0)
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    sys.exit(main())

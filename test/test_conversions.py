@@ -1,0 +1,212 @@
+"""Messages <-> numpy of the graph, built directly (no graph): exact round trips, rejections."""
+import math
+
+import numpy as np
+import pytest
+from builtin_interfaces.msg import Time
+from hypothesis import given, settings, strategies as st
+from hypothesis.extra.numpy import arrays
+
+from magcla_ros.core.hand import partition_from_model
+from magcla_ros.core.hand_env import HandEnv
+from magcla_ros.nodes import conversions as conv
+from magcla_ros.nodes.conversions import MessageError
+
+MODEL = conv.load_hand_model('block')
+NAMES = conv.HandNames.from_model(MODEL)
+PARTITION = partition_from_model(MODEL)
+finite = st.floats(allow_nan=False, allow_infinity=False, min_value=-1e5, max_value=1e5)
+
+
+def unit_quaternion(values: np.ndarray) -> np.ndarray:
+    out = np.array(values, dtype=np.float64)
+    norm = np.linalg.norm(out[3:7])
+    out[3:7] = out[3:7] / norm if norm > 1e-3 else [1.0, 0.0, 0.0, 0.0]
+    return out
+
+
+def real_observation(seed: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    env = HandEnv('block')
+    obs = env.reset(seed)
+    for _ in range(3):
+        obs, *_ = env.step(np.full(20, 0.3))
+    return obs['observation'], obs['desired_goal']
+
+
+def test_names_of_the_model() -> None:
+    assert len(NAMES.joints) == 24 and NAMES.joints[0] == 'robot0:WRJ1'
+    assert all(n.startswith('robot0:') for n in NAMES.joints)
+    assert NAMES.object_body > 0 and len(NAMES.bodies) > 20
+
+
+def test_state_round_trip_is_bit_exact_on_a_real_observation() -> None:
+    obs, goal = real_observation()
+    tick = conv.tick_of(4, 17)
+    joints, odom, goal_msg = conv.state_messages(obs, goal, tick, NAMES.joints)
+    assert joints.header.stamp == odom.header.stamp == goal_msg.header.stamp
+    stamp = joints.header.stamp
+    assert (stamp.sec, stamp.nanosec) == divmod(tick * 40_000_000, 10 ** 9)
+    back, back_goal, back_tick = conv.observation_from_messages(
+        joints, odom, goal_msg, NAMES.joints, expected_tick=tick)
+    assert back_tick == tick
+    assert back.tobytes() == obs.tobytes() and back_goal.tobytes() == goal.tobytes()
+    # The quaternion is reordered (MuJoCo w, x, y, z -> ROS x, y, z, w), not recomputed.
+    assert odom.pose.pose.orientation.w == obs[57]
+    assert odom.twist.twist.angular.z == obs[53]
+
+
+@settings(max_examples=60, deadline=None)
+@given(arrays(np.float64, 61, elements=finite), arrays(np.float64, 7, elements=finite),
+       st.integers(0, 10 ** 7))
+def test_state_round_trip_is_bit_exact_for_any_values(obs: np.ndarray, goal: np.ndarray,
+                                                      tick: int) -> None:
+    obs[54:61] = unit_quaternion(obs[54:61])
+    goal = unit_quaternion(goal)
+    messages = conv.state_messages(obs, goal, tick, NAMES.joints)
+    back, back_goal, back_tick = conv.observation_from_messages(*messages, NAMES.joints)
+    assert back.tobytes() == obs.tobytes()
+    assert back_goal.tobytes() == goal.tobytes()
+    assert back_tick == tick
+
+
+def test_joint_names_in_another_order_are_reordered() -> None:
+    obs, goal = real_observation()
+    joints, odom, goal_msg = conv.state_messages(obs, goal, 5, NAMES.joints)
+    permutation = np.random.default_rng(0).permutation(24)
+    joints.name = [joints.name[i] for i in permutation]
+    joints.position = [float(obs[i]) for i in permutation]
+    joints.velocity = [float(obs[24 + i]) for i in permutation]
+    back, _, _ = conv.observation_from_messages(joints, odom, goal_msg, NAMES.joints)
+    assert back.tobytes() == obs.tobytes()
+
+
+@pytest.mark.parametrize('corrupt, match', [
+    (lambda j, o, g: setattr(j, 'name', j.name[:-1]), 'names do not match'),
+    (lambda j, o, g: setattr(j, 'name', [*j.name[:-1], 'robot0:XXJ9']), 'unexpected'),
+    (lambda j, o, g: setattr(j, 'position', list(j.position)[:-1]), 'expected 24 values'),
+    (lambda j, o, g: setattr(j, 'velocity', [math.nan] + list(j.velocity)[1:]), 'NaN'),
+    (lambda j, o, g: setattr(j, 'position', [math.inf] + list(j.position)[1:]), 'NaN or inf'),
+    (lambda j, o, g: setattr(j, 'position', [1e9] + list(j.position)[1:]), 'beyond'),
+    (lambda j, o, g: setattr(o.pose.pose.position, 'x', math.nan), 'NaN'),
+    (lambda j, o, g: setattr(o.twist.twist.linear, 'y', math.inf), 'twist'),
+    (lambda j, o, g: setattr(o.pose.pose.orientation, 'w', 7.0), 'quaternion norm'),
+    (lambda j, o, g: setattr(g.pose.orientation, 'x', math.nan), 'goal pose'),
+    (lambda j, o, g: setattr(o.header, 'stamp', conv.tick_to_stamp(6)), 'object odometry'),
+    (lambda j, o, g: setattr(g.header, 'stamp', Time(sec=0, nanosec=123)), 'not a step'),
+])
+def test_malformed_state_is_rejected(corrupt, match: str) -> None:
+    obs, goal = real_observation()
+    joints, odom, goal_msg = conv.state_messages(obs, goal, 5, NAMES.joints)
+    corrupt(joints, odom, goal_msg)
+    with pytest.raises(MessageError, match=match):
+        conv.observation_from_messages(joints, odom, goal_msg, NAMES.joints)
+
+
+def test_state_from_the_wrong_step_is_rejected() -> None:
+    obs, goal = real_observation()
+    messages = conv.state_messages(obs, goal, conv.tick_of(1, 5), NAMES.joints)
+    with pytest.raises(MessageError, match='episode 1 step 5, expected episode 1 step 6'):
+        conv.observation_from_messages(*messages, NAMES.joints,
+                                       expected_tick=conv.tick_of(1, 6))
+
+
+@settings(max_examples=60, deadline=None)
+@given(arrays(np.float32, 5, elements=st.floats(-1, 1, width=32)), st.integers(0, 10 ** 7))
+def test_action_round_trip_is_exact(actions: np.ndarray, tick: int) -> None:
+    names = PARTITION.actuator_names_of('thumb')
+    message = conv.action_message(names, actions, tick)
+    back, back_tick = conv.actions_from_message(message, names, expected_tick=tick)
+    assert back.astype(np.float32).tobytes() == actions.tobytes()
+    assert back_tick == tick
+
+
+def test_action_names_in_another_order_are_reordered() -> None:
+    names = PARTITION.actuator_names_of('little')
+    message = conv.action_message(names[::-1], np.array([0.4, 0.3, 0.2, 0.1]), 9)
+    back, _ = conv.actions_from_message(message, names)
+    assert back.tolist() == [0.1, 0.2, 0.3, 0.4]
+
+
+@pytest.mark.parametrize('names, values, tick, match', [
+    (('A_THJ4', 'A_THJ3'), [0.0, 0.0], 3, 'names do not match'),
+    (('A_FFJ3', 'A_FFJ2', 'A_FFJ1', 'A_FFJ0', 'A_THJ0'), [0.0] * 5, 3, 'unexpected'),
+    (None, [0.0, 0.0, math.nan, 0.0, 0.0], 3, 'NaN'),
+    (None, [0.0, 0.0, 1.5, 0.0, 0.0], 3, r'\[-1, 1\]'),
+    (None, [-1.0000001, 0.0, 0.0, 0.0, 0.0], 3, r'\[-1, 1\]'),
+    (None, [0.0] * 5, 4, 'expected episode 0 step 3'),
+])
+def test_malformed_command_is_rejected(names, values, tick: int, match: str) -> None:
+    own = PARTITION.actuator_names_of('thumb')
+    message = conv.action_message(names or own, np.array(values), tick)
+    with pytest.raises(MessageError, match=match):
+        conv.actions_from_message(message, own, expected_tick=3)
+
+
+def test_ticks_and_stamps() -> None:
+    assert conv.STEP_NS == 40_000_000 and conv.TICKS_PER_EPISODE == 101
+    assert conv.tick_of(0, 0) == 0 and conv.tick_of(2, 100) == 302
+    assert conv.split_tick(303) == (3, 0)
+    for tick in (0, 1, 25, 101, 10 ** 9):
+        stamp = conv.tick_to_stamp(tick)
+        assert conv.stamp_to_tick(stamp) == tick
+        assert stamp.sec * 10 ** 9 + stamp.nanosec == tick * 40_000_000
+    assert conv.clock_message(25).clock == Time(sec=1, nanosec=0)
+    with pytest.raises(MessageError, match='not a step'):
+        conv.stamp_to_tick(Time(sec=1, nanosec=1))
+    with pytest.raises(ValueError):
+        conv.tick_of(0, 101)
+
+
+def test_fault_schedule() -> None:
+    schedule = conv.parse_fault_schedule('60:none; 30:thumb,Index', PARTITION)
+    assert schedule == ((30, frozenset({'thumb', 'index'})), (60, frozenset()))
+    assert conv.parse_fault_schedule(['30:thumb,index', '60:none'], PARTITION) == schedule
+    assert conv.format_fault_schedule(schedule) == '30:index,thumb;60:none'
+    assert conv.scheduled_faults(schedule, 29) == frozenset()
+    assert conv.scheduled_faults(schedule, 30) == {'thumb', 'index'}
+    assert conv.scheduled_faults(schedule, 99) == frozenset()
+    assert conv.parse_fault_schedule('', PARTITION) == ()
+    for bad in ('thumb', '30', '101:thumb', 'x:thumb', '30:pinky'):
+        with pytest.raises(ValueError):
+            conv.parse_fault_schedule(bad, PARTITION)
+
+
+def test_fault_state_round_trip_and_rejection() -> None:
+    schedule = conv.parse_fault_schedule('30:ring', PARTITION)
+    message = conv.fault_state_message({'thumb'}, schedule, {'thumb', 'ring'}, PARTITION)
+    assert message.message == 'thumb,ring' and message.name == 'faults'
+    assert message.level == message.WARN
+    assert conv.faults_from_state_message(message, PARTITION) == ({'thumb'}, schedule)
+    cleared = conv.fault_state_message(set(), (), set(), PARTITION)
+    assert cleared.message == 'none' and cleared.level == cleared.OK
+    message.values[1].value = 'pinky'
+    with pytest.raises(MessageError, match='pinky'):
+        conv.faults_from_state_message(message, PARTITION)
+
+
+def test_episode_status_and_diagnostics() -> None:
+    message = conv.episode_status_message(conv.tick_of(3, 42), {
+        'seed': 2 ** 31, 'success': True, 'faults': 'thumb', 'done': False})
+    values = conv.episode_status_values(message)
+    assert values == {'episode': 3, 'step': 42, 'tick': 345, 'seed': 2 ** 31, 'success': True,
+                      'faults': 'thumb', 'done': False}
+    assert conv.stamp_to_tick(message.header.stamp) == 345
+    diagnostics = conv.agent_diagnostics(Time(), {'thumb': (True, 'ok'),
+                                                  'index': (False, 'stale: no command')})
+    assert [s.level for s in diagnostics.status] == [diagnostics.status[0].OK,
+                                                     diagnostics.status[0].STALE]
+    assert diagnostics.status[1].name == 'magcla/agent/index'
+
+
+def test_markers_follow_bodies_object_and_goal() -> None:
+    env = HandEnv('block')
+    obs = env.reset(5)
+    builder = conv.MarkerBuilder(NAMES)
+    markers = builder.update(env.data.xpos, obs['achieved_goal'], obs['desired_goal'], 7)
+    bodies, links, obj, goal = markers.markers
+    assert len(bodies.points) == len(NAMES.body_ids)
+    assert bodies.points[0].x == env.data.xpos[NAMES.body_ids[0]][0]
+    assert len(links.points) % 2 == 0 and links.points
+    assert obj.pose.position.z == obs['achieved_goal'][2]
+    assert goal.pose.orientation.w == obs['desired_goal'][3]
+    assert all(conv.stamp_to_tick(m.header.stamp) == 7 for m in markers.markers)

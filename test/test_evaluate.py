@@ -1,0 +1,193 @@
+"""The evaluator (test set, malfunction override, Table I) and the eval/compare/plot commands."""
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+from magcla_ros.cli import main as magcla
+from magcla_ros.core import evaluate
+from magcla_ros.core.hand_env import HandEnv, is_success
+from magcla_ros.core.layout import ObservationLayout
+from magcla_ros.core.learner import MultiAgentDDPG
+from magcla_ros.core.policy import export_policy, load_policy
+from magcla_ros.core.toy_task import BatchedToyEnv
+from magcla_ros.core.train_config import load_train_config
+
+
+def export_untrained(directory: pathlib.Path, task: str, algo: str = 'magcla',
+                     replay: str = 'sher', seed: int = 0) -> pathlib.Path:
+    env = BatchedToyEnv(1) if task == 'toy' else HandEnv(task)
+    config = load_train_config('smoke', {'algo': algo, 'seed': seed})
+    learner = MultiAgentDDPG(ObservationLayout(env.partition, algo, env.obs_dim, env.goal_dim),
+                             config)
+    return export_policy(learner, directory, {'task': task, 'replay': replay, 'seed': seed})
+
+
+def test_seed_sets_are_fixed_and_disjoint() -> None:
+    test, validation = evaluate.test_seeds(100), evaluate.validation_seeds(50)
+    assert test == evaluate.test_seeds(100) and test[0] == 2 ** 31 and len(set(test)) == 100
+    training = [s for epoch in range(3) for cycle in range(3)
+                for s in evaluate.training_seeds(7, 0, epoch, cycle, 4)]
+    assert max(training) < evaluate.TRAINING_SEED_SPACE <= min(validation)
+    assert max(validation) < evaluate.TEST_SEED_BASE <= min(test)
+    assert evaluate.training_seeds(7, 0, 1, 2, 4) == evaluate.training_seeds(7, 0, 1, 2, 4)
+    assert evaluate.training_seeds(7, 1, 1, 2, 4) != evaluate.training_seeds(7, 0, 1, 2, 4)
+
+
+def test_fault_override_is_executed_and_fed_back_as_previous_action(
+        tmp_path: pathlib.Path) -> None:
+    policy = load_policy(export_untrained(tmp_path / 'model', 'block'))
+    env = HandEnv('block')
+    seen_previous = []
+
+    def recording_policy(obs: np.ndarray, goal: np.ndarray, prev: np.ndarray) -> np.ndarray:
+        seen_previous.append(np.array(prev))
+        return policy(obs, goal, prev)
+
+    trial = evaluate.run_trial(recording_policy, env, evaluate.test_seeds(1)[0], ['thumb'],
+                               steps=6, is_success=is_success, record=True)
+    thumb = env.partition.actuators_of('thumb')
+    others = np.setdiff1d(np.arange(20), thumb)
+    executed, asked = trial.executed_actions, trial.policy_actions
+    assert executed.shape == (6, 20)
+    # The disabled finger executes the open pose, whatever its actor asks for...
+    assert np.array_equal(executed[:, thumb],
+                          np.tile(env.partition.open_action[thumb], (6, 1)).astype(np.float32))
+    assert not np.allclose(asked[:, thumb], executed[:, thumb])
+    assert np.array_equal(executed[:, others], asked[:, others])
+    # ... and what it executed is what every actor sees as the previous action.
+    assert np.array_equal(seen_previous[0], np.zeros(20))
+    for t in range(1, 6):
+        assert np.array_equal(seen_previous[t], executed[t - 1])
+
+
+def test_trials_are_reproducible_and_seeded(tmp_path: pathlib.Path) -> None:
+    policy = load_policy(export_untrained(tmp_path / 'model', 'toy'))
+    env = evaluate.make_single_env('toy')
+    success = evaluate.success_function('toy')
+    runs = [evaluate.run_trial(policy, env, seed, [], 20, success, record=True)
+            for seed in (5, 5, 6)]
+    assert np.array_equal(runs[0].executed_actions, runs[1].executed_actions)
+    assert not np.array_equal(runs[0].executed_actions, runs[2].executed_actions)
+
+
+def test_summary_rates_reductions_and_finger_average() -> None:
+    outcomes = {'none': [True] * 8 + [False] * 2, 'wrist': [False] * 10,
+                'thumb': [True] * 4 + [False] * 6, 'ring': [True] * 9 + [False]}
+    summary = evaluate.summarize(outcomes)
+    table = summary['malfunctions']
+    assert table['none']['sr'] == 0.8 and table['none']['successes'] == 8
+    assert table['thumb']['rd'] == pytest.approx(0.5)
+    assert table['ring']['rd'] == pytest.approx(1 - 0.9 / 0.8)   # negative: not reduced
+    assert table['wrist']['rd'] == pytest.approx(1.0)
+    # Wrist left out; the ring's negative rd counts as 0.
+    assert summary['average_rd_over'] == ['thumb', 'ring']
+    assert summary['average_rd'] == pytest.approx((0.5 + 0.0) / 2)
+    zero = evaluate.summarize({'none': [False] * 3, 'thumb': [False] * 3})
+    assert zero['malfunctions']['thumb']['rd'] is None and zero['average_rd'] is None
+
+
+def test_malfunction_specs() -> None:
+    partition = HandEnv('block').partition
+    assert evaluate.parse_malfunctions('all', partition) == ['none', *partition.agents]
+    assert evaluate.parse_malfunctions('none', partition) == ['none']
+    chosen = evaluate.parse_malfunctions('little, thumb', partition)
+    assert chosen == ['none', 'thumb', 'little']
+    with pytest.raises(ValueError, match='pinky'):
+        evaluate.parse_malfunctions('pinky', partition)
+
+
+def test_evaluate_toy_model_independent_of_workers(tmp_path: pathlib.Path) -> None:
+    model = export_untrained(tmp_path / 'model', 'toy')
+    serial = evaluate.evaluate_model(model, trials=6, malfunctions='all', workers=1)
+    parallel = evaluate.evaluate_model(model, trials=6, malfunctions='all', workers=2)
+    assert serial == parallel
+    assert list(serial['malfunctions']) == ['none', 'a', 'b', 'c']
+    assert serial['label'] == 'MAGCLA+SHER' and serial['trials'] == 6
+    assert all(len(m['per_trial']) == 6 for m in serial['malfunctions'].values())
+
+
+def test_evaluate_hand_model_few_trials(tmp_path: pathlib.Path) -> None:
+    model = export_untrained(tmp_path / 'model', 'block', algo='ddpg', replay='her')
+    result = evaluate.evaluate_model(model, trials=2, malfunctions='thumb')
+    assert result['label'] == 'DDPG+HER' and result['task'] == 'block'
+    assert list(result['malfunctions']) == ['none', 'thumb']
+    markdown = evaluate.table_markdown([result])
+    assert '| DDPG+HER |' in markdown and 'No Thumb sr' in markdown
+
+
+def fake_result(label: str, sr: float, average_rd: float | None, task: str = 'block',
+                seed: int = 0) -> dict:
+    algo, replay = label.lower().split('+')
+    successes = round(sr * 100)
+    none = {'successes': successes, 'trials': 100, 'sr': successes / 100, 'per_trial': []}
+    return {'format': evaluate.EVAL_FORMAT, 'task': task, 'label': label, 'algo': algo,
+            'replay': replay, 'seed': seed, 'trials': 100, 'model': f'models/{label}',
+            'malfunctions': {'none': none, 'thumb': {'successes': 1, 'trials': 100, 'sr': 0.01,
+                                                     'rd': 0.9, 'per_trial': []}},
+            'average_rd': average_rd}
+
+
+def test_table_i_layout_and_bold_best() -> None:
+    markdown = evaluate.table_markdown([fake_result('MAGCLA+SHER', 0.91, 0.33),
+                                        fake_result('DDPG+HER', 0.76, 0.47)])
+    lines = markdown.splitlines()
+    assert lines[0] == '|  | sr | No Thumb sr | No Thumb rd | Ave rd |'
+    assert '| MAGCLA+SHER | **.91** | .01 | .90 | **.33** |' in lines
+    assert '| DDPG+HER | .76 | .01 | .90 | .47 |' in lines
+
+
+def test_compare_prints_table_ii(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
+    files = []
+    for i, result in enumerate([fake_result('MAGCLA+SHER', 0.91, 0.33),
+                                fake_result('MAGCLA+SHER', 0.85, 0.30, seed=1),
+                                fake_result('MADDPG+SHER', 0.21, 0.48),
+                                fake_result('DDPG+HER', 0.76, 0.47)]):
+        files.append(tmp_path / f'{i}.json')
+        files[-1].write_text(json.dumps(result))
+    out_json = tmp_path / 'p.json'
+    assert magcla(['compare', *map(str, files), '--json', str(out_json)]) == 0
+    table = capsys.readouterr().out
+    # The best seed of MAGCLA+SHER (sr .91) counts; a = MAGCLA+SHER, b = MADDPG, c = DDPG.
+    assert '| a | ╲ | **' in table
+    row_a = next(line for line in table.splitlines() if line.startswith('| a |'))
+    cells = [c.strip() for c in row_a.strip('|').split('|')]
+    assert cells[3] == '**4e-3**'   # Gen a vs DDPG+HER (.91 vs .76), as in the paper
+    assert cells[5] == '**3e-2**'   # Ada a vs MADDPG+SHER (.33 vs .48)
+    assert cells[6] == '**4e-2**'   # Ada a vs DDPG+HER (.33 vs .47)
+    p_values = json.loads(out_json.read_text())['block']['generalizability']
+    assert len(p_values) == 6
+
+
+def test_eval_and_plot_commands(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
+    model = export_untrained(tmp_path / 'model', 'toy')
+    out_json, out_md = tmp_path / 'eval.json', tmp_path / 'table.md'
+    assert magcla(['eval', str(model), '--trials', '3', '--malfunction', 'b', '--json',
+                   str(out_json), '--markdown', str(out_md), '--no-progress']) == 0
+    result = json.loads(out_json.read_text())
+    assert list(result['malfunctions']) == ['none', 'b']
+    assert out_md.read_text() in capsys.readouterr().out
+
+    runs = []
+    for label, seed, values in (('magcla+sher', 0, [0.1, 0.5]), ('magcla+sher', 1, [0.2, 0.7]),
+                                ('ddpg+her', 0, [0.3, 0.6])):
+        algo, replay = label.split('+')
+        run_dir = tmp_path / f'{algo}-{replay}-{seed}'
+        run_dir.mkdir()
+        (run_dir / 'run.json').write_text(json.dumps(
+            {'task': 'toy', 'algo': algo, 'replay': replay, 'seed': seed}))
+        (run_dir / 'progress.csv').write_text(
+            'epoch,validation_success\n1,\n2,%s\n3,\n4,%s\n' % tuple(values))
+        runs.append(str(run_dir))
+    png = tmp_path / 'curves.png'
+    assert magcla(['plot', *runs, '--out', str(png)]) == 0
+    assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+
+    from magcla_ros.core.plots import group_curves, mean_and_spread, read_run
+    groups = group_curves(read_run(r) for r in runs)
+    epochs, mean, low, high = mean_and_spread(groups['toy']['MAGCLA+SHER'])
+    assert epochs.tolist() == [2, 4]
+    np.testing.assert_allclose(mean, [0.15, 0.6])
+    np.testing.assert_allclose(low, [0.1, 0.5])
+    np.testing.assert_allclose(high, [0.2, 0.7])

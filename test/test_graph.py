@@ -1,0 +1,362 @@
+"""Real multi-process graphs: lockstep equals the evaluator; killed, hung and bad processes.
+
+Every graph runs on its own ROS_DOMAIN_ID with localhost discovery, started by the same
+launcher as ``magcla launch``, with a freshly exported untrained model (random actors: the
+hand moves, so the executed actions are a sharp check of bit-exactness).
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import threading
+import time
+from typing import Any, Callable, Iterator
+
+import numpy as np
+import pytest
+
+from magcla_ros.commands.launch import graph_specs, GraphOptions
+from magcla_ros.launcher import free_domain_id, graph_environment, Launcher
+
+pytestmark = pytest.mark.slow
+USED_DOMAINS: list[int] = []
+"""Domains of this session's graphs: never reused, a stopped graph's ports may linger."""
+FINGERS = ('wrist', 'thumb', 'index', 'middle', 'ring', 'little')
+
+
+def export_untrained_model(directory: pathlib.Path, algo: str = 'magcla') -> pathlib.Path:
+    """A randomly initialized learner exported as a model (what training would write)."""
+    from magcla_ros.core.hand import partition_from_model
+    from magcla_ros.core.layout import ObservationLayout
+    from magcla_ros.core.learner import MultiAgentDDPG
+    from magcla_ros.core.policy import export_policy
+    from magcla_ros.core.train_config import load_train_config
+    from magcla_ros.nodes.conversions import load_hand_model
+
+    partition = partition_from_model(load_hand_model('block'))
+    layout = ObservationLayout(partition, algo, 61, 7)
+    learner = MultiAgentDDPG(layout, load_train_config('smoke', {'seed': 3, 'algo': algo}),
+                             device='cpu')
+    return export_policy(learner, directory, {'task': 'block', 'replay': 'sher'})
+
+
+@pytest.fixture(scope='module')
+def model(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
+    return export_untrained_model(tmp_path_factory.mktemp('models') / 'untrained')
+
+
+class Graph:
+    """A running graph: its launcher, output lines, results file, domain."""
+
+    def __init__(self, options: GraphOptions, tmp: pathlib.Path) -> None:
+        self.results = tmp / f'results-{time.monotonic_ns()}.jsonl'
+        options.results_path = str(self.results)
+        specs, _ = graph_specs(options)
+        self.domain = free_domain_id(start=20, avoid=USED_DOMAINS)
+        USED_DOMAINS.append(self.domain)
+        self.env = graph_environment(self.domain)
+        self.output = io.StringIO()
+        self.launcher = Launcher(specs, self.env, stop_timeout=5.0, output=self.output)
+
+    def text(self) -> str:
+        return self.output.getvalue()
+
+    def episodes(self) -> list[dict[str, Any]]:
+        if not self.results.exists():
+            return []
+        records = [json.loads(line) for line in self.results.read_text().splitlines() if line]
+        return [r for r in records if 'summary' not in r]
+
+    def wait_until(self, condition: Callable[[], bool], timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while not condition():
+            self.launcher.poll()
+            assert time.monotonic() < deadline, f'timed out waiting for {what}:\n{self.text()}'
+            time.sleep(0.1)
+
+    def pid(self, name: str) -> int:
+        return self.launcher.children[name].process.pid
+
+
+@pytest.fixture
+def graph(tmp_path: pathlib.Path) -> Iterator[Callable[[GraphOptions], Graph]]:
+    started: list[Graph] = []
+
+    def start(options: GraphOptions) -> Graph:
+        running = Graph(options, tmp_path)
+        running.launcher.start()
+        started.append(running)
+        return running
+
+    yield start
+    for running in started:
+        running.launcher.stop()
+        # Restarted processes included: nothing of a graph outlives its test.
+        assert all(c.process.poll() is not None for c in running.launcher.children.values())
+
+
+class Listener:
+    """A node in the test process on the graph's domain, recording some topics."""
+
+    def __init__(self, domain: int) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node('graph_test_listener', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.lock = threading.Lock()
+        self.messages: dict[str, list[Any]] = {}
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _spin(self) -> None:
+        while self.context.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            except Exception:  # noqa: B902 - shutdown races end the thread
+                return
+
+    def listen(self, message_type: Any, topic: str, qos: Any) -> None:
+        def keep(message: Any) -> None:
+            with self.lock:
+                self.messages.setdefault(topic, []).append(message)
+
+        self.node.create_subscription(message_type, topic, keep, qos)
+
+    def got(self, topic: str) -> list[Any]:
+        with self.lock:
+            return list(self.messages.get(topic, []))
+
+    def close(self) -> None:
+        import rclpy
+
+        rclpy.try_shutdown(context=self.context)
+        self.thread.join(timeout=2.0)
+
+
+def replay_in_process(model: pathlib.Path, seeds: list[int],
+                      faults_at: Callable[[int], frozenset[str]]) -> list[dict[str, Any]]:
+    """The evaluator's trial loop with a per-step fault set (for the schedule)."""
+    from magcla_ros.core.hand_env import HandEnv, is_success
+    from magcla_ros.core.policy import load_policy
+
+    policy = load_policy(model)
+    env = HandEnv('block')
+    out = []
+    for seed in seeds:
+        obs = env.reset(seed)
+        previous = np.zeros(20, dtype=np.float32)
+        rows = []
+        for step in range(100):
+            action = policy(obs['observation'], obs['desired_goal'], previous)
+            executed = env.partition.apply_faults(action, faults_at(step)).astype(np.float32)
+            obs, *_ = env.step(executed)
+            previous = executed
+            rows.append(executed)
+        out.append({'success': bool(is_success(obs['achieved_goal'], obs['desired_goal']) > 0.5),
+                    'actions_sha256': hashlib.sha256(np.stack(rows).tobytes()).hexdigest(),
+                    'final_achieved_goal': obs['achieved_goal'].tolist()})
+    return out
+
+
+def test_lockstep_graph_gives_the_evaluators_episodes_bit_for_bit(
+        graph: Callable[[GraphOptions], Graph], model: pathlib.Path) -> None:
+    from magcla_ros.core.evaluate import run_trial, test_seeds
+    from magcla_ros.core.hand_env import HandEnv, is_success
+    from magcla_ros.core.policy import load_policy
+
+    episodes = 3
+    # A generous timeout: on a loaded machine a late agent would be (rightly) a malfunction.
+    plain = graph(GraphOptions(model=str(model), episodes=episodes, record=False,
+                               agent_timeout=5.0))
+    plain.wait_until(lambda: plain.launcher.exit_codes.get('sim') is not None, 150,
+                     'the fault-free run')
+    assert plain.launcher.exit_codes['sim'] == 0, plain.text()
+    got = plain.episodes()
+    seeds = test_seeds(episodes)
+    assert [e['seed'] for e in got] == seeds
+    policy, env = load_policy(model), HandEnv('block')
+    for episode, seed in zip(got, seeds):
+        trial = run_trial(policy, env, seed, (), 100, is_success, record=True)
+        assert episode['success'] == trial.success
+        assert episode['actions_sha256'] == hashlib.sha256(
+            trial.executed_actions.tobytes()).hexdigest(), f'seed {seed}'
+        assert episode['stale_agents'] == [] and episode['faults'] == 'none'
+    assert 'episode 3/3 seed' in plain.text()
+
+    # Faults: index disabled from the start (parameter) and thumb from step 30 (schedule).
+    faulty = graph(GraphOptions(model=str(model), episodes=2, record=False, faults='index',
+                                fault_schedule='30:thumb', agent_timeout=5.0))
+    faulty.wait_until(lambda: faulty.launcher.exit_codes.get('sim') is not None, 150,
+                      'the faulty run')
+    expected = replay_in_process(
+        model, seeds[:2],
+        lambda step: frozenset({'index', 'thumb'} if step >= 30 else {'index'}))
+    got = faulty.episodes()
+    assert [e['actions_sha256'] for e in got] == [e['actions_sha256'] for e in expected]
+    assert [e['success'] for e in got] == [e['success'] for e in expected]
+    assert {e['faults'] for e in got} == {'thumb,index'}
+    assert got[0]['actions_sha256'] != plain.episodes()[0]['actions_sha256']
+
+
+def test_dead_or_hung_agent_is_held_open_reported_stale_and_rejoins(
+        graph: Callable[[GraphOptions], Graph], model: pathlib.Path) -> None:
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+
+    from magcla_ros.core.hand import partition_from_model
+    from magcla_ros.nodes import conversions, topics
+
+    running = graph(GraphOptions(model=str(model), episodes=0, record=False,
+                                 agent_timeout=1.0))
+    listener = Listener(running.domain)
+    try:
+        listener.listen(DiagnosticArray, topics.DIAGNOSTICS, topics.COMMAND_QOS)
+        listener.listen(JointState, topics.effective_topic('index'), topics.STEP_QOS)
+        running.wait_until(lambda: len(running.episodes()) >= 1, 120, 'the first episode')
+
+        os.kill(running.pid('index'), signal.SIGKILL)
+        killed_at = len(running.episodes())
+        running.wait_until(lambda: len(running.episodes()) >= killed_at + 2, 120,
+                           'episodes without the index agent')
+        assert 'index' in running.episodes()[-1]['stale_agents'], running.text()
+        stale = [s for m in listener.got(topics.DIAGNOSTICS) for s in m.status
+                 if s.name == 'magcla/agent/index' and s.level == s.STALE]
+        assert stale and 'stale' in stale[-1].message
+        # While it is dead its finger is commanded open.
+        open_index = partition_from_model(conversions.load_hand_model('block')).open_action[
+            [2, 3, 4]].astype(np.float32)
+        last = listener.got(topics.effective_topic('index'))[-1]
+        assert np.array(last.position, dtype=np.float32).tolist() == open_index.tolist()
+
+        running.launcher.restart('index')
+        running.wait_until(lambda: 'agent index is back' in running.text(), 60,
+                           'the restarted agent to rejoin')
+        rejoined_at = len(running.episodes())
+        running.wait_until(lambda: len(running.episodes()) >= rejoined_at + 2, 120,
+                           'episodes after the restart')
+        # (Only index is checked: on a loaded machine another agent may be late once.)
+        assert 'index' not in running.episodes()[-1]['stale_agents']
+
+        # A hung agent (stopped, not dead) is the same malfunction; it resumes when continued.
+        os.kill(running.pid('ring'), signal.SIGSTOP)
+        hung_at = len(running.episodes())
+        running.wait_until(lambda: len(running.episodes()) >= hung_at + 2, 120,
+                           'episodes with a hung ring agent')
+        assert 'ring' in running.episodes()[-1]['stale_agents']
+        os.kill(running.pid('ring'), signal.SIGCONT)
+        running.wait_until(lambda: 'agent ring is back' in running.text(), 60,
+                           'the continued agent to rejoin')
+        resumed_at = len(running.episodes())
+        running.wait_until(lambda: len(running.episodes()) >= resumed_at + 2, 120,
+                           'episodes after SIGCONT')
+        assert 'ring' not in running.episodes()[-1]['stale_agents']
+        assert all(code is None for code in
+                   (running.launcher.children[n].process.poll() for n in ('sim', *FINGERS)))
+    finally:
+        listener.close()
+
+
+def test_dead_simulator_agents_wait_and_resume(
+        graph: Callable[[GraphOptions], Graph], model: pathlib.Path) -> None:
+    running = graph(GraphOptions(model=str(model), episodes=0, record=False,
+                                 agent_timeout=5.0))
+    running.wait_until(lambda: len(running.episodes()) >= 1, 120, 'the first episode')
+    os.kill(running.pid('sim'), signal.SIGKILL)
+    running.wait_until(lambda: running.launcher.exit_codes.get('sim') is not None, 10,
+                       'the simulator to die')
+    time.sleep(1.0)
+    assert all(running.launcher.children[f].process.poll() is None for f in FINGERS)
+    before = len(running.episodes())
+    running.launcher.restart('sim')
+    running.wait_until(lambda: len(running.episodes()) >= before + 2, 120,
+                       'episodes of the new simulator')
+    # The restarted simulator starts over at the test set's first seed; agents followed it.
+    new = running.episodes()[before:]
+    assert new[0]['seed'] == running.episodes()[0]['seed']
+    assert new[0]['actions_sha256'] == running.episodes()[0]['actions_sha256']
+    assert all(e['stale_agents'] == [] for e in new)
+
+
+def test_malformed_messages_are_rejected_and_faults_are_requested_by_cli(
+        graph: Callable[[GraphOptions], Graph], model: pathlib.Path,
+        tmp_path: pathlib.Path) -> None:
+    import math
+
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+
+    from magcla_ros.nodes import conversions, topics
+
+    running = graph(GraphOptions(model=str(model), episodes=0, record=True,
+                                 bag_dir=str(tmp_path / 'bags')))
+    listener = Listener(running.domain)
+    try:
+        listener.listen(DiagnosticStatus, topics.FAULT_STATE, topics.LATCHED_QOS)
+        listener.listen(DiagnosticArray, topics.EPISODE_STATUS, topics.STEP_QOS)
+        running.wait_until(lambda: len(running.episodes()) >= 1, 120, 'the first episode')
+        node = listener.node
+        bad_command = node.create_publisher(JointState, topics.command_topic('thumb'),
+                                            topics.COMMAND_QOS)
+        bad_state = node.create_publisher(JointState, topics.JOINT_STATES, topics.STEP_QOS)
+        faults = node.create_publisher(String, topics.FAULT_INPUT, topics.FAULT_INPUT_QOS)
+        names = ['A_THJ4', 'A_THJ3', 'A_THJ2', 'A_THJ1', 'A_THJ0']
+        tick = conversions.tick_of(10 ** 6, 0)
+        for message in (
+                JointState(name=names[:4], position=[0.0] * 4),
+                JointState(name=names, position=[0.0, math.nan, 0.0, 0.0, 0.0]),
+                JointState(name=names, position=[0.0, 5.0, 0.0, 0.0, 0.0]),
+                conversions.action_message(names, np.zeros(5), tick)):
+            bad_command.publish(message)
+        bad_state.publish(JointState(name=['robot0:WRJ1'], position=[math.inf]))
+        faults.publish(String(data='pinky'))
+        time.sleep(2.0)
+        text = running.text()
+        assert 'rejected command of thumb: command: names do not match' in text
+        assert "ignored /fault 'pinky'" in text
+        assert 'dropped' in text  # an agent refused the bad state
+
+        result = subprocess.run(
+            [sys.executable, '-m', 'magcla_ros.cli', 'fault', 'thumb',
+             '--domain-id', str(running.domain)],
+            env=running.env, capture_output=True, text=True, timeout=60)
+        assert result.returncode == 0, result.stdout + result.stderr
+
+        def thumb_in_status() -> bool:
+            statuses = listener.got(topics.EPISODE_STATUS)
+            return bool(statuses) and conversions.episode_status_values(
+                statuses[-1])['faults'] == 'thumb'
+
+        running.wait_until(thumb_in_status, 30, 'the thumb fault to apply')
+        assert listener.got(topics.FAULT_STATE)[-1].message == 'thumb'
+        refused = subprocess.run(
+            [sys.executable, '-m', 'magcla_ros.cli', 'fault', 'pinky',
+             '--domain-id', str(running.domain)],
+            env=running.env, capture_output=True, text=True, timeout=60)
+        assert refused.returncode == 2 and 'pinky' in refused.stderr
+        assert all(child.process.poll() is None for child in running.launcher.children.values())
+        # The recorder saw it all, bad messages included (a bag is a record, not a filter).
+        running.launcher.stop()
+        bags = list((tmp_path / 'bags').glob('magcla_block_*.mcap'))
+        assert len(bags) == 1
+        from magcla_ros.bag import reader
+
+        contents = reader.scan(bags[0])
+        assert contents.finalized
+        assert {c.topic for c in contents.channels.values()} >= {
+            topics.JOINT_STATES, topics.FAULT_INPUT, topics.FAULT_STATE, topics.MARKERS,
+            topics.command_topic('thumb'), topics.effective_topic('little'), topics.CLOCK}
+    finally:
+        listener.close()

@@ -1,0 +1,92 @@
+"""The N-1 chi-squared test against hand-computed values and the paper's Table II."""
+import math
+
+import pytest
+
+from magcla_ros.core import stats
+
+
+def test_statistic_and_p_match_a_hand_computed_table() -> None:
+    # [[91, 9], [82, 18]], N = 200: ad - bc = 1638 - 738 = 900;
+    # chi2_{N-1} = 900^2 * 199 / (100 * 100 * 173 * 27) = 161190000 / 46710000 = 3.45087...
+    chi2, p = stats.n_minus_1_chi_squared([[91, 9], [82, 18]])
+    assert chi2 == pytest.approx(161_190_000 / 46_710_000, rel=1e-12)
+    assert p == pytest.approx(math.erfc(math.sqrt(chi2 / 2)), rel=1e-12)
+    assert p == pytest.approx(0.063219, abs=1e-6)
+
+
+def test_n_minus_1_is_pearson_times_n_minus_1_over_n() -> None:
+    table = [[12, 5], [7, 14]]
+    a, b, c, d = 12, 5, 7, 14
+    n = a + b + c + d
+    pearson = (a * d - b * c) ** 2 * n / ((a + b) * (c + d) * (a + c) * (b + d))
+    chi2, _ = stats.n_minus_1_chi_squared(table)
+    assert chi2 == pytest.approx(pearson * (n - 1) / n, rel=1e-12)
+
+
+def test_one_dof_tail_at_known_quantiles() -> None:
+    # chi2(1) critical values: 3.841459 at 0.05, 6.634897 at 0.01, 10.827566 at 0.001.
+    assert stats.chi_squared_1dof_p(3.841459) == pytest.approx(0.05, abs=1e-6)
+    assert stats.chi_squared_1dof_p(6.634897) == pytest.approx(0.01, abs=1e-6)
+    assert stats.chi_squared_1dof_p(10.827566) == pytest.approx(0.001, abs=1e-7)
+    assert stats.chi_squared_1dof_p(0.0) == 1.0
+
+
+@pytest.mark.parametrize('sr_a, sr_b, printed', [
+    (0.91, 0.82, '6e-2'),   # block, MAGCLA+SHER vs MAGCLA+HER
+    (0.82, 0.76, '3e-1'),   # block, MAGCLA+HER vs DDPG+HER
+    (0.95, 0.87, '5e-2'),   # egg, MAGCLA+SHER vs MAGCLA+HER
+    (0.95, 0.76, '1e-4'),   # egg, MAGCLA+SHER vs MADDPG+SHER
+    (0.95, 0.83, '7e-3'),   # egg, MAGCLA+SHER vs DDPG+HER
+    (0.76, 0.83, '2e-1'),   # egg, MADDPG+SHER vs DDPG+HER
+])
+def test_generalizability_reproduces_table_ii(sr_a: float, sr_b: float, printed: str) -> None:
+    p = stats.generalizability_p(round(sr_a * 100), 100, round(sr_b * 100), 100)
+    assert stats.format_p(p) == printed
+
+
+@pytest.mark.parametrize('rd_a, rd_b, printed', [
+    (0.33, 0.48, '3e-2'),   # block, MAGCLA+SHER vs MADDPG+SHER
+    (0.33, 0.47, '4e-2'),   # block, MAGCLA+SHER vs DDPG+HER
+    (0.48, 0.47, '9e-1'),   # block, MADDPG+SHER vs DDPG+HER
+    (0.29, 0.62, '3e-6'),   # egg, MAGCLA+SHER vs MADDPG+SHER
+    (0.29, 0.56, '1e-4'),   # egg, MAGCLA+SHER vs DDPG+HER
+    (0.34, 0.62, '8e-5'),   # egg, MAGCLA+HER vs MADDPG+SHER
+    (0.34, 0.56, '2e-3'),   # egg, MAGCLA+HER vs DDPG+HER
+])
+def test_adaptability_on_average_rd_reproduces_table_ii(rd_a: float, rd_b: float,
+                                                        printed: str) -> None:
+    assert stats.format_p(stats.adaptability_p(rd_a, rd_b, 100)) == printed
+
+
+def test_test_is_symmetric_and_identical_proportions_give_p_one() -> None:
+    assert stats.generalizability_p(30, 100, 50, 100) == pytest.approx(
+        stats.generalizability_p(50, 100, 30, 100), rel=1e-15)
+    assert stats.generalizability_p(40, 100, 40, 100) == pytest.approx(1.0)
+
+
+def test_degenerate_tables_give_no_evidence() -> None:
+    assert stats.n_minus_1_chi_squared([[0, 100], [0, 100]]) == (0.0, 1.0)
+    assert stats.n_minus_1_chi_squared([[0, 0], [3, 4]]) == (0.0, 1.0)
+
+
+def test_proportion_table_clips_and_rounds() -> None:
+    assert stats.proportion_table(-0.05, 1.2, 100) == [[0, 100], [100, 0]]
+    assert stats.proportion_table(0.334, 0.476, 100) == [[33, 67], [48, 52]]
+
+
+def test_bad_input_is_refused() -> None:
+    with pytest.raises(ValueError):
+        stats.n_minus_1_chi_squared([[1, 2, 3], [4, 5, 6]])
+    with pytest.raises(ValueError):
+        stats.n_minus_1_chi_squared([[-1, 2], [3, 4]])
+    with pytest.raises(ValueError):
+        stats.success_table(101, 100, 5, 100)
+
+
+def test_format_p() -> None:
+    assert stats.format_p(0.0632) == '6e-2'
+    assert stats.format_p(0.8) == '8e-1'
+    assert stats.format_p(2.95e-6) == '3e-6'
+    assert stats.format_p(1.0) == '1e+0'
+    assert stats.format_p(0.0) == '0e+0'

@@ -1,0 +1,163 @@
+"""The training loop on the toy task: files it writes, checkpoints, exact resume."""
+import csv
+import pathlib
+import shutil
+
+import pytest
+import torch
+
+from magcla_ros.core import checkpoint
+from magcla_ros.core.checkpoint import CheckpointError
+from magcla_ros.core.policy import load_policy
+from magcla_ros.core.train_config import load_train_config
+from magcla_ros.core.trainer import CHECKPOINT_FILE, CSV_FIELDS, train
+
+# Small enough for seconds, big enough to wrap the replay ring (capacity 10 episodes, 6 stored
+# per epoch), so resuming must rebuild a ring that has overwritten its oldest episodes.
+TOY = {'task': 'toy', 'epochs': 4, 'cycles_per_epoch': 3, 'batches_per_cycle': 3,
+       'episodes_per_cycle': 2, 'validate_every': 2, 'validation_trials': 4,
+       'checkpoint_every': 1, 'buffer_transitions': 200, 'threads': 1}
+
+
+def toy_config(**overrides: object):
+    return load_train_config('smoke', {**TOY, **overrides})
+
+
+def read_csv(path: pathlib.Path) -> list[dict[str, str]]:
+    with open(path, newline='') as stream:
+        return list(csv.DictReader(stream))
+
+
+def learner_tensors(run_dir: pathlib.Path) -> dict[str, torch.Tensor]:
+    tensors, _ = checkpoint.load_tensors(run_dir / CHECKPOINT_FILE)
+    return tensors
+
+
+def test_smoke_run_writes_csv_tensorboard_checkpoint_and_export(tmp_path: pathlib.Path) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run_dir, model_dir = tmp_path / 'run', tmp_path / 'model'
+    result = train(toy_config(algo='magcla', replay='her'), run_dir, export_dir=model_dir,
+                   progress_bar=False)
+    rows = read_csv(run_dir / 'progress.csv')
+    assert [int(r['epoch']) for r in rows] == [1, 2, 3, 4]
+    assert tuple(rows[0]) == CSV_FIELDS
+    assert [int(r['env_steps']) for r in rows] == [120, 240, 360, 480]  # 3 x 2 x 20 per epoch
+    assert [int(r['updates']) for r in rows] == [9, 18, 27, 36]
+    assert [r['validation_success'] != '' for r in rows] == [False, True, False, True]
+    assert all(float(r['critic_loss']) >= 0 for r in rows)
+
+    events = EventAccumulator(str(run_dir / 'tb'))
+    events.Reload()
+    tags = set(events.Tags()['scalars'])
+    assert {'charts/train_success', 'losses/critic', 'losses/actor',
+            'eval/validation_success'} <= tags
+    assert [e.step for e in events.Scalars('eval/validation_success')] == [2, 4]
+
+    assert (run_dir / CHECKPOINT_FILE).exists()
+    assert (run_dir / 'run.json').exists()
+    assert result.epochs_completed == 4 and result.updates == 36 and result.env_steps == 480
+    policy = load_policy(model_dir, expect={'task': 'toy', 'agents': ['a', 'b', 'c']})
+    manifest = policy.manifest
+    assert manifest['replay'] == 'her' and manifest['algo'] == 'magcla'
+    assert manifest['training']['updates'] == 36 and manifest['training']['env_steps'] == 480
+    assert manifest['validation_success'] == pytest.approx(
+        float(rows[-1]['validation_success']))
+
+
+def test_resume_after_a_kill_reaches_the_same_result(tmp_path: pathlib.Path) -> None:
+    straight, resumed = tmp_path / 'straight', tmp_path / 'resumed'
+    train(toy_config(), straight, progress_bar=False)
+
+    # 'Killed' after epoch 2, then once more in epoch 3 after its replay chunk, CSV row and
+    # events were written but before its checkpoint was: epoch 2's is the last whole one.
+    train(toy_config(), resumed, progress_bar=False, stop_after_epoch=2)
+    later = tmp_path / 'later'
+    shutil.copytree(resumed, later)
+    train(toy_config(), later, resume=True, progress_bar=False, stop_after_epoch=3)
+    chunk3 = pathlib.Path('replay', 'rank0', '000003.safetensors')
+    shutil.copy(later / chunk3, resumed / chunk3)
+    shutil.copy(later / 'progress.csv', resumed / 'progress.csv')
+    (resumed / '.tmp-checkpoint.safetensors.half').write_bytes(b'half a checkpoint')
+    assert len(read_csv(resumed / 'progress.csv')) == 3
+
+    result = train(toy_config(), resumed, resume=True, progress_bar=False)
+    assert result.epochs_completed == 4
+
+    a, b = learner_tensors(straight), learner_tensors(resumed)
+    assert sorted(a) == sorted(b)
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+    rows_a, rows_b = read_csv(straight / 'progress.csv'), read_csv(resumed / 'progress.csv')
+    assert len(rows_b) == 4
+    for row_a, row_b in zip(rows_a, rows_b):
+        row_a.pop('wall_time_s'), row_b.pop('wall_time_s')
+        assert row_a == row_b
+
+
+def test_different_seeds_give_different_parameters(tmp_path: pathlib.Path) -> None:
+    train(toy_config(epochs=1), tmp_path / 's0', progress_bar=False)
+    train(toy_config(epochs=1, seed=1), tmp_path / 's1', progress_bar=False)
+    a, b = learner_tensors(tmp_path / 's0'), learner_tensors(tmp_path / 's1')
+    assert not torch.equal(a['learner.actor.0.weight'], b['learner.actor.0.weight'])
+
+
+def test_a_run_folder_is_not_overwritten_and_resume_refuses_a_changed_config(
+        tmp_path: pathlib.Path) -> None:
+    run_dir = tmp_path / 'run'
+    train(toy_config(epochs=1), run_dir, progress_bar=False)
+    with pytest.raises(CheckpointError, match='--resume'):
+        train(toy_config(epochs=1), run_dir, progress_bar=False)
+    with pytest.raises(CheckpointError, match='batch_size'):
+        train(toy_config(epochs=2, batch_size=8), run_dir, resume=True, progress_bar=False)
+    # More epochs is a legitimate change: the run continues.
+    assert train(toy_config(epochs=2), run_dir, resume=True,
+                 progress_bar=False).epochs_completed == 2
+
+
+def test_a_truncated_checkpoint_is_refused(tmp_path: pathlib.Path) -> None:
+    run_dir = tmp_path / 'run'
+    train(toy_config(epochs=1), run_dir, progress_bar=False)
+    data = (run_dir / CHECKPOINT_FILE).read_bytes()
+    (run_dir / CHECKPOINT_FILE).write_bytes(data[:len(data) // 2])
+    with pytest.raises(CheckpointError):
+        train(toy_config(epochs=2), run_dir, resume=True, progress_bar=False)
+
+
+def test_atomic_write_leaves_the_old_file_when_writing_fails(
+        tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    target = tmp_path / 'state.json'
+    checkpoint.atomic_write_text(target, 'old')
+
+    def failing_fsync(fd: int) -> None:
+        raise OSError('disk full')
+
+    monkeypatch.setattr(checkpoint.os, 'fsync', failing_fsync)
+    with pytest.raises(OSError, match='disk full'):
+        checkpoint.atomic_write_text(target, 'new')
+    assert target.read_text() == 'old'
+    assert [p.name for p in tmp_path.iterdir()] == ['state.json']
+
+
+def test_state_round_trip_keeps_types(tmp_path: pathlib.Path) -> None:
+    import numpy as np
+
+    model = torch.nn.Linear(3, 2)
+    optimizer = torch.optim.Adam(model.parameters())
+    model(torch.randn(4, 3)).sum().backward()
+    optimizer.step()
+    rng = np.random.default_rng(5)
+    state = {'optim': optimizer.state_dict(), 'rng': checkpoint.generator_state(rng),
+             'array': np.arange(4, dtype=np.int64), 'pair': (1, 'x'), 'none': None}
+    checkpoint.save_state(tmp_path / 's.safetensors', state)
+    loaded = checkpoint.load_state(tmp_path / 's.safetensors')
+    assert set(loaded['optim']['state']) == {0, 1}
+    assert loaded['pair'] == (1, 'x') and loaded['none'] is None
+    assert np.array_equal(loaded['array'], state['array'])
+    other = np.random.default_rng(0)
+    checkpoint.set_generator_state(other, loaded['rng'])
+    assert other.random() == rng.random()
+    restored = torch.optim.Adam(model.parameters())
+    restored.load_state_dict(loaded['optim'])
+    assert torch.equal(restored.state_dict()['state'][0]['exp_avg'],
+                       optimizer.state_dict()['state'][0]['exp_avg'])
