@@ -40,4 +40,4 @@ recorder_node:
 launch:
   ros__parameters:
     stop_timeout: 5.0       # s between SIGINT, SIGTERM and SIGKILL when stopping
-    model: models/magcla_block
+    model: models/block-magcla-sher   # the shipped MAGCLA+SHER block policy

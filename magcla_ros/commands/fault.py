@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
                 publisher.publish(String(data=text))
                 next_publish = now + 0.5
             executor.spin_once(timeout_sec=0.05)
-        print(f'fault request sent: {text} (active now: {confirmed[-1]})')
+        print(f'fault request sent: {text} (active now: {confirmed[-1]})', flush=True)
         node.destroy_node()
         return 0
     finally:

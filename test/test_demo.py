@@ -1,0 +1,41 @@
+"""`magcla demo` (the README's main command) runs both phases through the real graph."""
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+from test_graph import export_untrained_model
+
+
+@pytest.mark.slow
+def test_demo_runs_healthy_then_thumb_disabled_through_fault_topic(
+        tmp_path: pathlib.Path) -> None:
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from rclpy.serialization import deserialize_message
+
+    from magcla_ros.bag.reader import read_messages
+
+    def active_fault_sets(bag: pathlib.Path) -> set[str]:
+        return {deserialize_message(m.data, DiagnosticStatus).message
+                for m in read_messages(bag) if m.topic == '/faults/active'}
+
+    model = export_untrained_model(tmp_path / 'model')
+    bags = tmp_path / 'bags'
+    env = {k: v for k, v in os.environ.items() if k != 'ROS_DOMAIN_ID'}
+    magcla = pathlib.Path(sys.executable).with_name('magcla')
+    result = subprocess.run(
+        [str(magcla), 'demo', '--model', str(model), '--episodes', '1', '--bag-dir', str(bags)],
+        env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    out = result.stdout
+    assert '=== healthy ===' in out and '=== thumb disabled through /fault ===' in out
+    assert 'fault request sent: thumb' in out
+    summary = out.split('=== magcla demo: summary')[1]
+    assert 'healthy' in summary and 'success' in summary
+    recorded = sorted(bags.glob('*.mcap'))
+    assert len(recorded) == 2, recorded
+    # The bags show the latched fault state of each phase.
+    assert active_fault_sets(recorded[0]) == {'none'}
+    assert 'thumb' in active_fault_sets(recorded[1])
