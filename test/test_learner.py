@@ -226,14 +226,14 @@ def test_actor_loss_does_not_move_the_critics(hand: HandPartition) -> None:
 
 
 @pytest.mark.parametrize('network', ['stacked', 'loop'])
-def test_one_backward_pass_gives_each_loss_its_own_gradient(hand: HandPartition,
-                                                           network: str) -> None:
+def test_one_backward_pass_gives_each_loss_its_own_gradient(
+        hand: HandPartition, network: str) -> None:
     """update() sums the losses for one backward pass; the critics get the critic loss only."""
     learner = make_learner(hand, 'magcla', network=network)
     batch = random_batch(1)
     critic_losses, actor_losses, _ = learner._losses(batch)
-    critic_params, actor_params = list(learner.critic.parameters()), list(
-        learner.actor.parameters())
+    critic_params = list(learner.critic.parameters())
+    actor_params = list(learner.actor.parameters())
     expected = [*torch.autograd.grad(critic_losses.sum(), critic_params),
                 *torch.autograd.grad(actor_losses.sum(), actor_params)]
     learner.update(batch)
@@ -448,8 +448,8 @@ def test_bf16_update_runs_and_fp32_is_the_reference(hand: HandPartition) -> None
 
 
 @pytest.mark.parametrize('groups', [1, 6])
-def test_bf16_losses_and_gradients_agree_with_fp32_on_the_same_batch(hand: HandPartition,
-                                                                    groups: int) -> None:
+def test_bf16_losses_and_gradients_agree_with_fp32_on_the_same_batch(
+        hand: HandPartition, groups: int) -> None:
     """bf16 hidden layers change the losses by far less than one update does.
 
     Documented tolerance, hand-sized networks (3 x 256, batch 256): critic losses within 0.1 %

@@ -24,9 +24,12 @@ Losses are summed over agents: agent *i*'s parameters only receive the gradient 
 loss, unscaled.
 
 Precision: with ``precision`` bf16 (or 'auto' on an AMX CPU / bf16 GPU) the update's hidden
-layers run under ``torch.autocast`` in bf16 while the weights, Adam moments, normalizers, losses
-and every output layer stay fp32; measured on the 2-core AMX machine: 1.8-2.5x fp32 updates/s
-with 3 x 256 networks. :meth:`MultiAgentDDPG.act` always runs fp32.
+layers run in bf16: each network's hidden weights are cast once per update (the targets' once
+after each change of theirs), not once per op as autocast does, while the fp32 master weights,
+Adam moments, normalizers, losses and every output layer stay fp32. bf16 vs fp32 on one batch:
+critic losses within 0.1 %, actor losses within 1e-3 (test_learner). Measured on the loaded
+2-core AMX machine (bench/README.md): ~2x fp32 updates/s with 3 x 256 networks.
+:meth:`MultiAgentDDPG.act` always runs fp32.
 """
 from __future__ import annotations
 
