@@ -34,7 +34,7 @@ defaults:
   grad_clip: null
   precision: auto       # fp32 | bf16 | auto (bf16 with AMX or a bf16 GPU)
   device: cpu
-  threads: null
+  threads: 1           # torch threads; null = all cores (faster only on quiet cores)
 
 presets:
   # The paper's single-worker schedule.

@@ -20,6 +20,9 @@ COMMANDS: dict[str, str] = {
     'plot': 'plot',
     'launch': 'launch',
     'fault': 'fault',
+    'collect': 'collect',
+    'loop': 'loop',
+    'bag': 'bag',
 }
 
 

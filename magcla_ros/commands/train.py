@@ -3,10 +3,18 @@
 Under ``torchrun`` (``WORLD_SIZE`` set) every process runs this same command as one worker::
 
     torchrun --nproc_per_node 4 -m magcla_ros.core.trainer --task block --run-dir runs/b4
+
+From recorded bags (``docs/bags.md``): ``--bags 'bags/*.mcap'`` fills the replay buffer with the
+bags' whole episodes and trains on them alone (``--offline``, the default with ``--bags``: no env
+episodes; epochs are updates + validation in sim), or together with collected ones
+(``--online``). ``--resume`` re-reads the bags listed in run.json and refuses changed files.
 """
 from __future__ import annotations
 
 import argparse
+import json
+import pathlib
+import sys
 from typing import Any
 
 # Command-line flag -> TrainConfig field, for the common overrides.
@@ -55,6 +63,15 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     group.add_argument('--threads', type=int, help='torch intra-op threads')
     group.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                        help='any TrainConfig field (YAML value), repeatable')
+    data = parser.add_argument_group('recorded data (ROS 2 bags)')
+    data.add_argument('--bags', action='append', default=[], metavar='GLOB',
+                      help="bags, folders or glob patterns ('bags/*.mcap'), repeatable: their "
+                           'whole episodes fill the replay buffer first')
+    mode = data.add_mutually_exclusive_group()
+    mode.add_argument('--offline', dest='online', action='store_false', default=None,
+                      help='with --bags: train on the bags alone, no env episodes (default)')
+    mode.add_argument('--online', dest='online', action='store_true',
+                      help='with --bags: also collect episodes in the env into the same buffer')
     parser.add_argument('--env-threads', type=int,
                         help='threads stepping the hand envs (default: all CPUs)')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
@@ -79,6 +96,45 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
     return overrides
 
 
+def recorded_bags(patterns: list[str], run_dir: str, resume: bool
+                  ) -> list[pathlib.Path] | None:
+    """Return the bags to read: ``--bags``, or on resume the ones run.json lists; None: none.
+
+    On resume without ``--bags`` the run's own list is used, so the bags are re-read (their
+    sizes and hashes are checked against run.json by the trainer).
+    """
+    from magcla_ros.bag.episodes import expand_bag_paths
+
+    if patterns:
+        return expand_bag_paths(patterns)
+    run_file = pathlib.Path(run_dir) / 'run.json'
+    if resume and run_file.is_file():
+        recorded = json.loads(run_file.read_text()).get('recorded')
+        if recorded:
+            return [pathlib.Path(s['path']) for s in recorded['sources']]
+    return None
+
+
+def load_recorded(paths: list[pathlib.Path], task: str) -> Any:
+    """Read the bags into :class:`~magcla_ros.core.trainer.RecordedEpisodes`, print the report."""
+    from magcla_ros.bag.episodes import file_fingerprint, read_episodes
+    from magcla_ros.core.config import ConfigError
+    from magcla_ros.core.trainer import RecordedEpisodes
+
+    if not paths:
+        raise ConfigError('--bags matched no file')
+    batch, report = read_episodes(paths, task)
+    print(report.text(), file=sys.stderr)
+    sources = []
+    for path, bag in zip(paths, report.bags):
+        if bag.read_error:
+            raise ConfigError(f'bag {path}: {bag.read_error}')
+        sources.append({**file_fingerprint(path), 'episodes': len(bag.used)})
+    if batch.n_episodes == 0:
+        raise ConfigError('the bags hold no whole episode (see the report above)')
+    return RecordedEpisodes(batch, sources)
+
+
 def run(args: argparse.Namespace) -> int:
     """Train, print a one-line summary."""
     from magcla_ros.core.checkpoint import CheckpointError
@@ -88,9 +144,18 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         config = load_train_config(args.preset, overrides_from_args(args))
+        bags = recorded_bags(args.bags, args.run_dir, args.resume)
+        if bags is None and args.online is not None:
+            raise ConfigError('--online/--offline go with --bags')
+        recorded = load_recorded(bags, config.task) if bags is not None else None
+        collect = recorded is None or bool(args.online)
+        if args.resume and not args.bags and recorded is not None:
+            # Resuming from run.json's bag list: continue the run the way it was started.
+            saved = json.loads((pathlib.Path(args.run_dir) / 'run.json').read_text())
+            collect = bool(saved.get('collect', collect)) if args.online is None else collect
         result = train(config, args.run_dir, resume=args.resume, export_dir=args.export,
                        preset=args.preset, progress_bar=not args.no_progress,
-                       env_threads=args.env_threads)
+                       env_threads=args.env_threads, recorded=recorded, collect=collect)
     except (ConfigError, CheckpointError) as error:
         print(f'magcla train: {error}')
         return 2
@@ -98,8 +163,9 @@ def run(args: argparse.Namespace) -> int:
                   else f'{result.validation_success:.3f}')
     print(f'{result.run_dir}: {result.epochs_completed} epochs, {result.env_steps} env steps, '
           f'{result.updates} updates in {result.wall_time_s:.1f} s '
-          f'({result.env_steps_per_s:.0f} env steps/s while collecting, '
-          f'{result.updates_per_s:.1f} updates/s while updating); '
+          + (f'({result.env_steps_per_s:.0f} env steps/s while collecting, '
+             if result.steps_collected else '(offline: no env steps collected, ')
+          + f'{result.updates_per_s:.1f} updates/s while updating); '
           f'validation success {validation}'
           + (f'; exported {result.export_dir}' if result.export_dir else ''))
     return 0

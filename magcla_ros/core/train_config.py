@@ -91,9 +91,10 @@ class TrainConfig:
     AMX and on GPUs with bf16, fp32 elsewhere."""
     device: str = 'cpu'
     """Torch device of the learner: 'cpu', 'cuda' or 'cuda:N'."""
-    threads: int | None = None
-    """torch intra-op threads; None keeps torch's default. On cores shared with other work use
-    1: two OpenMP threads stalled at barriers made updates 5-15x slower here under load."""
+    threads: int | None = 1
+    """torch intra-op threads; None keeps torch's default (all cores). 1 by default: on cores
+    shared with anything else (the ROS graph, a second run, tests) two OpenMP threads stalled at
+    barriers made updates 5-15x slower here, against 1.7x faster on quiet cores."""
 
     @property
     def total_batch_size(self) -> int:

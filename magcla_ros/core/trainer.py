@@ -16,6 +16,15 @@ A run folder holds::
                                    episodes worker r added since the previous checkpoint, and
                                    its RNG states at that checkpoint (append-only chunks)
 
+Recorded episodes (``recorded``: episodes read from ROS 2 bags by
+:mod:`magcla_ros.bag.episodes`, which the caller does, so the core stays ROS-free) fill the replay
+buffer before the first cycle, and the normalizers are updated from them once. With
+``collect=False`` the cycles only sample and update (offline training); with ``collect=True``
+online episodes are added to the same buffer. The sampler relabels recorded episodes like
+collected ones (HER/SHER). run.json lists every recorded source with its size and SHA-256;
+recorded episodes are not copied into the replay chunks: a resumed run is given them again and
+refuses sources that changed.
+
 Resuming (``resume=True``) gives bit-identical results to an uninterrupted run with the same
 seed: the learner (networks, targets, Adam, normalizers), every RNG and the replay contents are
 restored, and no env state has to be: each cycle starts from fresh resets seeded by
@@ -62,6 +71,7 @@ from magcla_ros.core.checkpoint import (
     set_generator_state,
     unflatten_state,
 )
+from magcla_ros.core.config import ConfigError
 from magcla_ros.core.layout import ObservationLayout
 from magcla_ros.core.learner import configure_torch, MultiAgentDDPG
 from magcla_ros.core.replay import EpisodeBatch, EpisodeReplayBuffer, HindsightSampler
@@ -79,6 +89,34 @@ CSV_FIELDS = ('epoch', 'episodes', 'env_steps', 'updates', 'wall_time_s', 'train
 # Config fields a resumed run may change: how far to train, how often to log, where to run.
 RESUMABLE_CHANGES = ('epochs', 'validate_every', 'checkpoint_every', 'device', 'threads')
 AllReduce = Callable[[torch.Tensor], None]
+
+
+@dataclasses.dataclass
+class RecordedEpisodes:
+    """Episodes recorded elsewhere (ROS 2 bags) that fill the replay buffer first.
+
+    Attributes:
+        episodes: every recorded episode, float32 (each worker keeps every
+            ``world_size``-th one, starting at its rank).
+        sources: one entry per file they came from: ``path``, ``bytes``, ``sha256`` and
+            optionally ``episodes`` (how many it gave); written to run.json and compared on
+            resume.
+    """
+
+    episodes: EpisodeBatch
+    sources: list[dict[str, Any]]
+
+    def for_worker(self, rank: int, world_size: int) -> EpisodeBatch:
+        """Return this worker's share of the episodes."""
+        e = self.episodes
+        return EpisodeBatch(e.obs[rank::world_size], e.achieved_goal[rank::world_size],
+                            e.desired_goal[rank::world_size], e.actions[rank::world_size])
+
+    def manifest(self) -> dict[str, Any]:
+        """Describe the data for run.json: episode count and the sources."""
+        return {'episodes': self.episodes.n_episodes,
+                'sources': [{k: source[k] for k in ('path', 'bytes', 'sha256', 'episodes')
+                             if k in source} for source in self.sources]}
 
 
 # ------------------------------------------------------------------------ reproducibility
@@ -290,17 +328,24 @@ def _rng(seed: int, rank: int, purpose: int) -> np.random.Generator:
 EXPLORE_RNG, SAMPLE_RNG = 11, 12
 
 
-def _run_manifest(config: TrainConfig, preset: str | None, workers: Workers) -> dict[str, Any]:
+def _run_manifest(config: TrainConfig, preset: str | None, workers: Workers,
+                  recorded: RecordedEpisodes | None, collect: bool) -> dict[str, Any]:
     return {
         'task': config.task, 'algo': config.algo, 'replay': config.replay, 'seed': config.seed,
         'preset': preset, 'world_size': workers.world_size,
         'package_version': magcla_ros.__version__,
         'config': json.loads(json.dumps(dataclasses.asdict(config))),
+        'collect': collect,
+        'recorded': recorded.manifest() if recorded is not None else None,
     }
 
 
 def _check_resumable(saved: Mapping[str, Any], config: TrainConfig, workers: Workers,
-                     run_dir: pathlib.Path) -> None:
+                     run_dir: pathlib.Path, now_manifest: Mapping[str, Any]) -> None:
+    if saved.get('collect', True) != now_manifest['collect']:
+        raise CheckpointError(f'{run_dir}: the run was started with collect='
+                              f'{saved.get("collect", True)}; resume it the same way')
+    _check_same_sources(saved.get('recorded'), now_manifest['recorded'], run_dir)
     if saved.get('world_size') != workers.world_size:
         raise CheckpointError(f'{run_dir}: the run had {saved.get("world_size")} workers, '
                               f'this one has {workers.world_size}; resume with the same number')
@@ -309,6 +354,25 @@ def _check_resumable(saved: Mapping[str, Any], config: TrainConfig, workers: Wor
         if key not in RESUMABLE_CHANGES and now.get(key) != value:
             raise CheckpointError(f'{run_dir}: cannot resume with {key}={now.get(key)!r}, the '
                                   f'run was started with {key}={value!r}')
+
+
+def _check_same_sources(saved: Mapping[str, Any] | None, now: Mapping[str, Any] | None,
+                        run_dir: pathlib.Path) -> None:
+    """Refuse to resume with recorded data other than the run started with."""
+    def files(recorded: Mapping[str, Any] | None) -> list[tuple[str, int, str]]:
+        sources = (recorded or {}).get('sources', [])
+        return [(s['path'], int(s['bytes']), s['sha256']) for s in sources]
+
+    before, after = files(saved), files(now)
+    if before == after and (saved or {}).get('episodes') == (now or {}).get('episodes'):
+        return
+    changed = [path for path, size, digest in before
+               if (path, size, digest) not in after]
+    added = [path for path, _, _ in after if path not in {p for p, _, _ in before}]
+    raise CheckpointError(
+        f'{run_dir}: the recorded episodes differ from the ones the run started with '
+        f'(changed or missing: {changed or "none"}; new: {added or "none"}); resume with the '
+        'same bags, unchanged')
 
 
 def _chunk_path(run_dir: pathlib.Path, rank: int, epoch: int) -> pathlib.Path:
@@ -376,8 +440,13 @@ def _newest_episodes(buffer: EpisodeReplayBuffer, first: int, end: int
 
 def _restore_checkpoint(run_dir: pathlib.Path, workers: Workers, learner: MultiAgentDDPG,
                         buffer: EpisodeReplayBuffer, explore_rng: np.random.Generator,
-                        sample_rng: np.random.Generator) -> _Progress:
-    """Load the main checkpoint, rebuild this worker's ring from its chunks, restore RNGs."""
+                        sample_rng: np.random.Generator,
+                        recorded: EpisodeBatch | None) -> _Progress:
+    """Load the main checkpoint, rebuild this worker's ring from its chunks, restore RNGs.
+
+    ``recorded`` (this worker's recorded episodes) were stored first, as episodes
+    ``0..len-1``; they are stored again here instead of being read from chunks.
+    """
     tensors, meta = load_tensors(run_dir / CHECKPOINT_FILE)
     if not isinstance(meta, dict) or meta.get('format') != CHECKPOINT_FORMAT:
         raise CheckpointError(f'{run_dir / CHECKPOINT_FILE}: not a {CHECKPOINT_FORMAT} file')
@@ -386,6 +455,9 @@ def _restore_checkpoint(run_dir: pathlib.Path, workers: Workers, learner: MultiA
     epoch, stored = int(meta['epoch']), int(meta['episodes_stored'])
     # The ring after storing episodes 0..stored-1 holds episode e in slot e % capacity.
     covered = max(0, stored - buffer.capacity)
+    if recorded is not None:
+        buffer.store(recorded)
+        covered = max(covered, recorded.n_episodes)
     last_meta: dict[str, Any] | None = None
     last_tensors: dict[str, torch.Tensor] = {}
     for path in _chunks(run_dir, workers.rank):
@@ -460,12 +532,15 @@ def _format(value: float | None, digits: int = 6) -> str:
 def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = False,
           export_dir: str | os.PathLike[str] | None = None, preset: str | None = None,
           progress_bar: bool = True, stop_after_epoch: int | None = None,
-          env_threads: int | None = None) -> TrainResult:
+          env_threads: int | None = None, recorded: RecordedEpisodes | None = None,
+          collect: bool = True) -> TrainResult:
     """Train ``config`` into ``run_dir``; see the module docstring for the files and resume.
 
     ``stop_after_epoch`` ends the run after that epoch's checkpoint as if the process were
     killed there (no export): the resume tests use it. ``env_threads`` sets the hand envs'
-    stepping threads (default: all CPUs).
+    stepping threads (default: all CPUs). ``recorded`` fills the replay buffer before the
+    first cycle; ``collect=False`` trains on them alone (no env episodes, only updates and
+    validation).
     """
     run_dir = pathlib.Path(run_dir)
     workers = init_workers(config.device)
@@ -474,9 +549,16 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
     task = config.task
     horizon = evaluate.episode_steps(task)
 
-    # Envs, layout, learner, buffer, sampler.
-    n_episodes = config.total_episodes_per_cycle
-    env = evaluate.make_batched_env(task, n_episodes, env_threads)
+    if recorded is not None and recorded.episodes.n_episodes < workers.world_size:
+        raise ConfigError(f'{recorded.episodes.n_episodes} recorded episodes for '
+                          f'{workers.world_size} workers: every worker needs at least one')
+    if not collect and recorded is None:
+        raise ConfigError('training without collecting needs recorded episodes (bags)')
+    my_recorded = recorded.for_worker(workers.rank, workers.world_size) if recorded else None
+
+    # Envs, layout, learner, buffer, sampler (offline, the env only gives the dimensions).
+    n_episodes = config.total_episodes_per_cycle if collect else 0
+    env = evaluate.make_batched_env(task, max(1, n_episodes), env_threads)
     layout = ObservationLayout(env.partition, config.algo, env.obs_dim, env.goal_dim)
     torch.manual_seed(config.seed)
     learner = MultiAgentDDPG(layout, config, device=workers.device, horizon=horizon)
@@ -492,12 +574,13 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
     validation_env = None
 
     # The run folder: fresh, or resumed from its last checkpoint.
-    run_manifest = _run_manifest(config, preset, workers)
+    run_manifest = _run_manifest(config, preset, workers, recorded, collect)
     checkpoint_exists = (run_dir / CHECKPOINT_FILE).exists()
     if resume and checkpoint_exists:
         saved = json.loads((run_dir / RUN_FILE).read_text())
-        _check_resumable(saved, config, workers, run_dir)
-        state = _restore_checkpoint(run_dir, workers, learner, buffer, explore_rng, sample_rng)
+        _check_resumable(saved, config, workers, run_dir, run_manifest)
+        state = _restore_checkpoint(run_dir, workers, learner, buffer, explore_rng, sample_rng,
+                                    my_recorded)
     else:
         if checkpoint_exists and not resume:
             raise CheckpointError(f'{run_dir} already holds a run; pass --resume to continue '
@@ -515,6 +598,11 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
                 shutil.rmtree(run_dir / TENSORBOARD_DIR, ignore_errors=True)
             atomic_write_json(run_dir / RUN_FILE, run_manifest)
         workers.barrier()
+        if my_recorded is not None:
+            # Recorded episodes are episodes 0..n-1 of the ring; the chunks start after them.
+            buffer.store(my_recorded)
+            learner.update_normalizers(my_recorded, workers.all_reduce)
+            state.chunk_start = buffer.episodes_stored
 
     writer = None
     bar = None
@@ -530,7 +618,10 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
 
             bar = tqdm(total=config.epochs * config.cycles_per_epoch,
                        initial=state.epoch * config.cycles_per_epoch, unit='cycle',
-                       desc=f'{task} {config.algo}+{config.replay} s{config.seed}',
+                       desc=f'{task} {config.algo}+{config.replay} s{config.seed}'
+                       + ('' if recorded is None else
+                          f' +{recorded.episodes.n_episodes} recorded'
+                          + ('' if collect else ' offline')),
                        dynamic_ncols=True, file=sys.stderr)
 
     started = time.perf_counter()
@@ -543,19 +634,20 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
         for epoch in range(state.epoch, last_epoch):
             epoch_successes, losses = [], {}
             for cycle in range(config.cycles_per_epoch):
-                # Collect: fresh seeded resets, so no env state outlives a cycle.
                 tick = time.perf_counter()
-                seeds = evaluate.training_seeds(config.seed, workers.rank, epoch, cycle,
-                                                n_episodes)
-                episodes, success = collect_episodes(env, learner, seeds, horizon, True,
-                                                     explore_rng)
-                collect_time += time.perf_counter() - tick
-                steps_collected += n_episodes * horizon
-                # Store and normalize.
-                tick = time.perf_counter()
-                buffer.store(episodes)
-                learner.update_normalizers(episodes, workers.all_reduce)
-                epoch_successes.extend(success.tolist())
+                if collect:
+                    # Collect: fresh seeded resets, so no env state outlives a cycle.
+                    seeds = evaluate.training_seeds(config.seed, workers.rank, epoch, cycle,
+                                                    n_episodes)
+                    episodes, success = collect_episodes(env, learner, seeds, horizon, True,
+                                                         explore_rng)
+                    collect_time += time.perf_counter() - tick
+                    steps_collected += n_episodes * horizon
+                    # Store and normalize.
+                    tick = time.perf_counter()
+                    buffer.store(episodes)
+                    learner.update_normalizers(episodes, workers.all_reduce)
+                    epoch_successes.extend(success.tolist())
                 # Sample and update; the targets move once per cycle.
                 for _ in range(config.batches_per_cycle):
                     batch = sampler.sample(buffer, config.total_batch_size, sample_rng)
@@ -585,7 +677,8 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
                 validation = total / count
                 state.validation_success = validation
             train_total, train_count = workers.sum([sum(epoch_successes), len(epoch_successes)])
-            train_success = train_total / train_count
+            # Offline there are no training episodes, so no training success.
+            train_success = train_total / train_count if train_count else math.nan
             wall_time = state.wall_time_s + time.perf_counter() - started
 
             # Log (rank 0).
@@ -602,7 +695,11 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
                 }
                 _append_csv_row(run_dir / PROGRESS_FILE, row)
                 step = state.epoch
-                writer.add_scalar('charts/train_success', train_success, step)
+                if not math.isnan(train_success):
+                    writer.add_scalar('charts/train_success', train_success, step)
+                if recorded is not None:
+                    writer.add_scalar('charts/recorded_episodes', recorded.episodes.n_episodes,
+                                      step)
                 writer.add_scalar('charts/env_steps', state.env_steps, step)
                 writer.add_scalar('charts/updates', learner.n_updates, step)
                 writer.add_scalar('charts/wall_time_s', wall_time, step)
@@ -621,7 +718,8 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
                 if bar is not None:
                     bar.set_postfix(epoch=state.epoch, steps=state.env_steps,
                                     upd_s=f'{learner.n_updates / max(wall_time, 1e-9):.1f}',
-                                    train=f'{train_success:.2f}',
+                                    train='-' if math.isnan(train_success)
+                                    else f'{train_success:.2f}',
                                     val='-' if state.validation_success is None
                                     else f'{state.validation_success:.2f}')
 
@@ -655,6 +753,8 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
                 'updates': learner.n_updates, 'wall_time_s': round(wall_time, 3),
                 'workers': workers.world_size, 'emulated_workers': config.emulated_workers,
                 'batch_size': config.total_batch_size,
+                'collect': collect,
+                'recorded': recorded.manifest() if recorded is not None else None,
             },
         })
     workers.barrier()

@@ -1,0 +1,557 @@
+"""Turn recorded bags into training episodes: align each step's messages by tick, check them.
+
+A bag of the graph (``docs/graph.md``) holds, for every tick ``episode * 101 + step``, the
+state (``/hand/joint_states``, ``/object/odom``, ``/object/goal_pose``), the episode status
+and, for steps 0..99, what the hand executed per finger (``/agents/<finger>/effective``). From
+these this module rebuilds, per episode, exactly what the in-process trainer stores
+(:class:`~magcla_ros.core.replay.EpisodeBatch`):
+
+- ``obs`` (101, 61): joint positions and velocities, object velocity and pose, by
+  :mod:`magcla_ros.nodes.conversions` (the simulator's own mapping; quaternion w, x, y, z);
+- ``achieved_goal`` (101, 7): the object pose, ``obs[:, 54:61]``;
+- ``desired_goal`` (100, 7): the goal pose of steps 0..99 (it must not change in an episode);
+- ``actions`` (100, 20): the *effective* actions (after timeouts and faults) in model order.
+
+Reading never executes anything from the file: messages are decoded with
+``rclpy.serialization.deserialize_message`` into a fixed set of message classes chosen by topic
+(a type name in the bag never selects code), and only the topics above are decoded. Everything
+else is a *foreign* topic (counted, skipped) or a graph topic the episodes do not need.
+
+Nothing is dropped silently: an episode with a missing step, a message that fails validation,
+a changing goal or a conflicting duplicate is skipped whole, and the report says which episode
+and why; a file cut off by a killed recorder is read up to its last complete chunk. The
+simulator restarting inside one bag (ticks going back) starts a new *segment*, so its episodes
+never mix with the earlier run's.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import os
+import pathlib
+import re
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from magcla_ros.bag import reader
+from magcla_ros.core.hand import AGENT_NAMES, HandPartition, NO_FAULT
+from magcla_ros.core.replay import EpisodeBatch
+
+STATE_STEPS = 101
+"""States per episode: steps 0..100 (the last is the terminal state)."""
+ACTION_STEPS = STATE_STEPS - 1
+COMMAND_TOPIC = re.compile(r'^/agents/([A-Za-z0-9_]+)/command$')
+
+
+def file_fingerprint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Return ``{'path', 'bytes', 'sha256'}`` of a file (what run.json records per bag)."""
+    path = pathlib.Path(path)
+    digest = hashlib.sha256()
+    with open(path, 'rb') as stream:
+        for block in iter(lambda: stream.read(1 << 20), b''):
+            digest.update(block)
+    return {'path': str(path.resolve()), 'bytes': path.stat().st_size,
+            'sha256': digest.hexdigest()}
+
+
+def _ranges(values: Iterable[int]) -> str:
+    """``'3-7, 9'`` for [3, 4, 5, 6, 7, 9]."""
+    out: list[str] = []
+    items = sorted(set(values))
+    start = previous = None
+    for value in items + [None]:
+        if value is not None and previous is not None and value == previous + 1:
+            previous = value
+            continue
+        if start is not None:
+            out.append(str(start) if start == previous else f'{start}-{previous}')
+        start = previous = value
+    return ', '.join(out)
+
+
+# ------------------------------------------------------------------------------ per step
+
+@dataclasses.dataclass
+class _Step:
+    """Everything decoded for one tick of one segment."""
+
+    joints: np.ndarray | None = None       # obs[0:48]
+    object_state: np.ndarray | None = None  # obs[48:61]
+    goal: np.ndarray | None = None
+    status: dict[str, Any] | None = None
+    effective: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    commands: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    problems: list[str] = dataclasses.field(default_factory=list)
+
+
+@dataclasses.dataclass
+class EpisodeRecord:
+    """One episode found in a bag: where, what, and whether it became training data.
+
+    Attributes:
+        bag: the file.
+        segment: simulator run inside the bag (0; +1 each time the ticks went back).
+        episode: the episode number of the simulator (``tick // 101``).
+        seed: its env seed (from ``/episode/status``), None if no status was recorded.
+        success: ``success`` of the last recorded status (at step 100 for a whole episode).
+        steps_recorded: how many of the 101 states were recorded.
+        faults: per recorded state step, the fault set applied at that step (``'none'``,
+            ``'thumb'``, ``'index,middle'``), from ``/episode/status``.
+        stale_agents: per recorded state step, the agents held open for not answering.
+        skipped: why the episode is not training data; None if it is.
+    """
+
+    bag: str
+    segment: int
+    episode: int
+    seed: int | None
+    success: bool | None
+    steps_recorded: int
+    faults: dict[int, str]
+    stale_agents: dict[int, str]
+    successes: dict[int, bool] = dataclasses.field(default_factory=dict)
+    """Per recorded state step, ``success`` of ``/episode/status`` (goal reached now)."""
+    skipped: str | None = None
+    obs: np.ndarray | None = dataclasses.field(default=None, repr=False)
+    """(101, 61) float64 for a used episode."""
+    goal: np.ndarray | None = dataclasses.field(default=None, repr=False)
+    """(7,) float64 desired goal."""
+    actions: np.ndarray | None = dataclasses.field(default=None, repr=False)
+    """(100, 20) float64 executed actions (float32 values)."""
+    commands: dict[str, tuple[tuple[str, ...], np.ndarray]] = dataclasses.field(
+        default_factory=dict, repr=False)
+    """Agent -> (actuator names, (100, n) commands; NaN where none was recorded), if asked."""
+
+    @property
+    def used(self) -> bool:
+        """Whether the episode is training data."""
+        return self.skipped is None
+
+    @property
+    def label(self) -> str:
+        """``'episode 3'`` (``'segment 1 episode 3'`` after a simulator restart)."""
+        return (f'segment {self.segment} episode {self.episode}' if self.segment
+                else f'episode {self.episode}')
+
+    def fault_intervals(self) -> list[tuple[int, int, str]]:
+        """(first step, last step, fault set) runs of the fault timeline, faults only."""
+        out: list[tuple[int, int, str]] = []
+        for step in sorted(self.faults):
+            faults = self.faults[step]
+            if out and out[-1][2] == faults and out[-1][1] == step - 1:
+                out[-1] = (out[-1][0], step, faults)
+            else:
+                out.append((step, step, faults))
+        return [run for run in out if run[2] != NO_FAULT]
+
+
+@dataclasses.dataclass
+class BagReport:
+    """What reading one bag found, used and skipped."""
+
+    path: str
+    finalized: bool = False
+    profile: str = ''
+    messages: int = 0
+    topic_counts: dict[str, int] = dataclasses.field(default_factory=dict)
+    topic_types: dict[str, str] = dataclasses.field(default_factory=dict)
+    foreign_topics: dict[str, str] = dataclasses.field(default_factory=dict)
+    """Topic -> why it is not read (not a graph topic, or a graph topic of another type)."""
+    rejected: dict[str, int] = dataclasses.field(default_factory=dict)
+    """Topic -> messages that failed to decode or validate (their episodes are skipped)."""
+    first_errors: list[str] = dataclasses.field(default_factory=list)
+    read_error: str | None = None
+    """Why the file could not be read at all (then nothing of it is used)."""
+    segments: int = 0
+    first_log_ns: int | None = None
+    last_log_ns: int | None = None
+    episodes: list[EpisodeRecord] = dataclasses.field(default_factory=list)
+
+    @property
+    def used(self) -> list[EpisodeRecord]:
+        """Episodes that became training data."""
+        return [e for e in self.episodes if e.used]
+
+    @property
+    def skipped(self) -> list[EpisodeRecord]:
+        """Episodes left out, each with its reason."""
+        return [e for e in self.episodes if not e.used]
+
+    @property
+    def duration_s(self) -> float:
+        """Seconds between the first and last message (receive time)."""
+        if self.first_log_ns is None or self.last_log_ns is None:
+            return 0.0
+        return (self.last_log_ns - self.first_log_ns) / 1e9
+
+    def lines(self) -> list[str]:
+        """Describe the bag in a few human-readable lines."""
+        name = pathlib.Path(self.path).name
+        if self.read_error:
+            return [f'{name}: unreadable ({self.read_error}); nothing used']
+        state = 'finalized' if self.finalized else 'not finalized (cut off; read up to the ' \
+            'last complete chunk)'
+        out = [f'{name}: {self.messages} messages, {state}; {len(self.used)} episodes used, '
+               f'{len(self.skipped)} skipped']
+        if self.segments > 1:
+            out.append(f'  the simulator restarted inside the bag: {self.segments} segments')
+        for topic, why in sorted(self.foreign_topics.items()):
+            out.append(f'  skipped topic {topic} ({self.topic_counts.get(topic, 0)} messages): '
+                       f'{why}')
+        for topic, count in sorted(self.rejected.items()):
+            out.append(f'  rejected {count} messages of {topic}')
+        out.extend(f'  {error}' for error in self.first_errors)
+        for record in self.skipped:
+            out.append(f'  skipped {record.label} (seed {record.seed}): {record.skipped}')
+        return out
+
+
+@dataclasses.dataclass
+class EpisodesReport:
+    """What reading several bags gave: one :class:`BagReport` each."""
+
+    bags: list[BagReport] = dataclasses.field(default_factory=list)
+
+    @property
+    def used(self) -> list[EpisodeRecord]:
+        """Episodes that became training data, in the batch's order."""
+        return [e for bag in self.bags for e in bag.used]
+
+    @property
+    def skipped(self) -> list[EpisodeRecord]:
+        """Episodes left out."""
+        return [e for bag in self.bags for e in bag.skipped]
+
+    def text(self) -> str:
+        """Return a human-readable report: totals, then every bag."""
+        lines = [f'{len(self.bags)} bags: {len(self.used)} episodes used, '
+                 f'{len(self.skipped)} skipped']
+        for bag in self.bags:
+            lines.extend(bag.lines())
+        return '\n'.join(lines)
+
+
+# ------------------------------------------------------------------------------ decoding
+
+class _Decoder:
+    """Decodes the graph's topics with fixed message classes (never one named by the bag)."""
+
+    def __init__(self, partition: HandPartition, joint_names: Sequence[str],
+                 with_commands: bool) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseStamped
+        from nav_msgs.msg import Odometry
+        from sensor_msgs.msg import JointState
+
+        from magcla_ros.nodes import topics
+
+        self.partition = partition
+        self.joint_names = tuple(joint_names)
+        self.with_commands = with_commands
+        self.classes = {
+            topics.JOINT_STATES: JointState, topics.OBJECT_ODOM: Odometry,
+            topics.GOAL_POSE: PoseStamped, topics.EPISODE_STATUS: DiagnosticArray,
+        }
+        self.effective = {topics.effective_topic(f): f for f in AGENT_NAMES}
+        for topic in self.effective:
+            self.classes[topic] = JointState
+        # Every topic the graph publishes, with its type: anything else is foreign.
+        self.graph_types = {topic: type_name for topic, (type_name, _) in
+                            topics.graph_topics(AGENT_NAMES, AGENT_NAMES).items()}
+        self.joint_state_class = JointState
+
+    def expected_type(self, topic: str) -> str | None:
+        """Type name the graph publishes on ``topic`` (None: not a graph topic)."""
+        if COMMAND_TOPIC.match(topic):
+            return 'sensor_msgs/msg/JointState'
+        return self.graph_types.get(topic)
+
+    def wanted(self, topic: str) -> bool:
+        """Whether this topic's messages are decoded."""
+        return topic in self.classes or (self.with_commands and
+                                         COMMAND_TOPIC.match(topic) is not None)
+
+    def decode(self, topic: str, data: bytes) -> tuple[int, str, Any]:
+        """Return ``(tick, field, value)`` of one message; raises ValueError if bad."""
+        from rclpy.serialization import deserialize_message
+
+        from magcla_ros.nodes import conversions, topics
+
+        command = COMMAND_TOPIC.match(topic)
+        cls = self.joint_state_class if command else self.classes[topic]
+        try:
+            message = deserialize_message(data, cls)
+        except Exception as error:  # noqa: B902 - rmw errors have no common class
+            raise ValueError(f'cannot decode as {cls.__name__}: {error}') from None
+        if topic == topics.EPISODE_STATUS:
+            tick = conversions.stamp_to_tick(message.header.stamp)
+            return tick, 'status', conversions.episode_status_values(message)
+        tick = conversions.stamp_to_tick(message.header.stamp)
+        if topic == topics.JOINT_STATES:
+            return tick, 'joints', conversions.joints_from_message(message, self.joint_names)
+        if topic == topics.OBJECT_ODOM:
+            return tick, 'object_state', conversions.object_from_message(message)
+        if topic == topics.GOAL_POSE:
+            return tick, 'goal', conversions.goal_from_message(message)
+        if topic in self.effective:
+            finger = self.effective[topic]
+            actions, _ = conversions.actions_from_message(
+                message, self.partition.actuator_names_of(finger))
+            return tick, 'effective', (finger, actions)
+        agent = command.group(1)
+        return tick, 'command', (agent, tuple(message.name),
+                                 np.array(message.position, dtype=np.float64))
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, np.ndarray):
+        return bool(np.array_equal(a, b))
+    if isinstance(a, tuple):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def _store(step: _Step, field: str, value: Any, topic: str) -> None:
+    """Put a decoded value into its step; a different duplicate marks the step broken."""
+    if field in ('effective', 'command'):
+        key = value[0]
+        target = step.effective if field == 'effective' else step.commands
+        payload = value[1] if field == 'effective' else value[1:]
+        if key in target and not _same(target[key], payload):
+            step.problems.append(f'two different messages on {topic}')
+        target[key] = payload
+        return
+    old = getattr(step, field)
+    if old is not None and not _same(old, value):
+        step.problems.append(f'two different messages on {topic}')
+    setattr(step, field, value)
+
+
+# ------------------------------------------------------------------------------ one bag
+
+def read_bag(path: str | os.PathLike[str], partition: HandPartition | None = None,
+             joint_names: Sequence[str] | None = None, with_commands: bool = False,
+             task: str = 'block') -> BagReport:
+    """Read one bag: every episode with its arrays (if whole) or its reason to be skipped.
+
+    ``partition`` and ``joint_names`` default to the hand model of ``task`` (the same hand for
+    every task). ``with_commands`` also decodes the agents' commands (for plots).
+    """
+    if partition is None or joint_names is None:
+        partition, joint_names = hand_names(task)
+    decoder = _Decoder(partition, joint_names, with_commands)
+    report = BagReport(path=str(path))
+    steps: dict[tuple[int, int], _Step] = {}
+    segment_of: dict[str, int] = {}
+    last_tick: dict[str, int] = {}
+    contents = reader.BagContents()
+    try:
+        for message in reader.read_messages(path, contents):
+            _take(message, decoder, report, steps, segment_of, last_tick)
+    except (OSError, KeyError) as error:
+        # KeyError: a message of a channel the file never defined (a corrupt file).
+        report.read_error = f'{type(error).__name__}: {error}'
+        return report
+    except MemoryError:
+        # A corrupt record length (the mcap stream reader has no size limit here): what was
+        # read before it is intact and kept, the rest of the file is not readable.
+        report.first_errors.append('a corrupt record (absurd length) ends the readable part')
+    report.finalized = contents.finalized
+    report.profile = contents.profile
+    if contents.profile and contents.profile != 'ros2':
+        report.first_errors.append(f'header profile {contents.profile!r}, expected ros2')
+    report.segments = max(segment_of.values(), default=-1) + 1
+    report.episodes = _assemble(report, steps, partition, with_commands)
+    return report
+
+
+def _take(message: reader.BagMessage, decoder: _Decoder, report: BagReport,
+          steps: dict[tuple[int, int], _Step], segment_of: dict[str, int],
+          last_tick: dict[str, int]) -> None:
+    topic = message.topic
+    report.messages += 1
+    report.topic_counts[topic] = report.topic_counts.get(topic, 0) + 1
+    report.topic_types.setdefault(topic, message.type_name)
+    if report.first_log_ns is None:
+        report.first_log_ns = message.log_time_ns
+    report.last_log_ns = max(report.last_log_ns or 0, message.log_time_ns)
+    expected = decoder.expected_type(topic)
+    if expected is None:
+        report.foreign_topics.setdefault(topic, 'not a topic of the graph')
+        return
+    if message.type_name != expected:
+        report.foreign_topics.setdefault(
+            topic, f'type {message.type_name or "unknown"}, the graph publishes {expected}')
+        return
+    if not decoder.wanted(topic):
+        return
+    try:
+        tick, field, value = decoder.decode(topic, message.data)
+    except ValueError as error:  # MessageError is a ValueError
+        report.rejected[topic] = report.rejected.get(topic, 0) + 1
+        if len(report.first_errors) < 5:
+            report.first_errors.append(f'{topic} at {message.log_time_ns} ns: {error}')
+        return
+    # A topic's ticks only go back when a new simulator starts at tick 0.
+    segment = segment_of.setdefault(topic, 0)
+    if tick < last_tick.get(topic, -1):
+        segment += 1
+        segment_of[topic] = segment
+    last_tick[topic] = tick
+    _store(steps.setdefault((segment, tick), _Step()), field, value, topic)
+
+
+def _assemble(report: BagReport, steps: dict[tuple[int, int], _Step],
+              partition: HandPartition, with_commands: bool) -> list[EpisodeRecord]:
+    from magcla_ros.nodes.conversions import split_tick
+
+    by_episode: dict[tuple[int, int], dict[int, _Step]] = {}
+    for (segment, tick), step in steps.items():
+        episode, index = split_tick(tick)
+        by_episode.setdefault((segment, episode), {})[index] = step
+    records = []
+    last_key = max(by_episode, default=None)
+    for key in sorted(by_episode):
+        # A message that failed validation leaves its field empty: reported as missing.
+        record = _episode(report.path, key, by_episode[key], partition, with_commands)
+        if record.skipped and key == last_key and record.steps_recorded < STATE_STEPS:
+            record.skipped += ' (the bag ends here)'
+        records.append(record)
+    return records
+
+
+def _episode(path: str, key: tuple[int, int], steps: dict[int, _Step],
+             partition: HandPartition, with_commands: bool) -> EpisodeRecord:
+    segment, episode = key
+    statuses = {i: s.status for i, s in steps.items() if s.status is not None}
+    seeds = {v.get('seed') for v in statuses.values()}
+    last_status = statuses[max(statuses)] if statuses else None
+    record = EpisodeRecord(
+        bag=path, segment=segment, episode=episode,
+        seed=int(next(iter(seeds))) if len(seeds) == 1 and None not in seeds else None,
+        success=bool(last_status.get('success')) if last_status else None,
+        steps_recorded=sum(1 for s in steps.values() if s.joints is not None),
+        faults={i: str(v.get('faults', NO_FAULT)) for i, v in sorted(statuses.items())},
+        stale_agents={i: str(v.get('stale_agents', NO_FAULT))
+                      for i, v in sorted(statuses.items())},
+        successes={i: bool(v.get('success')) for i, v in sorted(statuses.items())})
+    problems = []
+    for field, what in (('joints', 'joint state'), ('object_state', 'object odometry'),
+                        ('goal', 'goal pose'), ('status', 'episode status')):
+        missing = [i for i in range(STATE_STEPS)
+                   if steps.get(i) is None or getattr(steps[i], field) is None]
+        if missing:
+            problems.append(f'no {what} at steps {_ranges(missing)}')
+    for finger in AGENT_NAMES:
+        missing = [i for i in range(ACTION_STEPS)
+                   if steps.get(i) is None or finger not in steps[i].effective]
+        if missing:
+            problems.append(f'no effective action of {finger} at steps {_ranges(missing)}')
+    broken = sorted({f'step {i}: {p}' for i, s in steps.items() for p in s.problems})
+    problems.extend(broken)
+    extra = sorted(i for i in steps if i >= STATE_STEPS)
+    if extra:
+        problems.append(f'steps beyond {STATE_STEPS - 1}: {_ranges(extra)}')
+    if len(seeds) > 1:
+        problems.append(f'the seed changes within the episode: {sorted(map(str, seeds))}')
+    if with_commands:
+        record.commands = _commands(steps)
+    if problems:
+        record.skipped = '; '.join(problems)
+        return record
+    goals = np.stack([steps[i].goal for i in range(STATE_STEPS)])
+    changed = np.flatnonzero(np.any(goals != goals[0], axis=1))
+    if changed.size:
+        record.skipped = f'the goal changes within the episode (first at step {changed[0]})'
+        return record
+    if not statuses[STATE_STEPS - 1].get('done', False):
+        record.skipped = 'the status of step 100 is not marked done'
+        return record
+    obs = np.stack([np.concatenate([steps[i].joints, steps[i].object_state])
+                    for i in range(STATE_STEPS)])
+    actions = np.zeros((ACTION_STEPS, partition.n_actuators), dtype=np.float64)
+    for i in range(ACTION_STEPS):
+        for finger, values in steps[i].effective.items():
+            actions[i, partition.actuators_of(finger)] = values
+    if not (np.isfinite(obs).all() and np.isfinite(actions).all()):
+        record.skipped = 'NaN or inf in the state or actions'
+        return record
+    record.obs, record.goal, record.actions = obs, goals[0], actions
+    return record
+
+
+def _commands(steps: dict[int, _Step]) -> dict[str, tuple[tuple[str, ...], np.ndarray]]:
+    out: dict[str, tuple[tuple[str, ...], np.ndarray]] = {}
+    agents = sorted({a for s in steps.values() for a in s.commands})
+    for agent in agents:
+        names = next(s.commands[agent][0] for s in steps.values() if agent in s.commands)
+        values = np.full((ACTION_STEPS, len(names)), np.nan)
+        for i, step in steps.items():
+            entry = step.commands.get(agent)
+            if entry is not None and i < ACTION_STEPS and entry[0] == names:
+                values[i] = entry[1]
+        out[agent] = (names, values)
+    return out
+
+
+# ------------------------------------------------------------------------------ many bags
+
+def hand_names(task: str = 'block') -> tuple[HandPartition, tuple[str, ...]]:
+    """Return the hand's partition and its 24 joint names in observation order."""
+    from magcla_ros.core.hand import partition_from_model
+    from magcla_ros.nodes.conversions import HandNames, load_hand_model
+
+    model = load_hand_model(task)
+    return partition_from_model(model), HandNames.from_model(model).joints
+
+
+def expand_bag_paths(patterns: Iterable[str]) -> list[pathlib.Path]:
+    """Expand files, folders (their ``*.mcap``) and glob patterns; sorted, each once."""
+    import glob
+
+    out: list[pathlib.Path] = []
+    for pattern in patterns:
+        path = pathlib.Path(pattern)
+        if path.is_dir():
+            matches = sorted(path.glob('*.mcap'))
+        elif any(c in pattern for c in '*?['):
+            matches = sorted(pathlib.Path(p) for p in glob.glob(pattern))
+        else:
+            matches = [path]
+        for match in matches:
+            if match not in out:
+                out.append(match)
+    return out
+
+
+def episode_batch(records: Sequence[EpisodeRecord], n_actuators: int = 20) -> EpisodeBatch:
+    """Stack used episodes into a float32 :class:`EpisodeBatch` (may hold 0 episodes)."""
+    from magcla_ros.nodes.conversions import GOAL_DIM, OBS_DIM
+
+    used = [r for r in records if r.used]
+    if not used:
+        return EpisodeBatch(np.zeros((0, STATE_STEPS, OBS_DIM)),
+                            np.zeros((0, STATE_STEPS, GOAL_DIM)),
+                            np.zeros((0, ACTION_STEPS, GOAL_DIM)),
+                            np.zeros((0, ACTION_STEPS, n_actuators)))
+    obs = np.stack([r.obs for r in used])
+    desired = np.stack([np.broadcast_to(r.goal, (ACTION_STEPS, GOAL_DIM)) for r in used])
+    return EpisodeBatch(obs, obs[:, :, OBS_DIM - GOAL_DIM:], desired,
+                        np.stack([r.actions for r in used]))
+
+
+def read_episodes(paths: Iterable[str | os.PathLike[str]], task: str = 'block'
+                  ) -> tuple[EpisodeBatch, EpisodesReport]:
+    """Read bags into one :class:`EpisodeBatch` of every whole episode, and the report.
+
+    Bags are read in the order given; a file that cannot be read is reported, not raised.
+    """
+    partition, joint_names = hand_names(task)
+    report = EpisodesReport()
+    for path in paths:
+        if not pathlib.Path(path).is_file():
+            report.bags.append(BagReport(path=str(path), read_error='no such file'))
+            continue
+        report.bags.append(read_bag(path, partition, joint_names))
+    return episode_batch(report.used, partition.n_actuators), report

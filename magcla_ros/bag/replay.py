@@ -1,0 +1,133 @@
+"""Publish a recorded bag again, at its recorded timing, for Foxglove, RViz or analysis nodes.
+
+Every message goes out as the CDR bytes the recorder stored (rclpy publishes raw bytes), on a
+publisher whose QoS is the channel's recorded ``offered_qos_profiles`` (reliability, durability,
+history, depth), so a transient-local topic is latched again. Timing follows the receive times
+(``log_time``) divided by ``rate``.
+
+Nothing from the file is executed: a topic's type name only selects a message class when it is
+a well-formed ``pkg/msg/Type`` whose ``.msg`` definition is installed (an interface package);
+any other topic is skipped and reported.
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import os
+import re
+import time
+from typing import Any, Callable, Iterable
+
+import yaml
+
+from magcla_ros.bag import msgdefs, reader
+
+TYPE_NAME = re.compile(r'^([a-z][a-z0-9_]*)/msg/([A-Z][A-Za-z0-9]*)$')
+
+
+@dataclasses.dataclass
+class ReplayResult:
+    """What a replay published and skipped."""
+
+    published: dict[str, int] = dataclasses.field(default_factory=dict)
+    skipped_topics: dict[str, str] = dataclasses.field(default_factory=dict)
+    wall_time_s: float = 0.0
+
+
+def message_class(type_name: str) -> Any:
+    """Return the message class of an installed interface type; ``LookupError`` otherwise."""
+    match = TYPE_NAME.match(type_name)
+    if not match:
+        raise LookupError(f'{type_name!r} is not a pkg/msg/Type name')
+    package, name = match.groups()
+    msgdefs.msg_text(type_name)  # raises unless share/<package>/msg/<name>.msg is installed
+    module = importlib.import_module(f'{package}.msg')
+    cls = getattr(module, name, None)
+    if cls is None:
+        raise LookupError(f'{package}.msg has no {name}')
+    return cls
+
+
+def qos_from_metadata(text: str) -> Any:
+    """Build an rclpy ``QoSProfile`` from a channel's ``offered_qos_profiles`` YAML."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    profiles = yaml.safe_load(text or '') or []
+    offered = profiles[0] if isinstance(profiles, list) and profiles else {}
+    if not isinstance(offered, dict):
+        offered = {}
+    reliability = {'best_effort': ReliabilityPolicy.BEST_EFFORT}.get(
+        str(offered.get('reliability', '')).lower(), ReliabilityPolicy.RELIABLE)
+    durability = {'transient_local': DurabilityPolicy.TRANSIENT_LOCAL}.get(
+        str(offered.get('durability', '')).lower(), DurabilityPolicy.VOLATILE)
+    history = {'keep_all': HistoryPolicy.KEEP_ALL}.get(
+        str(offered.get('history', '')).lower(), HistoryPolicy.KEEP_LAST)
+    depth = offered.get('depth', 10)
+    depth = int(depth) if isinstance(depth, int) and 0 < depth < 100000 else 10
+    return QoSProfile(history=history, depth=depth, reliability=reliability,
+                      durability=durability)
+
+
+def replay(path: str | os.PathLike[str], rate: float = 1.0, domain_id: int | None = None,
+           topics: Iterable[str] | None = None, discovery_wait_s: float = 1.0,
+           linger_s: float = 1.0, say: Callable[[str], None] = print,
+           wait_for_subscribers: bool = False) -> ReplayResult:
+    """Publish the bag's messages (or those of ``topics``) at ``rate`` x recorded speed.
+
+    Publishing starts ``discovery_wait_s`` after the publishers are created, or, with
+    ``wait_for_subscribers``, as soon as every topic has a subscriber (at most that long).
+    """
+    import rclpy
+    from rclpy.context import Context
+
+    if rate <= 0:
+        raise ValueError(f'rate must be positive, got {rate}')
+    wanted = set(topics) if topics else None
+    context = Context()
+    kwargs = {'domain_id': domain_id} if domain_id is not None else {}
+    rclpy.init(context=context, **kwargs)
+    result = ReplayResult()
+    try:
+        node = rclpy.create_node('magcla_bag_replay', context=context)
+        # All publishers first, then one discovery wait: no topic's first messages are lost.
+        publishers: dict[str, Any] = {}
+        contents = reader.scan(path)
+        for channel in sorted(contents.channels.values(), key=lambda c: c.id):
+            topic = channel.topic
+            if (wanted is not None and topic not in wanted) or topic in publishers:
+                continue
+            schema = contents.schemas.get(channel.schema_id)
+            type_name = schema.name if schema is not None else ''
+            try:
+                cls = message_class(type_name)
+            except (LookupError, ImportError) as error:
+                result.skipped_topics[topic] = str(error)
+                say(f'skipping {topic}: {error}')
+                continue
+            publishers[topic] = node.create_publisher(
+                cls, topic, qos_from_metadata(channel.metadata.get('offered_qos_profiles')))
+        deadline = time.monotonic() + discovery_wait_s
+        while time.monotonic() < deadline:
+            if wait_for_subscribers and all(p.get_subscription_count() > 0
+                                            for p in publishers.values()):
+                break
+            time.sleep(0.05)
+        started = time.monotonic()
+        first_log = None
+        for message in reader.read_messages(path):
+            publisher = publishers.get(message.topic)
+            if publisher is None:
+                continue
+            if first_log is None:
+                first_log = message.log_time_ns
+            delay = started + (message.log_time_ns - first_log) / 1e9 / rate - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            publisher.publish(bytes(message.data))
+            result.published[message.topic] = result.published.get(message.topic, 0) + 1
+        time.sleep(linger_s)  # reliable writers hand out their last samples
+        result.wall_time_s = time.monotonic() - started
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+    return result

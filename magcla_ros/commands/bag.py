@@ -1,0 +1,116 @@
+"""``magcla bag info|report|replay``: look at a recorded bag, plot it, or publish it again.
+
+- ``info BAG``: topics (count, type), duration, whether the file is finalized, episodes (whole
+  and skipped, with the reason), successes, faults and stale agents per episode.
+- ``report BAG [--out DIR] [--episode N ...]``: one PNG per episode (object x, y, z; rotation
+  about Z and its speed; every agent's commands; fault shading, success marks) and a markdown
+  summary (:mod:`magcla_ros.bag.report`).
+- ``replay BAG [--rate 2.0] [--domain-id N] [--topic T ...]``: publish the recorded messages
+  at their recorded timing (:mod:`magcla_ros.bag.replay`).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import sys
+from typing import Any
+
+
+def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
+    """Register ``magcla bag`` and its subcommands."""
+    parser = subparsers.add_parser(
+        name, help='inspect, plot or replay a recorded bag',
+        description='Look at a bag of the graph: info, report (PNG plots + markdown), replay.')
+    actions = parser.add_subparsers(dest='bag_command', metavar='ACTION')
+    actions.required = True
+    info = actions.add_parser('info', help='topics, counts, duration, episodes, faults')
+    info.add_argument('bag')
+    info.add_argument('--task', default='block', help='hand task (joint and actuator names)')
+    info.set_defaults(run=run_info)
+    report = actions.add_parser('report', help='PNG plots per episode and a markdown summary')
+    report.add_argument('bag')
+    report.add_argument('--out', help='output folder (default: <bag folder>/<bag name>_report)')
+    report.add_argument('--episode', type=int, action='append',
+                        help='plot only this episode number (repeatable; default: all)')
+    report.add_argument('--task', default='block', help='hand task (joint and actuator names)')
+    report.set_defaults(run=run_report)
+    replay = actions.add_parser('replay', help='publish the recorded topics again')
+    replay.add_argument('bag')
+    replay.add_argument('--rate', type=float, default=1.0,
+                        help='speed factor: 2.0 plays twice as fast')
+    replay.add_argument('--domain-id', type=int,
+                        help='ROS_DOMAIN_ID to publish on (default: $ROS_DOMAIN_ID or 0)')
+    replay.add_argument('--topic', action='append', help='replay only this topic (repeatable)')
+    replay.add_argument('--wait', type=float, default=1.0,
+                        help='seconds to wait for subscribers before publishing')
+    replay.add_argument('--wait-for-subscribers', action='store_true',
+                        help='start as soon as every topic has a subscriber (at most --wait)')
+    replay.set_defaults(run=run_replay)
+    return parser
+
+
+def _missing(bag: str) -> int | None:
+    if not pathlib.Path(bag).is_file():
+        print(f'magcla bag: no such file: {bag}', file=sys.stderr)
+        return 2
+    return None
+
+
+def run_info(args: argparse.Namespace) -> int:
+    """Print what the bag holds."""
+    from magcla_ros.bag.episodes import read_bag
+    from magcla_ros.bag.report import info_text
+
+    code = _missing(args.bag)
+    if code is not None:
+        return code
+    report = read_bag(args.bag, task=args.task)
+    if report.read_error:
+        print(f'magcla bag: {args.bag}: {report.read_error}', file=sys.stderr)
+        return 1
+    print(info_text(report))
+    return 0
+
+
+def run_report(args: argparse.Namespace) -> int:
+    """Write the plots and the summary."""
+    from magcla_ros.bag.report import write_report
+
+    code = _missing(args.bag)
+    if code is not None:
+        return code
+    bag = pathlib.Path(args.bag)
+    out = pathlib.Path(args.out) if args.out else bag.parent / f'{bag.stem}_report'
+    markdown, images = write_report(bag, out, args.episode, args.task)
+    print(markdown.read_text(), end='')
+    print(f'magcla bag report: wrote {markdown} and {len(images)} plots to {out}')
+    return 0
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    """Publish the bag again."""
+    from magcla_ros.bag.replay import replay
+
+    code = _missing(args.bag)
+    if code is not None:
+        return code
+    if args.rate <= 0:
+        print('magcla bag replay: --rate must be positive', file=sys.stderr)
+        return 2
+    domain = args.domain_id
+    if domain is None and os.environ.get('ROS_DOMAIN_ID'):
+        domain = int(os.environ['ROS_DOMAIN_ID'])
+    print(f'magcla bag replay: {args.bag} at {args.rate}x on ROS_DOMAIN_ID={domain or 0}')
+    try:
+        result = replay(args.bag, rate=args.rate, domain_id=domain, topics=args.topic,
+                        discovery_wait_s=args.wait,
+                        wait_for_subscribers=args.wait_for_subscribers)
+    except KeyboardInterrupt:
+        print('magcla bag replay: interrupted', file=sys.stderr)
+        return 130
+    total = sum(result.published.values())
+    print(f'published {total} messages on {len(result.published)} topics in '
+          f'{result.wall_time_s:.1f} s' + (f'; skipped {sorted(result.skipped_topics)}'
+                                           if result.skipped_topics else ''))
+    return 0
