@@ -36,6 +36,12 @@ def test_demo_runs_healthy_then_thumb_disabled_through_fault_topic(
     assert 'healthy' in summary and 'success' in summary
     recorded = sorted(bags.glob('*.mcap'))
     assert len(recorded) == 2, recorded
+    for bag in recorded:
+        report = bags / f'{bag.stem}_report' / f'{bag.stem}_report.md'
+        assert report.is_file() and str(report) in summary
+        assert list(report.parent.glob('*.png')), 'the bag report has no plot'
+    assert 'thumb' in (bags / f'{recorded[1].stem}_report'
+                       / f'{recorded[1].stem}_report.md').read_text()
     # The bags show the latched fault state of each phase.
     assert active_fault_sets(recorded[0]) == {'none'}
     assert 'thumb' in active_fault_sets(recorded[1])

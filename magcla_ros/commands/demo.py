@@ -8,8 +8,9 @@ shipped MAGCLA+SHER ``block`` policy and runs the same test-set episodes twice:
    request is published on ``/fault`` and confirmed on ``/faults/active``, and only then do
    the agents and the simulator start, so every episode of this phase runs without the thumb.
 
-Each phase is recorded to its own MCAP bag under ``bags/``; the success rates, the
-performance reduction rd = 1 - sr_fault / sr and the bag paths are printed at the end.
+Each phase is recorded to its own MCAP bag under ``bags/`` and gets a bag report (plots in
+the spirit of the paper's Fig. 7 and a markdown summary, ``magcla bag report``); the success
+rates, the performance reduction rd = 1 - sr_fault / sr and the paths are printed at the end.
 """
 from __future__ import annotations
 
@@ -79,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
     """Run both phases and print the comparison."""
     from magcla_ros.commands.launch import (GraphOptions, graph_specs, node_parameters,
                                             print_summary, read_results)
+    from magcla_ros.bag.report import write_report
     from magcla_ros.core.config import ConfigError, load_yaml
     from magcla_ros.core.policy import PolicyError
     from magcla_ros.launcher import free_domain_id, graph_environment
@@ -101,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
     env = graph_environment(domain)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     phases = (('healthy', None), (f'{args.fault} disabled through /fault', args.fault))
-    results: list[tuple[str, list[dict[str, Any]], list[pathlib.Path]]] = []
+    results: list[tuple[str, list[dict[str, Any]], list[pathlib.Path], list[pathlib.Path]]] = []
     started = time.monotonic()
     try:
         with tempfile.TemporaryDirectory(prefix='magcla-demo-') as scratch:
@@ -126,7 +128,10 @@ def run(args: argparse.Namespace) -> int:
                 if code != 0:
                     print(f'magcla demo: the simulator of phase {label!r} failed', file=sys.stderr)
                     return 1
-                results.append((label, episodes, _new_bags(bag_dir, before)))
+                bags = _new_bags(bag_dir, before)
+                reports = [write_report(bag, bag.parent / f'{bag.stem}_report', None,
+                                        about['task'])[0] for bag in bags]
+                results.append((label, episodes, bags, reports))
     except KeyboardInterrupt:
         print('magcla demo: interrupted', file=sys.stderr)
         return 130
@@ -135,12 +140,13 @@ def run(args: argparse.Namespace) -> int:
 
     print(f'\n=== magcla demo: summary ({time.monotonic() - started:.0f} s) ===')
     rates = []
-    for label, episodes, bags in results:
+    for label, episodes, bags, reports in results:
         successes = sum(bool(e['success']) for e in episodes)
         rate = successes / len(episodes) if episodes else 0.0
         rates.append(rate)
-        print(f'{label:<32} success {successes}/{len(episodes)} ({100 * rate:.0f}%)  bag: '
-              f'{", ".join(str(b) for b in bags) or "none"}')
+        print(f'{label:<32} success {successes}/{len(episodes)} ({100 * rate:.0f}%)')
+        print(f'{"":<32} bag: {", ".join(str(b) for b in bags) or "none"}')
+        print(f'{"":<32} report: {", ".join(str(r) for r in reports) or "none"}')
     if rates[0] > 0:
         print(f'performance reduction rd = 1 - sr_fault / sr = {1 - rates[1] / rates[0]:.2f}')
     else:
