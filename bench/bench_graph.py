@@ -16,6 +16,7 @@ import datetime
 import io
 import json
 import math
+import os
 import pathlib
 import shlex
 import sys
@@ -27,7 +28,7 @@ from magcla_ros.launcher import free_domain_id, graph_environment, Launcher
 
 
 def export_untrained_model(directory: pathlib.Path) -> pathlib.Path:
-    """A randomly initialized MAGCLA learner, exported."""
+    """Export a randomly initialized MAGCLA learner to ``directory``."""
     from magcla_ros.core.hand import partition_from_model
     from magcla_ros.core.layout import ObservationLayout
     from magcla_ros.core.learner import MultiAgentDDPG
@@ -38,6 +39,11 @@ def export_untrained_model(directory: pathlib.Path) -> pathlib.Path:
     layout = ObservationLayout(partition_from_model(load_hand_model('block')), 'magcla', 61, 7)
     learner = MultiAgentDDPG(layout, load_train_config('paper', {'seed': 0}), device='cpu')
     return export_policy(learner, directory, {'task': 'block', 'replay': 'sher'})
+
+
+def _load() -> str:
+    """Return the 1, 5 and 15 minute load averages (the machine is shared: say how busy)."""
+    return ', '.join(f'{value:.2f}' for value in os.getloadavg())
 
 
 def run_graph(options: GraphOptions, scratch: pathlib.Path, verbose: bool) -> dict:
@@ -61,6 +67,7 @@ def run_graph(options: GraphOptions, scratch: pathlib.Path, verbose: bool) -> di
 
 
 def main() -> int:
+    """Run the benchmarks the arguments ask for and print their results."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--model', help='exported model (default: an untrained one)')
     parser.add_argument('--lockstep-episodes', type=int, default=10)
@@ -75,6 +82,7 @@ def main() -> int:
     args = parser.parse_args()
     print(f'date: {datetime.datetime.now().isoformat(timespec="seconds")}')
     print(f'command: {" ".join(shlex.quote(a) for a in [sys.executable, *sys.argv])}')
+    print(f'load average before: {_load()}')
     with tempfile.TemporaryDirectory(prefix='bench-graph-') as scratch_dir:
         scratch = pathlib.Path(scratch_dir)
         model = args.model or str(export_untrained_model(scratch / 'model'))
@@ -99,6 +107,7 @@ def main() -> int:
                   f'ms, max {summary["period_ms_max"]:.3f} ms; {summary["late_steps"]} late '
                   f'steps (> {summary["late_threshold_ms"]:.1f} ms after the deadline); '
                   f'agent timeouts {sum(summary["timeouts"].values())}')
+        print(f'load average after: {_load()}')
         print(json.dumps(report, indent=2))
     return 0
 

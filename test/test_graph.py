@@ -224,6 +224,7 @@ def test_dead_or_hung_agent_is_held_open_reported_stale_and_rejoins(
     try:
         listener.listen(DiagnosticArray, topics.DIAGNOSTICS, topics.COMMAND_QOS)
         listener.listen(JointState, topics.effective_topic('index'), topics.STEP_QOS)
+        listener.listen(JointState, topics.EFFECTIVE, topics.STEP_QOS)
         running.wait_until(lambda: len(running.episodes()) >= 1, 120, 'the first episode')
 
         os.kill(running.pid('index'), signal.SIGKILL)
@@ -235,10 +236,21 @@ def test_dead_or_hung_agent_is_held_open_reported_stale_and_rejoins(
                  if s.name == 'magcla/agent/index' and s.level == s.STALE]
         assert stale and 'stale' in stale[-1].message
         # While it is dead its finger is commanded open.
-        open_index = partition_from_model(conversions.load_hand_model('block')).open_action[
-            [2, 3, 4]].astype(np.float32)
+        partition = partition_from_model(conversions.load_hand_model('block'))
+        open_index = partition.open_action[[2, 3, 4]].astype(np.float32)
         last = listener.got(topics.effective_topic('index'))[-1]
         assert np.array(last.position, dtype=np.float32).tolist() == open_index.tolist()
+        # The agents' combined topic carries the same executed action, all actuators named.
+        tick = conversions.stamp_to_tick(last.header.stamp)
+
+        def combined() -> list[Any]:
+            return [m for m in listener.got(topics.EFFECTIVE)
+                    if conversions.stamp_to_tick(m.header.stamp) == tick]
+        running.wait_until(lambda: bool(combined()), 10, 'the combined effective action')
+        whole = combined()[-1]
+        assert tuple(whole.name) == partition.actuator_names
+        assert [whole.position[i] for i in partition.actuators_of('index')] == list(
+            last.position)
 
         running.launcher.restart('index')
         running.wait_until(lambda: 'agent index is back' in running.text(), 60,

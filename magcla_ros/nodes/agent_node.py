@@ -3,7 +3,8 @@
 ``agent_node --ros-args -p finger:=thumb -p model:=models/<name>`` loads only the thumb's
 actor (``load_agent_policy``). For each step it collects the state (``/hand/joint_states``,
 ``/object/odom``, ``/object/goal_pose``) and, for MAGCLA, the effective actions of itself and
-its neighbours at the previous step (``/agents/<finger>/effective``, zeros at step 0), runs the
+its neighbours at the previous step (from ``/agents/effective``, all actuators in one message;
+zeros at step 0), runs the
 actor and publishes ``/agents/<finger>/command``: its actuators' normalized actions, stamped
 with the step it answers. ``finger:=all`` runs a single-policy model (DDPG) in one node.
 
@@ -31,7 +32,7 @@ from sensor_msgs.msg import JointState
 from magcla_ros.core.hand import partition_from_model
 from magcla_ros.core.hand_env import EPISODE_STEPS
 from magcla_ros.core.policy import load_agent_policy, PolicyError
-from magcla_ros.nodes import conversions, topics
+from magcla_ros.nodes import conversions, spinning, topics
 
 BUFFERED_TICKS = 64
 """Steps of partial input kept; older ones are dropped (a step that never completed)."""
@@ -74,8 +75,7 @@ class AgentNode(Node):
             if observed & set(self.partition.actuators_of(f).tolist()))
         self.states: collections.OrderedDict[int, dict[str, np.ndarray]] = \
             collections.OrderedDict()
-        self.effective: collections.OrderedDict[int, dict[str, np.ndarray]] = \
-            collections.OrderedDict()
+        self.effective: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
         self.newest_tick = -1
 
         state_qos = _subscription_qos(topics.STEP_QOS)
@@ -85,10 +85,11 @@ class AgentNode(Node):
                                  lambda m: self.on_state('odom', m), state_qos)
         self.create_subscription(PoseStamped, topics.GOAL_POSE,
                                  lambda m: self.on_state('goal', m), state_qos)
-        for finger in self.observed_fingers:
-            self.create_subscription(
-                JointState, topics.effective_topic(finger),
-                lambda m, finger=finger: self.on_effective(finger, m), state_qos)
+        if self.observed_fingers:
+            # One combined message per step instead of one per observed finger: every
+            # received message costs the agent more than the actor itself (docs/graph.md).
+            self.create_subscription(JointState, topics.EFFECTIVE, self.on_effective,
+                                     state_qos)
         self.command_pub = self.create_publisher(
             JointState, topics.command_topic(self.finger), topics.COMMAND_QOS)
         self.get_logger().info(
@@ -119,16 +120,18 @@ class AgentNode(Node):
         self._bounded_entry(self.states, tick, {})[part] = values
         self.try_act(tick)
 
-    def on_effective(self, finger: str, message: JointState) -> None:
-        """Take a neighbour's (or our own) executed action of a step."""
+    def on_effective(self, message: JointState) -> None:
+        """Take the executed action of a step (all actuators: ours and our neighbours')."""
         try:
             actions, tick = conversions.actions_from_message(
-                message, self.partition.actuator_names_of(finger))
+                message, self.partition.actuator_names)
         except conversions.MessageError as error:
-            self.get_logger().warning(f'dropped effective action of {finger}: {error}',
+            self.get_logger().warning(f'dropped effective action: {error}',
                                       throttle_duration_sec=1.0)
             return
-        self._bounded_entry(self.effective, tick, {})[finger] = actions
+        self.effective[tick] = actions
+        while len(self.effective) > BUFFERED_TICKS:
+            self.effective.popitem(last=False)
         self.try_act(tick + 1)
 
     @staticmethod
@@ -150,11 +153,11 @@ class AgentNode(Node):
             return
         previous = np.zeros(self.partition.n_actuators, dtype=np.float32)
         if step > 0 and self.observed_fingers:
-            executed = self.effective.get(tick - 1, {})
-            if any(f not in executed for f in self.observed_fingers):
-                return  # wait for the rest of the previous step's actions
-            for finger in self.observed_fingers:
-                previous[self.partition.actuators_of(finger)] = executed[finger]
+            executed = self.effective.get(tick - 1)
+            if executed is None:
+                return  # wait for the previous step's actions
+            # The actor reads only its observed actuators; the rest is as the evaluator's.
+            previous[:] = executed
         del self.states[tick]
         self.effective.pop(tick - 1, None)
         obs = np.concatenate([parts['joints'], parts['odom']])
@@ -172,7 +175,7 @@ def main(args: list[str] | None = None) -> int:
     node = None
     try:
         node = AgentNode()
-        rclpy.spin(node)
+        spinning.spin_until_shutdown(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ValueError, PolicyError) as error:  # bad parameters or model: say why, exit 2

@@ -27,7 +27,7 @@ from rclpy.node import Node
 from std_msgs.msg import String
 
 from magcla_ros.core.hand import partition_from_model
-from magcla_ros.nodes import conversions, topics
+from magcla_ros.nodes import conversions, spinning, topics
 
 
 class FaultNode(Node):
@@ -47,8 +47,11 @@ class FaultNode(Node):
             DiagnosticStatus, topics.FAULT_STATE, topics.LATCHED_QOS)
         self.create_subscription(String, topics.FAULT_INPUT, self.on_fault,
                                  topics.FAULT_INPUT_QOS)
-        self.create_subscription(DiagnosticArray, topics.EPISODE_STATUS, self.on_status,
-                                 topics.STEP_QOS)
+        if self.schedule:
+            # Only a schedule makes the active set depend on the step; without one, every
+            # step's status message would cost this process CPU for nothing (docs/graph.md).
+            self.create_subscription(DiagnosticArray, topics.EPISODE_STATUS, self.on_status,
+                                     topics.STEP_QOS)
         self.published_active: frozenset[str] | None = None
         self.publish_state(force=True)
         self.get_logger().info(
@@ -106,7 +109,7 @@ def main(args: list[str] | None = None) -> int:
     node = None
     try:
         node = FaultNode()
-        rclpy.spin(node)
+        spinning.spin_until_shutdown(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ValueError as error:  # a bad parameter: say which, no traceback

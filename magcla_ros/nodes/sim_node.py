@@ -1,9 +1,10 @@
 """sim_node: steps the MuJoCo task (HandEnv) and publishes every control step.
 
 Per step (``tick``, see :mod:`magcla_ros.nodes.conversions`), in this order: the effective
-actions of the step just executed (``/agents/<finger>/effective``), then ``/clock``, the state
-(``/hand/joint_states``, ``/object/odom``, ``/object/goal_pose``), ``/episode/status`` and
-``/hand/markers``. Agents answer a state with ``/agents/<agent>/command`` stamped with its tick.
+actions of the step just executed (``/agents/effective``, then ``/agents/<finger>/effective``),
+then ``/clock``, the state (``/hand/joint_states``, ``/object/odom``, ``/object/goal_pose``),
+``/episode/status`` and ``/hand/markers``. Agents answer a state with
+``/agents/<agent>/command`` stamped with its tick.
 
 Modes (parameter ``mode``):
 
@@ -43,7 +44,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -53,9 +54,11 @@ from visualization_msgs.msg import MarkerArray
 from magcla_ros.core.evaluate import TEST_SEED_BASE
 from magcla_ros.core.hand import SINGLE_AGENT
 from magcla_ros.core.hand_env import EPISODE_STEPS, HandEnv, is_success
-from magcla_ros.nodes import conversions, topics
+from magcla_ros.nodes import conversions, spinning, topics
 
 MODES = ('lockstep', 'realtime')
+DEADLINE_SPIN_S = 0.002
+"""Realtime: the last part of the wait for a step's deadline is spent spinning, not asleep."""
 
 
 @dataclasses.dataclass
@@ -147,6 +150,8 @@ class SimNode(Node):
         self.markers_pub = self.create_publisher(MarkerArray, topics.MARKERS, topics.STEP_QOS)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS,
                                                      topics.COMMAND_QOS)
+        self.effective_pub = self.create_publisher(JointState, topics.EFFECTIVE,
+                                                   topics.STEP_QOS)
         self.effective_pubs = {
             finger: self.create_publisher(JointState, topics.effective_topic(finger),
                                           topics.STEP_QOS)
@@ -193,7 +198,10 @@ class SimNode(Node):
             if self.mode == 'lockstep':
                 if tick == self.waiting_tick:
                     self.pending[agent] = actions
-                    self.cond.notify_all()
+                    # Wake the stepping thread once per step, when nobody is missing.
+                    if all(a in self.pending for a, other in self.links.items()
+                           if other.alive):
+                        self.cond.notify_all()
                 elif not rejoined:
                     episode, step = conversions.split_tick(tick)
                     link.rejected += 1
@@ -314,8 +322,8 @@ class SimNode(Node):
         step = 0
         with self.cond:
             self.reset_requested = False
-        if self.mode == 'realtime':
-            self.deadline = time.monotonic() + self.period
+        # Realtime deadlines run on across episodes (the reset happens within a period), so
+        # an episode boundary is a step like any other.
         while True:
             tick = conversions.tick_of(episode, step)
             faults = self.faults_at(step)
@@ -410,9 +418,7 @@ class SimNode(Node):
             self.first_step = False
             self.wait_for_first_commands()
             self.deadline = time.monotonic()
-        delay = self.deadline - time.monotonic()
-        if delay > 0:
-            self.stopping.wait(delay)
+        self.sleep_until(self.deadline)
         start = time.monotonic()
         if start - self.deadline > self.late_threshold:
             self.late_steps += 1
@@ -433,6 +439,14 @@ class SimNode(Node):
         if changed:
             self.publish_diagnostics()
         return commands, [a for a in self.links if a not in commands]
+
+    def sleep_until(self, deadline: float) -> None:
+        """Sleep to just before ``deadline``, then spin to it (sleeps wake up late under load)."""
+        delay = deadline - time.monotonic() - DEADLINE_SPIN_S
+        if delay > 0 and self.stopping.wait(delay):
+            return
+        while time.monotonic() < deadline and not self.stopping.is_set():
+            time.sleep(0)  # let the other threads (the executor's callbacks) run
 
     def wait_for_first_commands(self) -> None:
         """Realtime start: wait (up to startup_timeout) until every agent has answered."""
@@ -494,7 +508,12 @@ class SimNode(Node):
                 self.env.data.xpos, obs['achieved_goal'], obs['desired_goal'], tick))
 
     def publish_effective(self, tick: int, executed: np.ndarray) -> None:
-        """Publish what each finger executed at ``tick`` (after timeouts and faults)."""
+        """Publish what the hand executed at ``tick`` (after timeouts and faults).
+
+        First all actuators in one message (what the agents read), then each finger's part.
+        """
+        self.effective_pub.publish(conversions.action_message(
+            self.partition.actuator_names, executed, tick))
         for finger, publisher in self.effective_pubs.items():
             indices = self.partition.actuators_of(finger)
             publisher.publish(conversions.action_message(
@@ -552,8 +571,7 @@ def main(args: list[str] | None = None) -> int:
     node = None
     try:
         node = SimNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
+        executor = spinning.events_executor(node)
         node.step_thread.start()
         while rclpy.ok() and not node.done.is_set():
             executor.spin_once(timeout_sec=0.1)

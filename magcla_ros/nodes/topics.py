@@ -39,6 +39,10 @@ FAULT_STATE = '/faults/active'
 """diagnostic_msgs/DiagnosticStatus (latched): the requested fault set and the schedule."""
 
 
+EFFECTIVE = '/agents/effective'
+"""sensor_msgs/JointState: what the simulator executed for all actuators (the agents' input)."""
+
+
 def command_topic(agent: str) -> str:
     """sensor_msgs/JointState an agent publishes: its actuators' normalized actions."""
     return f'/agents/{agent}/command'
@@ -110,6 +114,7 @@ def graph_topics(command_agents: Sequence[str], fingers: Sequence[str]
         FAULT_INPUT: ('std_msgs/msg/String', FAULT_INPUT_QOS),
         FAULT_STATE: ('diagnostic_msgs/msg/DiagnosticStatus', LATCHED_QOS),
     }
+    graph[EFFECTIVE] = ('sensor_msgs/msg/JointState', STEP_QOS)
     for agent in command_agents:
         graph[command_topic(agent)] = ('sensor_msgs/msg/JointState', COMMAND_QOS)
     for finger in fingers:
