@@ -27,7 +27,7 @@ COMMANDS: dict[str, str] = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """Build the argument parser with every available subcommand."""
+    """Build the argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
         prog='magcla',
         description='MAGCLA+SHER multi-agent in-hand manipulation: train, evaluate, run the '
@@ -35,12 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest='command', metavar='COMMAND')
     subparsers.required = True
     for name, module_name in COMMANDS.items():
-        try:
-            module = importlib.import_module(f'magcla_ros.commands.{module_name}')
-        except ModuleNotFoundError as error:
-            if error.name != f'magcla_ros.commands.{module_name}':
-                raise
-            continue  # a subcommand not built yet in this checkout
+        module = importlib.import_module(f'magcla_ros.commands.{module_name}')
         module.add_parser(subparsers, name)
     return parser
 
