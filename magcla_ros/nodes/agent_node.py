@@ -21,10 +21,8 @@ import collections
 import sys
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
@@ -171,21 +169,7 @@ class AgentNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run one agent until SIGINT/SIGTERM."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = AgentNode()
-        spinning.spin_until_shutdown(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, PolicyError) as error:  # bad parameters or model: say why, exit 2
-        print(f'agent_node: {error}', file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return spinning.run_node('agent_node', AgentNode, (ValueError, PolicyError), args)
 
 
 if __name__ == '__main__':

@@ -20,9 +20,7 @@ from __future__ import annotations
 
 import sys
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import String
 
@@ -105,21 +103,7 @@ class FaultNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the fault node until SIGINT/SIGTERM."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = FaultNode()
-        spinning.spin_until_shutdown(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as error:  # a bad parameter: say which, no traceback
-        print(f'fault_node: {error}', file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return spinning.run_node('fault_node', FaultNode, (ValueError,), args)
 
 
 if __name__ == '__main__':

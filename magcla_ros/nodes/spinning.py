@@ -1,7 +1,11 @@
 """How the graph's nodes spin: rclpy's C++ events executor, stopped by SIGINT/SIGTERM."""
 from __future__ import annotations
 
-from rclpy.executors import Executor
+import sys
+from typing import Callable, Sequence
+
+import rclpy
+from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 
@@ -28,3 +32,28 @@ def spin_until_shutdown(node: Node) -> None:
             executor.spin_once(timeout_sec=SHUTDOWN_POLL_S)
     finally:
         executor.shutdown()
+
+
+def run_node(name: str, make_node: Callable[[], Node],
+             setup_errors: tuple[type[Exception], ...] = (ValueError,),
+             args: Sequence[str] | None = None) -> int:
+    """Run a node's whole life: init, build, spin until SIGINT/SIGTERM, shut down.
+
+    Returns the process exit code: 0 after a normal stop, 2 when building the node raised one
+    of ``setup_errors`` (a bad parameter or model), printed as one line without a traceback.
+    """
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = make_node()
+        spin_until_shutdown(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except setup_errors as error:
+        print(f'{name}: {error}', file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
