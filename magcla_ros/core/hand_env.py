@@ -391,14 +391,7 @@ class HandEnv:
         initial_qpos = self._qpos[self._object_qpos].copy()
         initial_pos, initial_quat = initial_qpos[:3], initial_qpos[3:]
 
-        if self.task.target_rotation == 'z':
-            angle = rng.uniform(-np.pi, np.pi)
-            axis = np.array(Z_AXIS)
-        else:  # 'xyz'
-            angle = rng.uniform(-np.pi, np.pi)
-            axis = rng.uniform(-1.0, 1.0, size=3)
-        offset_quat = quat_from_angle_and_axis(angle, axis)
-        initial_quat = rotations.quat_mul(initial_quat, offset_quat)
+        initial_quat = rotations.quat_mul(initial_quat, self._random_rotation())
         initial_pos += rng.normal(size=3, scale=INITIAL_POSITION_NOISE)
         initial_quat /= np.linalg.norm(initial_quat)
         self._qpos[self._object_qpos] = np.concatenate([initial_pos, initial_quat])
@@ -413,16 +406,18 @@ class HandEnv:
         mujoco.mj_forward(model, data)
         return bool(self._site_xpos[self._object_site, 2] > ON_PALM_MIN_HEIGHT)
 
-    def _sample_goal(self) -> np.ndarray:
-        """Replay MujocoManipulateEnv._sample_goal: the object's position, a random rotation."""
-        rng = self.np_random
-        target_pos = self._qpos[self._object_qpos][:3].copy()
+    def _random_rotation(self) -> np.ndarray:
+        """Draw a rotation as the reference does (angle first, then the axis for 'xyz')."""
+        angle = self.np_random.uniform(-np.pi, np.pi)
         if self.task.target_rotation == 'z':
-            angle = rng.uniform(-np.pi, np.pi)
             axis = np.array(Z_AXIS)
         else:  # 'xyz'
-            angle = rng.uniform(-np.pi, np.pi)
-            axis = rng.uniform(-1.0, 1.0, size=3)
-        target_quat = quat_from_angle_and_axis(angle, axis)
+            axis = self.np_random.uniform(-1.0, 1.0, size=3)
+        return quat_from_angle_and_axis(angle, axis)
+
+    def _sample_goal(self) -> np.ndarray:
+        """Replay MujocoManipulateEnv._sample_goal: the object's position, a random rotation."""
+        target_pos = self._qpos[self._object_qpos][:3].copy()
+        target_quat = self._random_rotation()
         target_quat /= np.linalg.norm(target_quat)
         return np.concatenate([target_pos, target_quat])
