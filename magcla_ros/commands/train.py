@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import pathlib
 import sys
 from typing import Any
@@ -161,11 +162,15 @@ def run(args: argparse.Namespace) -> int:
         return 2
     validation = ('-' if result.validation_success is None
                   else f'{result.validation_success:.3f}')
+    # Rates describe what this process did; a resume with nothing left to train measured none.
+    rates = [] if collect else ['offline: no env steps collected']
+    if not math.isnan(result.env_steps_per_s):
+        rates.append(f'{result.env_steps_per_s:.0f} env steps/s while collecting')
+    if not math.isnan(result.updates_per_s):
+        rates.append(f'{result.updates_per_s:.1f} updates/s while updating')
     print(f'{result.run_dir}: {result.epochs_completed} epochs, {result.env_steps} env steps, '
-          f'{result.updates} updates in {result.wall_time_s:.1f} s '
-          + (f'({result.env_steps_per_s:.0f} env steps/s while collecting, '
-             if result.steps_collected else '(offline: no env steps collected, ')
-          + f'{result.updates_per_s:.1f} updates/s while updating); '
-          f'validation success {validation}'
+          f'{result.updates} updates in {result.wall_time_s:.1f} s'
+          + (f' ({", ".join(rates)})' if rates else '')
+          + f'; validation success {validation}'
           + (f'; exported {result.export_dir}' if result.export_dir else ''))
     return 0
