@@ -62,7 +62,7 @@ def round_seed(loop_seed: int, round_index: int, episodes: int) -> int:
 
 
 def _train_overrides(args: argparse.Namespace, task: str) -> dict[str, Any]:
-    import yaml
+    from magcla_ros.commands.train import set_overrides
 
     overrides: dict[str, Any] = {'task': task, 'seed': args.train_seed, 'algo': args.algo}
     for flag, field in (('epochs', 'epochs'), ('cycles', 'cycles_per_epoch'),
@@ -70,11 +70,7 @@ def _train_overrides(args: argparse.Namespace, task: str) -> dict[str, Any]:
                         ('validation_trials', 'validation_trials')):
         if getattr(args, flag) is not None:
             overrides[field] = getattr(args, flag)
-    for item in args.set:
-        key, separator, text = item.partition('=')
-        if not separator or not key.strip():
-            raise SystemExit(f'magcla loop: --set expects KEY=VALUE, got {item!r}')
-        overrides[key.strip()] = yaml.safe_load(text)
+    overrides.update(set_overrides(args.set, 'loop'))
     return overrides
 
 

@@ -82,17 +82,24 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
 
 def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """Collect the TrainConfig overrides of the flags given (``--set`` last)."""
-    import yaml
-
     overrides: dict[str, Any] = {}
     for flag, field in OVERRIDE_FLAGS.items():
         value = getattr(args, flag, None)
         if value is not None:
             overrides[field] = value
-    for item in args.set:
+    overrides.update(set_overrides(args.set, 'train'))
+    return overrides
+
+
+def set_overrides(items: list[str], command: str) -> dict[str, Any]:
+    """Parse repeated ``--set KEY=VALUE`` options (values as YAML) into TrainConfig fields."""
+    import yaml
+
+    overrides: dict[str, Any] = {}
+    for item in items:
         key, separator, text = item.partition('=')
         if not separator or not key.strip():
-            raise SystemExit(f'magcla train: --set expects KEY=VALUE, got {item!r}')
+            raise SystemExit(f'magcla {command}: --set expects KEY=VALUE, got {item!r}')
         overrides[key.strip()] = yaml.safe_load(text)
     return overrides
 
