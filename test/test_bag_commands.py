@@ -161,6 +161,7 @@ def test_collected_bag_holds_the_evaluators_episode_and_the_disabled_finger(
 def test_replay_publishes_the_recorded_bytes_with_the_recorded_qos(fault_bag) -> None:
     import os
     import threading
+    import time
 
     import rclpy
     from rclpy.context import Context
@@ -198,6 +199,12 @@ def test_replay_publishes_the_recorded_bytes_with_the_recorded_qos(fault_bag) ->
         result = replay(fault_bag, rate=20.0, domain_id=domain, topics=[topics.JOINT_STATES],
                         discovery_wait_s=30.0, wait_for_subscribers=True,
                         say=lambda line: None)
+        # replay() returns once the last message is written; the spinning thread may still
+        # be taking the last ones from DDS (seen on a loaded CI machine).
+        deadline = time.monotonic() + 30.0
+        while len(got) < result.published.get(topics.JOINT_STATES, 0) \
+                and time.monotonic() < deadline:
+            time.sleep(0.02)
     finally:
         rclpy.try_shutdown(context=context)
         thread.join(timeout=2.0)
