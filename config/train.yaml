@@ -32,6 +32,7 @@ defaults:
   norm_clip: 5.0
   norm_eps: 0.01
   grad_clip: null
+  overlap_collection: true  # collect the next cycle on a second thread during the updates
   precision: auto       # fp32 | bf16 | auto (bf16 with AMX or a bf16 GPU)
   device: cpu
   threads: 1           # torch threads; null = all cores (faster only on quiet cores)

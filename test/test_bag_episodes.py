@@ -195,6 +195,37 @@ def test_cut_off_bag_keeps_the_whole_episodes_and_reports_the_rest(
     assert empty.episodes == [] and empty.messages == 0
 
 
+def test_corrupt_record_length_or_bytes_stop_reading_with_a_reason(
+        tmp_path, hand, rollouts) -> None:
+    import struct
+
+    from magcla_ros.bag import reader
+
+    _, joints = hand
+    sizes: list[int] = []
+    write_bag(tmp_path / 'full.mcap', rollouts, joints, flushed_sizes=sizes).close()
+    data = (tmp_path / 'full.mcap').read_bytes()
+    # After the first episode's chunk: a chunk record claiming 2**62 bytes. Refused at once
+    # (no record is longer than the file), never allocated.
+    huge = tmp_path / 'huge.mcap'
+    huge.write_bytes(data[:sizes[0]] + b'\x06' + struct.pack('<Q', 2 ** 62) + data[sizes[0]:])
+    contents = reader.scan(huge)
+    assert contents.stopped.startswith('corrupt record') and 'Length' in contents.stopped
+    report = read_bag(huge)
+    assert [r.seed for r in report.used] == [11]
+    assert any('reading stopped: corrupt record' in e for e in report.first_errors)
+    assert 'reading stopped: corrupt record' in '\n'.join(report.lines())
+    # A flipped byte inside the second episode's chunk: its CRC no longer matches.
+    flipped = bytearray(data)
+    flipped[(sizes[0] + sizes[1]) // 2] ^= 0xFF
+    (tmp_path / 'flipped.mcap').write_bytes(bytes(flipped))
+    contents = reader.scan(tmp_path / 'flipped.mcap')
+    assert contents.stopped.startswith('corrupt record'), contents.stopped
+    assert [r.seed for r in read_bag(tmp_path / 'flipped.mcap').used] == [11]
+    # A finalized bag reads to its end.
+    assert reader.scan(tmp_path / 'full.mcap').stopped == ''
+
+
 def test_episode_cut_off_inside_is_skipped_with_the_reason(tmp_path, hand, rollouts) -> None:
     _, joints = hand
     # The recorder stopped at step 57 of the second episode (its messages end there).

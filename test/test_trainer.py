@@ -161,3 +161,53 @@ def test_state_round_trip_keeps_types(tmp_path: pathlib.Path) -> None:
     restored.load_state_dict(loaded['optim'])
     assert torch.equal(restored.state_dict()['state'][0]['exp_avg'],
                        optimizer.state_dict()['state'][0]['exp_avg'])
+
+
+def test_overlapped_collection_is_reproducible_and_collects_on_the_collector_thread(
+        tmp_path: pathlib.Path) -> None:
+    first = train(toy_config(epochs=2), tmp_path / 'a', progress_bar=False)
+    again = train(toy_config(epochs=2), tmp_path / 'b', progress_bar=False)
+    in_line = train(toy_config(epochs=2, overlap_collection=False), tmp_path / 'c',
+                    progress_bar=False)
+    a, b, c = (learner_tensors(tmp_path / name) for name in 'abc')
+    assert all(torch.equal(a[name], b[name]) for name in a)
+    # The overlapped cycles collected with a policy one cycle older: other episodes, other nets.
+    assert not all(torch.equal(a[name], c[name]) for name in a)
+    # Per epoch the first cycle collects in line, the other two on the collector thread.
+    assert first.timings['collector: env step'] > 0 and first.timings['env step'] > 0
+    assert 'collector: env step' not in in_line.timings
+    assert first.steps_collected == in_line.steps_collected == 2 * 3 * 2 * 20
+    assert again.epochs_completed == 2
+
+
+def test_an_acting_snapshot_keeps_acting_as_the_learner_did() -> None:
+    import numpy as np
+
+    from magcla_ros.core.layout import ObservationLayout
+    from magcla_ros.core.learner import MultiAgentDDPG
+    from magcla_ros.core.replay import EpisodeReplayBuffer, HindsightSampler
+    from magcla_ros.core.toy_task import BatchedToyEnv, compute_reward
+    from magcla_ros.core.trainer import collect_episodes
+
+    env = BatchedToyEnv(4)
+    config = toy_config()
+    layout = ObservationLayout(env.partition, 'magcla', env.obs_dim, env.goal_dim)
+    learner = MultiAgentDDPG(layout, config)
+    rng = np.random.default_rng(0)
+    episodes, _ = collect_episodes(env, learner, range(4), 20, True, rng)
+    buffer = EpisodeReplayBuffer(1000, 20, env.obs_dim, env.goal_dim, env.action_dim)
+    buffer.store(episodes)
+    learner.update_normalizers(episodes)
+    obs, goal = episodes.obs[:, 3], episodes.desired_goal[:, 3]
+    prev = episodes.actions[:, 2]
+    before = learner.act(obs, goal, prev, explore=False)
+    snapshot = learner.acting_snapshot()
+    assert np.array_equal(snapshot.act(obs, goal, prev, explore=False), before)
+    sampler = HindsightSampler(compute_reward, 4, True, layout.n_agents)
+    for _ in range(5):
+        learner.update(sampler.sample(buffer, 16, rng))
+    learner.update_normalizers(episodes)
+    assert not np.array_equal(learner.act(obs, goal, prev, explore=False), before)
+    assert np.array_equal(snapshot.act(obs, goal, prev, explore=False), before)
+    with pytest.raises(AttributeError):
+        snapshot.update(sampler.sample(buffer, 16, rng))

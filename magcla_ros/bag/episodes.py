@@ -353,10 +353,9 @@ def read_bag(path: str | os.PathLike[str], partition: HandPartition | None = Non
         # KeyError: a message of a channel the file never defined (a corrupt file).
         report.read_error = f'{type(error).__name__}: {error}'
         return report
-    except MemoryError:
-        # A corrupt record length (the mcap stream reader has no size limit here): what was
-        # read before it is intact and kept, the rest of the file is not readable.
-        report.first_errors.append('a corrupt record (absurd length) ends the readable part')
+    if contents.stopped and contents.stopped.startswith('corrupt'):
+        # What was read before the corrupt record is intact and kept; the rest is not readable.
+        report.first_errors.append(f'reading stopped: {contents.stopped}')
     report.finalized = contents.finalized
     report.profile = contents.profile
     if contents.profile and contents.profile != 'ros2':

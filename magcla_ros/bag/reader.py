@@ -43,11 +43,17 @@ class BagContents:
     message_count: int = 0
     finalized: bool = False
     """True if the file ends with a footer (its writer closed it)."""
+    stopped: str = ''
+    """Why reading stopped before the end of the file ('' if it did not): the file ends inside
+    a record (a killed writer), or a record is corrupt (its length, CRC or contents)."""
 
 
 def _records(path: pathlib.Path, contents: BagContents) -> Iterator[object]:
     with open(path, 'rb') as stream:
-        reader = StreamReader(stream, record_size_limit=None)
+        # No record can be longer than the file: a corrupt length fails here, before the
+        # reader allocates for it. CRCs are checked where the writer stored them.
+        size = os.fstat(stream.fileno()).st_size
+        reader = StreamReader(stream, record_size_limit=size, validate_crcs=True)
         try:
             for record in reader.records:
                 if isinstance(record, Header):
@@ -61,10 +67,14 @@ def _records(path: pathlib.Path, contents: BagContents) -> Iterator[object]:
                 elif isinstance(record, Footer):
                     contents.finalized = True
                 yield record
-        except (McapError, EndOfFile, EOFError, ValueError, struct.error):
+        except (EndOfFile, EOFError) as error:
             # The file ends inside a record: its writer was killed. Everything before that
             # record is intact (chunks are written whole, then flushed).
-            return
+            contents.stopped = f'the file ends inside a record ({type(error).__name__}) ' \
+                f'at byte {stream.tell()} of {size}'
+        except (McapError, ValueError, struct.error, UnicodeDecodeError) as error:
+            contents.stopped = f'corrupt record near byte {stream.tell()} of {size}: ' \
+                f'{type(error).__name__}: {error}'
 
 
 def read_messages(path: str | os.PathLike[str], contents: BagContents | None = None

@@ -148,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.core.checkpoint import CheckpointError
     from magcla_ros.core.config import ConfigError
     from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.core.trainer import train
+    from magcla_ros.core.trainer import format_profile, train
 
     try:
         config = load_train_config(args.preset, overrides_from_args(args))
@@ -175,6 +175,8 @@ def run(args: argparse.Namespace) -> int:
         rates.append(f'{result.env_steps_per_s:.0f} env steps/s while collecting')
     if not math.isnan(result.updates_per_s):
         rates.append(f'{result.updates_per_s:.1f} updates/s while updating')
+    if result.timings:
+        print(format_profile(result.timings, result.wall_time_s))
     print(f'{result.run_dir}: {result.epochs_completed} epochs, {result.env_steps} env steps, '
           f'{result.updates} updates in {result.wall_time_s:.1f} s'
           + (f' ({", ".join(rates)})' if rates else '')

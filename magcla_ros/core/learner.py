@@ -220,6 +220,22 @@ class MultiAgentDDPG:
         actions = actions.astype(np.float32)
         return actions[0] if single else actions
 
+    def acting_snapshot(self) -> MultiAgentDDPG:
+        """Return a copy that acts exactly as this learner does now and never changes.
+
+        Only the actors and the normalizers are copied (what :meth:`act` reads); the copy has
+        no critics, targets or optimizers and cannot update. The background collector acts with
+        it while this learner keeps updating.
+        """
+        snapshot = copy.copy(self)
+        snapshot.actor = copy.deepcopy(self.actor).requires_grad_(False)
+        snapshot.obs_norm = copy.deepcopy(self.obs_norm)
+        snapshot.goal_norm = copy.deepcopy(self.goal_norm)
+        for name in ('critic', 'target_actor', 'target_critic', 'actor_optim', 'critic_optim',
+                     '_target_cache'):
+            setattr(snapshot, name, None)
+        return snapshot
+
     # ----------------------------------------------------------------------------------------
     # Learning
 

@@ -86,6 +86,12 @@ class TrainConfig:
     grad_clip: float | None = None
     """If set, each agent's actor and critic gradient norm (its own slice) is clipped to it."""
 
+    overlap_collection: bool = True
+    """Collect the next cycle's episodes on a second thread while this cycle's updates run,
+    with a frozen copy of the policy from before those updates (so one cycle older than in the
+    sequential schedule of the paper). Each epoch's first cycle collects in line, so
+    checkpoints and resume stay exact. False: collect, then update, as Algorithm 1 reads."""
+
     precision: Literal['fp32', 'bf16', 'auto'] = 'auto'
     """Matmul precision: bf16 autocast (fp32 master weights) or fp32; auto: bf16 on CPUs with
     AMX and on GPUs with bf16, fp32 elsewhere."""

@@ -6,6 +6,12 @@ episodes (actors fed the actions executed at the previous step), stores them, up
 normalizers, runs ``batches_per_cycle`` x (hindsight sample, update) and moves the targets once.
 Every ``validate_every`` epochs the deterministic policy runs the 50 validation trials.
 
+With ``overlap_collection`` (the default) the next cycle's episodes are collected on a second
+thread while this cycle's updates run (:class:`BackgroundCollector`), so the envs step on one
+core while the learner updates on the other; the episodes then come from the policy as it was
+one cycle earlier. :class:`SectionTimer` records where the time goes (the epoch profile that
+``magcla train`` prints and ``bench/bench_train.py`` reports).
+
 A run folder holds::
 
     run.json                       task, algorithm, replay, seed, the whole config
@@ -237,19 +243,71 @@ def single_torch_thread() -> Iterator[None]:
         torch.set_num_threads(threads)
 
 
+class SectionTimer:
+    """Seconds spent per named section of a run: the epoch profile ``magcla train`` prints.
+
+    One timer per thread (the background collector has its own), merged at the end.
+    """
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, section: str) -> Iterator[None]:
+        """Add the time spent inside the block to ``section``."""
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.add(section, time.perf_counter() - start)
+
+    def add(self, section: str, seconds: float) -> None:
+        """Add ``seconds`` to ``section``."""
+        self.seconds[section] = self.seconds.get(section, 0.0) + seconds
+
+    def merge(self, other: SectionTimer, prefix: str = '') -> None:
+        """Add every section of ``other``, its names prefixed with ``prefix``."""
+        for section, seconds in other.seconds.items():
+            self.add(prefix + section, seconds)
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far, in MiB (Linux reports KiB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def format_profile(timings: Mapping[str, float], wall_time_s: float) -> str:
+    """Return the epoch profile as a text table: seconds and share of the wall time per section.
+
+    Sections of the background collector ran at the same time as the others, so the shares
+    add up to more than 100 % when collection overlapped the updates.
+    """
+    lines = ['where the time went (s, % of wall time; collector: sections ran in parallel):']
+    for section, seconds in sorted(timings.items(), key=lambda item: -item[1]):
+        share = 100.0 * seconds / wall_time_s if wall_time_s > 0 else math.nan
+        lines.append(f'  {section:32} {seconds:9.1f} {share:6.1f} %')
+    return '\n'.join(lines)
+
+
 def collect_episodes(env: Any, learner: MultiAgentDDPG, seeds: Sequence[int], steps: int,
-                     explore: bool, rng: np.random.Generator | None
-                     ) -> tuple[EpisodeBatch, np.ndarray]:
+                     explore: bool, rng: np.random.Generator | None,
+                     timer: SectionTimer | None = None) -> tuple[EpisodeBatch, np.ndarray]:
     """Run one episode per env from seeded resets; returns the episodes and last-step success.
 
-    The actors see the actions executed at the previous step (zeros at t = 0).
+    The actors see the actions executed at the previous step (zeros at t = 0). ``timer``
+    receives the time spent choosing actions ('act') and stepping the envs ('env step').
     """
     with single_torch_thread():
-        return _collect(env, learner, seeds, steps, explore, rng)
+        return _collect(env, learner, seeds, steps, explore, rng, timer or SectionTimer())
 
 
 def _collect(env: Any, learner: MultiAgentDDPG, seeds: Sequence[int], steps: int,
-             explore: bool, rng: np.random.Generator | None) -> tuple[EpisodeBatch, np.ndarray]:
+             explore: bool, rng: np.random.Generator | None, timer: SectionTimer
+             ) -> tuple[EpisodeBatch, np.ndarray]:
+    clock = time.perf_counter
+    begin = clock()
     obs = env.reset(list(seeds))
     n = len(seeds)
     observations = np.zeros((n, steps + 1, env.obs_dim), dtype=np.float32)
@@ -258,18 +316,65 @@ def _collect(env: Any, learner: MultiAgentDDPG, seeds: Sequence[int], steps: int
     actions = np.zeros((n, steps, env.action_dim), dtype=np.float32)
     previous = np.zeros((n, env.action_dim), dtype=np.float32)
     success = np.zeros(n, dtype=np.float32)
+    timer.add('env reset', clock() - begin)
+    act_time = step_time = 0.0
     for t in range(steps):
         observations[:, t] = obs['observation']
         achieved[:, t] = obs['achieved_goal']
         desired[:, t] = obs['desired_goal']
+        tick = clock()
         action = learner.act(obs['observation'], obs['desired_goal'], previous, explore, rng)
+        tock = clock()
         obs, _, _, _, info = env.step(action)
+        act_time, step_time = act_time + tock - tick, step_time + clock() - tock
         actions[:, t] = action
         previous = action
         success = np.asarray(info['is_success'], dtype=np.float32)
     observations[:, steps] = obs['observation']
     achieved[:, steps] = obs['achieved_goal']
+    timer.add('act', act_time)
+    timer.add('env step', step_time)
     return EpisodeBatch(observations, achieved, desired, actions), success
+
+
+class BackgroundCollector:
+    """Collects the next cycle's episodes on a second thread while this cycle's updates run.
+
+    MuJoCo's ``mj_step`` and torch's kernels release the GIL, so on two cores the envs step on
+    one while the learner updates on the other. The collector acts with
+    :meth:`MultiAgentDDPG.acting_snapshot`, a frozen copy of the policy taken before the
+    updates it overlaps: those episodes come from a policy one cycle older than in the
+    sequential schedule. What it collects does not depend on thread timing (it owns the env
+    and the exploration RNG while it runs), so overlapped runs are reproducible too.
+    """
+
+    def __init__(self) -> None:
+        import concurrent.futures
+
+        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix='collector')
+        self._pending: Any = None
+        self.timer = SectionTimer()
+
+    def start(self, *args: Any) -> None:
+        """Start ``collect_episodes(*args)`` (no timer argument) in the background."""
+        if self._pending is not None:
+            raise RuntimeError('BackgroundCollector.start: the previous collection is pending')
+        self._pending = self._pool.submit(collect_episodes, *args, self.timer)
+
+    @property
+    def pending(self) -> bool:
+        """Whether a collection was started and not taken yet."""
+        return self._pending is not None
+
+    def result(self) -> tuple[EpisodeBatch, np.ndarray]:
+        """Wait for the pending collection; re-raises its error."""
+        pending, self._pending = self._pending, None
+        return pending.result()
+
+    def close(self) -> None:
+        """Wait for a pending collection (its result is dropped) and stop the thread."""
+        self._pending = None
+        self._pool.shutdown(wait=True)
 
 
 # ------------------------------------------------------------------------------- the run
@@ -287,13 +392,16 @@ class TrainResult:
     validation_success: float | None
     export_dir: pathlib.Path | None
     collect_time_s: float
-    """Seconds this process spent collecting training episodes."""
+    """Seconds this process spent collecting training episodes (in line or in the background)."""
     update_time_s: float
     """Seconds this process spent storing, normalizing, sampling and updating."""
     steps_collected: int
     """Env steps this process collected (this worker; a resumed run counts from its start)."""
     updates_done: int
     """Updates this process ran."""
+    timings: dict[str, float] = dataclasses.field(default_factory=dict)
+    """Seconds per section of the run (the epoch profile); 'collector: ...' sections ran on
+    the background collector's thread, at the same time as the others."""
     learner: MultiAgentDDPG | None = dataclasses.field(default=None, repr=False)
     """The trained learner (this worker's copy)."""
 
@@ -558,7 +666,10 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
 
     # Envs, layout, learner, buffer, sampler (offline, the env only gives the dimensions).
     n_episodes = config.total_episodes_per_cycle if collect else 0
-    env = evaluate.make_batched_env(task, max(1, n_episodes), env_threads)
+    overlap = collect and config.overlap_collection
+    # Overlapped, the envs step on the collector's thread only: the learner keeps the other core.
+    env = evaluate.make_batched_env(task, max(1, n_episodes),
+                                    1 if overlap and env_threads is None else env_threads)
     layout = ObservationLayout(env.partition, config.algo, env.obs_dim, env.goal_dim)
     torch.manual_seed(config.seed)
     learner = MultiAgentDDPG(layout, config, device=workers.device, horizon=horizon)
@@ -625,6 +736,8 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
                        dynamic_ncols=True, file=sys.stderr)
 
     started = time.perf_counter()
+    timer = SectionTimer()
+    collector = BackgroundCollector() if overlap else None
     collect_time = update_time = 0.0
     steps_collected = 0
     updates_at_start = learner.n_updates
@@ -636,24 +749,39 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
             for cycle in range(config.cycles_per_epoch):
                 tick = time.perf_counter()
                 if collect:
-                    # Collect: fresh seeded resets, so no env state outlives a cycle.
-                    seeds = evaluate.training_seeds(config.seed, workers.rank, epoch, cycle,
-                                                    n_episodes)
-                    episodes, success = collect_episodes(env, learner, seeds, horizon, True,
-                                                         explore_rng)
-                    collect_time += time.perf_counter() - tick
+                    # Collect: fresh seeded resets, so no env state outlives a cycle. An epoch's
+                    # first cycle collects in line, so no collection spans a checkpoint.
+                    if collector is not None and collector.pending:
+                        with timer('wait for the collector'):
+                            episodes, success = collector.result()
+                    else:
+                        seeds = evaluate.training_seeds(config.seed, workers.rank, epoch, cycle,
+                                                        n_episodes)
+                        episodes, success = collect_episodes(env, learner, seeds, horizon, True,
+                                                             explore_rng, timer)
+                        collect_time += time.perf_counter() - tick
                     steps_collected += n_episodes * horizon
                     # Store and normalize.
                     tick = time.perf_counter()
-                    buffer.store(episodes)
-                    learner.update_normalizers(episodes, workers.all_reduce)
+                    with timer('store + normalizers'):
+                        buffer.store(episodes)
+                        learner.update_normalizers(episodes, workers.all_reduce)
                     epoch_successes.extend(success.tolist())
+                    if collector is not None and cycle + 1 < config.cycles_per_epoch:
+                        seeds = evaluate.training_seeds(config.seed, workers.rank, epoch,
+                                                        cycle + 1, n_episodes)
+                        collector.start(env, learner.acting_snapshot(), seeds, horizon, True,
+                                        explore_rng)
                 # Sample and update; the targets move once per cycle.
                 for _ in range(config.batches_per_cycle):
-                    batch = sampler.sample(buffer, config.total_batch_size, sample_rng)
-                    for key, value in learner.update(batch, workers.all_reduce).items():
+                    with timer('sample'):
+                        batch = sampler.sample(buffer, config.total_batch_size, sample_rng)
+                    with timer('update'):
+                        stats = learner.update(batch, workers.all_reduce)
+                    for key, value in stats.items():
                         losses.setdefault(key, []).append(value)
-                learner.update_targets()
+                with timer('update targets'):
+                    learner.update_targets()
                 update_time += time.perf_counter() - tick
                 state.episodes += n_episodes * workers.world_size
                 state.env_steps += n_episodes * horizon * workers.world_size
@@ -663,6 +791,7 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
 
             # Validate: deterministic actions on the fixed validation trials.
             validation = None
+            tick = time.perf_counter()
             if all_validation and (state.epoch % config.validate_every == 0
                                    or state.epoch == config.epochs):
                 if validation_env is None and my_validation:
@@ -676,6 +805,8 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
                 total, count = workers.sum([successes, len(my_validation)])
                 validation = total / count
                 state.validation_success = validation
+            timer.add('validation', time.perf_counter() - tick)
+            tick = time.perf_counter()
             train_total, train_count = workers.sum([sum(epoch_successes), len(epoch_successes)])
             # Offline there are no training episodes, so no training success.
             train_success = train_total / train_count if train_count else math.nan
@@ -703,6 +834,7 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
                 writer.add_scalar('charts/env_steps', state.env_steps, step)
                 writer.add_scalar('charts/updates', learner.n_updates, step)
                 writer.add_scalar('charts/wall_time_s', wall_time, step)
+                writer.add_scalar('charts/peak_rss_mb', peak_rss_mb(), step)
                 if collect_time:
                     writer.add_scalar('charts/env_steps_per_s',
                                       state.env_steps / max(wall_time, 1e-9), step)
@@ -723,11 +855,18 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
                                     val='-' if state.validation_success is None
                                     else f'{state.validation_success:.2f}')
 
+            timer.add('log', time.perf_counter() - tick)
+
             # Checkpoint.
             if state.epoch % config.checkpoint_every == 0 or state.epoch == last_epoch:
-                _save_checkpoint(run_dir, workers, learner, buffer, state, explore_rng,
-                                 sample_rng, wall_time)
+                with timer('checkpoint'):
+                    _save_checkpoint(run_dir, workers, learner, buffer, state, explore_rng,
+                                     sample_rng, wall_time)
     finally:
+        if collector is not None:
+            collector.close()
+            timer.merge(collector.timer, 'collector: ')
+            collect_time += sum(collector.timer.seconds.values())
         if bar is not None:
             bar.close()
         if writer is not None:
@@ -761,7 +900,7 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
     return TrainResult(run_dir, state.epoch, state.episodes, state.env_steps,
                        learner.n_updates, wall_time, state.validation_success, exported,
                        collect_time, update_time, steps_collected,
-                       learner.n_updates - updates_at_start, learner)
+                       learner.n_updates - updates_at_start, timer.seconds, learner)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,109 @@
+"""Training speed: a few epochs of the paper's schedule per configuration, extrapolated to 400.
+
+Each configuration runs in its own child process (``--one``), one after the other, so their
+peak RSS is their own and they never share the cores. Printed per configuration: seconds per
+epoch without validation, seconds per 50-trial validation, the extrapolation to the whole
+schedule (400 epochs, a validation every 5), env steps/s inside training, updates/s, peak RSS,
+and the epoch profile (where the time went). Ratios are taken between rows of the same run.
+
+    .venv/bin/python bench/bench_train.py --epochs 2                      # default rows
+    .venv/bin/python bench/bench_train.py --epochs 2 --rows 'magcla sher bf16 overlap'
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import resource
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+
+# name -> (preset, overrides)
+ROWS: dict[str, tuple[str, dict[str, object]]] = {
+    'magcla sher fp32 sequential': ('paper', {'precision': 'fp32', 'overlap_collection': False}),
+    'magcla sher bf16 sequential': ('paper', {'precision': 'bf16', 'overlap_collection': False}),
+    'magcla sher bf16 overlap': ('paper', {'precision': 'bf16', 'overlap_collection': True}),
+    'maddpg sher bf16 overlap': ('paper', {'algo': 'maddpg', 'precision': 'bf16'}),
+    'ddpg her bf16 overlap': ('paper', {'algo': 'ddpg', 'replay': 'her', 'precision': 'bf16'}),
+    'magcla sher bf16 overlap 4w': ('paper-4w', {'precision': 'bf16'}),
+    'ddpg her bf16 overlap 4w': ('paper-4w', {'algo': 'ddpg', 'replay': 'her',
+                                              'precision': 'bf16'}),
+}
+DEFAULT_ROWS = ('magcla sher fp32 sequential', 'magcla sher bf16 sequential',
+                'magcla sher bf16 overlap', 'maddpg sher bf16 overlap', 'ddpg her bf16 overlap')
+FULL_EPOCHS, VALIDATE_EVERY = 400, 5
+
+
+def run_one(preset: str, overrides: dict[str, object], epochs: int) -> dict[str, object]:
+    """Train ``epochs`` epochs (one 50-trial validation at the end) and return the figures."""
+    from magcla_ros.core.train_config import load_train_config
+    from magcla_ros.core.trainer import train
+
+    config = load_train_config(preset, {**overrides, 'epochs': epochs,
+                                        'validate_every': epochs, 'checkpoint_every': epochs})
+    with tempfile.TemporaryDirectory() as run_dir:
+        start = time.perf_counter()
+        result = train(config, run_dir, progress_bar=False)
+        total = time.perf_counter() - start
+    return {'wall_s': result.wall_time_s, 'process_s': total, 'timings': result.timings,
+            'env_steps': result.steps_collected, 'updates': result.updates_done,
+            'collect_s': result.collect_time_s, 'update_s': result.update_time_s,
+            'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def main() -> None:
+    """Run every row in a child process and print the table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--epochs', type=int, default=2, help='epochs per row (>= 1)')
+    parser.add_argument('--rows', nargs='+', default=list(DEFAULT_ROWS), choices=list(ROWS))
+    parser.add_argument('--one', help=argparse.SUPPRESS)
+    parser.add_argument('--json', help='write every row as JSON to this file')
+    args = parser.parse_args()
+    if args.one:
+        preset, overrides = ROWS[args.one]
+        print(json.dumps(run_one(preset, overrides, args.epochs)))
+        return
+
+    load = os.getloadavg()
+    print(f'date: {datetime.datetime.now().isoformat(timespec="seconds")}')
+    print(f'command: {shlex.join([sys.executable, *sys.argv])}')
+    print(f'load before (1/5/15 min): {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; '
+          f'{os.cpu_count()} CPUs; {args.epochs} epochs per row\n')
+    results = {}
+    for name in args.rows:
+        out = subprocess.run([sys.executable, __file__, '--one', name, '--epochs',
+                              str(args.epochs)], capture_output=True, text=True, check=False)
+        if out.returncode != 0:
+            print(f'{name}: failed\n{out.stderr[-2000:]}')
+            continue
+        row = json.loads(out.stdout.strip().splitlines()[-1])
+        timings = row['timings']
+        validation = timings.get('validation', 0.0)
+        per_epoch = (row['wall_s'] - validation) / args.epochs
+        full_h = (FULL_EPOCHS * per_epoch + FULL_EPOCHS / VALIDATE_EVERY * validation) / 3600
+        row.update(per_epoch_s=per_epoch, validation_s=validation, full_schedule_h=full_h)
+        results[name] = row
+        print(f'{name}: {per_epoch:.1f} s/epoch, validation {validation:.1f} s, '
+              f'400 epochs ~ {full_h:.2f} h; {row["env_steps"] / row["collect_s"]:.0f} env '
+              f'steps/s collecting, {row["updates"] / timings["update"]:.1f} updates/s in '
+              f'update(); peak RSS {row["peak_rss_mb"]:.0f} MB', flush=True)
+        for section, seconds in sorted(timings.items(), key=lambda item: -item[1]):
+            print(f'    {section:30} {seconds:8.1f} s {100 * seconds / row["wall_s"]:6.1f} %')
+    load = os.getloadavg()
+    print(f'\nload after: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}')
+    if 'magcla sher fp32 sequential' in results:
+        base = results['magcla sher fp32 sequential']['per_epoch_s']
+        print('s/epoch of fp32 sequential / each row (speed-up):')
+        for name, row in results.items():
+            print(f'  {name:32} {base / row["per_epoch_s"]:.2f}x')
+    if args.json:
+        with open(args.json, 'w') as stream:
+            json.dump(results, stream, indent=1)
+
+
+if __name__ == '__main__':
+    main()
