@@ -71,7 +71,8 @@ def rollouts(hand) -> list[Rollout]:
 def write_bag(path: pathlib.Path, rollouts: list[Rollout], joint_names, first_episode: int = 0,
               drop: Callable[[str, int, int], bool] = lambda topic, episode, step: False,
               change: Callable[[str, int, int, object], object] | None = None,
-              foreign: bool = False, flushed_sizes: list[int] | None = None) -> BagWriter:
+              foreign: bool = False, flushed_sizes: list[int] | None = None,
+              run_info: dict[str, str] | None = None) -> BagWriter:
     """Write the rollouts as sim_node publishes them; ``drop``/``change`` damage messages."""
     from rclpy.serialization import serialize_message
 
@@ -83,6 +84,8 @@ def write_bag(path: pathlib.Path, rollouts: list[Rollout], joint_names, first_ep
 
     partition = partition_from_model(load_hand_model('block'))
     writer = BagWriter(path, flush_period_s=1e9)
+    if run_info is not None:
+        writer.add_metadata('magcla', run_info)
     if foreign:
         writer.add_topic('/someone/else', 'std_msgs/msg/String', [qos_dict()])
         # A graph topic name carrying another type (someone else's publisher).
@@ -193,6 +196,25 @@ def test_cut_off_bag_keeps_the_whole_episodes_and_reports_the_rest(
     (tmp_path / 'empty.mcap').write_bytes(b'')
     empty = read_bag(tmp_path / 'empty.mcap')
     assert empty.episodes == [] and empty.messages == 0
+
+
+def test_run_info_is_kept_by_a_cut_off_bag_and_shown_by_bag_info(
+        tmp_path, hand, rollouts) -> None:
+    from magcla_ros.bag.report import info_text
+
+    _, joints = hand
+    sizes: list[int] = []
+    path = tmp_path / 'run.mcap'
+    writer = write_bag(path, rollouts, joints, flushed_sizes=sizes, run_info={
+        'model': 'models/block-magcla-sher', 'noise': '0.2', 'faults': ''})
+    writer.close()
+    cut = tmp_path / 'cut.mcap'
+    cut.write_bytes(path.read_bytes()[:sizes[0] + 10])
+    report = read_bag(cut)
+    assert report.run_info == {'model': 'models/block-magcla-sher', 'noise': '0.2',
+                               'faults': ''}
+    assert 'run       model models/block-magcla-sher, noise 0.2\n' in info_text(report)
+    assert read_bag(path).run_info == report.run_info
 
 
 def test_corrupt_record_length_or_bytes_stop_reading_with_a_reason(

@@ -164,6 +164,8 @@ class BagReport:
     read_error: str | None = None
     """Why the file could not be read at all (then nothing of it is used)."""
     segments: int = 0
+    run_info: dict[str, str] = dataclasses.field(default_factory=dict)
+    """The recorder's ``magcla`` metadata record: model, noise, seeds, mode, faults."""
     first_log_ns: int | None = None
     last_log_ns: int | None = None
     episodes: list[EpisodeRecord] = dataclasses.field(default_factory=list)
@@ -358,6 +360,7 @@ def read_bag(path: str | os.PathLike[str], partition: HandPartition | None = Non
         report.first_errors.append(f'reading stopped: {contents.stopped}')
     report.finalized = contents.finalized
     report.profile = contents.profile
+    report.run_info = dict(contents.metadata.get('magcla', {}))
     if contents.profile and contents.profile != 'ros2':
         report.first_errors.append(f'header profile {contents.profile!r}, expected ros2')
     report.segments = max(segment_of.values(), default=-1) + 1

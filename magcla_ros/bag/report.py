@@ -182,8 +182,11 @@ def info_text(report: BagReport) -> str:
     lines = [f'bag       {report.path}',
              f'profile   {report.profile or "?"}; '
              f'{"finalized" if report.finalized else "NOT finalized (cut off)"}',
-             f'duration  {report.duration_s:.2f} s (receive time), {report.messages} messages',
-             'topics:']
+             f'duration  {report.duration_s:.2f} s (receive time), {report.messages} messages']
+    if report.run_info:
+        lines.append('run       ' + ', '.join(f'{key} {value}' for key, value
+                                              in report.run_info.items() if value != ''))
+    lines.append('topics:')
     width = max((len(t) for t in report.topic_counts), default=5)
     for topic, count in sorted(report.topic_counts.items()):
         note = f'  (skipped: {report.foreign_topics[topic]})' \

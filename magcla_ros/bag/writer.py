@@ -96,6 +96,11 @@ class BagWriter:
         self._last_ns = 0
         self.closed = False
 
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        """Write an MCAP metadata record ``name`` now (so a cut-off bag keeps it too)."""
+        self._writer.add_metadata(name, {str(k): str(v) for k, v in values.items()})
+        self._stream.flush()
+
     @property
     def topics(self) -> dict[str, str]:
         """Map topic -> type name of every channel so far."""

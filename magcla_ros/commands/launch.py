@@ -18,6 +18,8 @@ import sys
 import tempfile
 from typing import Any, Mapping
 
+import magcla_ros
+
 from magcla_ros.launcher import (
     describe_exit, free_domain_id, graph_environment, Launcher, node_command, ProcessSpec)
 
@@ -121,6 +123,14 @@ def graph_specs(options: GraphOptions, config: Mapping[str, Any] | None = None
     recorder.update(task=task, agents=','.join(agents))
     if options.bag_dir is not None:
         recorder['bag_dir'] = options.bag_dir
+    # What a reader of the bag needs to know about the run, beside the topics.
+    recorder['run_info'] = json.dumps({
+        'task': task, 'model': str(model), 'algo': manifest.get('algo'),
+        'replay': manifest.get('replay'), 'model_seed': manifest.get('seed'),
+        'noise': agent.get('noise', 0.0), 'agent_seed': agent.get('seed', 0),
+        'sim_seed': sim.get('seed'), 'mode': sim.get('mode'), 'episodes': sim.get('episodes'),
+        'faults': fault.get('faults', ''), 'fault_schedule': fault.get('schedule', ''),
+        'magcla_ros': magcla_ros.__version__})
 
     specs = []
     if options.record:

@@ -10,11 +10,15 @@ adapted to its publishers as rosbag2 does. Chunks are flushed every ``flush_peri
 
 Parameters: ``task`` (for the file name), ``bag_dir`` (``bags``), ``path`` (overrides the
 name), ``agents`` (command topics to subscribe up front; ``''``: the six fingers),
-``compression`` (``zstd``/``none``), ``flush_period`` (1.0), ``discover_period`` (1.0).
+``compression`` (``zstd``/``none``), ``flush_period`` (1.0), ``discover_period`` (1.0),
+``run_info`` (a JSON object of strings, e.g. the model, noise and seeds ``magcla launch`` ran
+the graph with; written at once as the bag's metadata record ``magcla``, which
+``magcla bag info`` prints).
 """
 from __future__ import annotations
 
 import importlib
+import json
 import pathlib
 import sys
 import time
@@ -32,6 +36,8 @@ from magcla_ros.nodes import topics
 RECORDER_DEPTH = 100
 """Reader history: the recorder may fall behind a few steps under load and loses nothing."""
 SKIPPED_TOPICS = ('/rosout', '/parameter_events')
+RUN_INFO_RECORD = 'magcla'
+"""Name of the metadata record holding ``run_info``."""
 
 
 def bag_path(bag_dir: str, task: str) -> pathlib.Path:
@@ -73,9 +79,19 @@ class RecorderNode(Node):
         compression = self.declare_parameter('compression', 'zstd').value
         flush_period = float(self.declare_parameter('flush_period', 1.0).value)
         discover_period = float(self.declare_parameter('discover_period', 1.0).value)
+        run_info = self.declare_parameter('run_info', '').value
         agents = tuple(a.strip() for a in agents_text.split(',') if a.strip()) or AGENT_NAMES
         self.writer = BagWriter(path or bag_path(bag_dir, task), compression=compression,
                                 flush_period_s=flush_period)
+        if run_info:
+            try:
+                info = json.loads(run_info)
+                if not isinstance(info, dict):
+                    raise ValueError('not a JSON object')
+            except ValueError as error:
+                self.get_logger().warning(f'run_info ignored: {error}')
+            else:
+                self.writer.add_metadata(RUN_INFO_RECORD, info)
         self.subscribed: dict[str, str] = {}
         self.declared_qos: dict[str, QoSProfile] = {}
         self.messages = 0
