@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: venv demo test test-fast bench clean
+.PHONY: venv demo test test-fast bench reproduce clean
 
 venv: $(STAMP)
 
@@ -31,6 +31,12 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_env.py
+
+# Start or resume the paper's training runs, export and evaluate them (hours; see
+# docs/training.md). Options: REPRODUCE_ARGS='--only block-magcla-sher --epochs 200'.
+REPRODUCE_ARGS ?=
+reproduce: $(STAMP)
+	$(BIN)/python tools/reproduce.py $(REPRODUCE_ARGS)
 
 clean:
 	rm -rf $(VENV) build install log

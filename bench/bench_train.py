@@ -23,18 +23,25 @@ import tempfile
 import time
 
 # name -> (preset, overrides)
+SEQUENTIAL_1 = {'precision': 'bf16', 'threads': 1, 'overlap_collection': False}
+OVERLAP_1 = {'precision': 'bf16', 'threads': 1, 'overlap_collection': True}
+DEFAULT = {'precision': 'bf16', 'threads': None, 'overlap_collection': False}  # train.yaml's
 ROWS: dict[str, tuple[str, dict[str, object]]] = {
-    'magcla sher fp32 sequential': ('paper', {'precision': 'fp32', 'overlap_collection': False}),
-    'magcla sher bf16 sequential': ('paper', {'precision': 'bf16', 'overlap_collection': False}),
-    'magcla sher bf16 overlap': ('paper', {'precision': 'bf16', 'overlap_collection': True}),
-    'maddpg sher bf16 overlap': ('paper', {'algo': 'maddpg', 'precision': 'bf16'}),
-    'ddpg her bf16 overlap': ('paper', {'algo': 'ddpg', 'replay': 'her', 'precision': 'bf16'}),
-    'magcla sher bf16 overlap 4w': ('paper-4w', {'precision': 'bf16'}),
-    'ddpg her bf16 overlap 4w': ('paper-4w', {'algo': 'ddpg', 'replay': 'her',
-                                              'precision': 'bf16'}),
+    'magcla sher fp32 sequential': ('paper', {'precision': 'fp32', 'threads': 1,
+                                              'overlap_collection': False}),
+    'magcla sher bf16 sequential': ('paper', SEQUENTIAL_1),
+    'magcla sher bf16 overlap': ('paper', OVERLAP_1),
+    'magcla sher bf16 sequential 2 threads': ('paper', DEFAULT),
+    'maddpg sher bf16 sequential 2 threads': ('paper', {**DEFAULT, 'algo': 'maddpg'}),
+    'ddpg her bf16 sequential 2 threads': ('paper', {**DEFAULT, 'algo': 'ddpg',
+                                                     'replay': 'her'}),
+    'magcla sher bf16 sequential 2 threads 4w': ('paper-4w', DEFAULT),
+    'ddpg her bf16 sequential 2 threads 4w': ('paper-4w', {**DEFAULT, 'algo': 'ddpg',
+                                                           'replay': 'her'}),
 }
 DEFAULT_ROWS = ('magcla sher fp32 sequential', 'magcla sher bf16 sequential',
-                'magcla sher bf16 overlap', 'maddpg sher bf16 overlap', 'ddpg her bf16 overlap')
+                'magcla sher bf16 overlap', 'magcla sher bf16 sequential 2 threads',
+                'maddpg sher bf16 sequential 2 threads', 'ddpg her bf16 sequential 2 threads')
 FULL_EPOCHS, VALIDATE_EVERY = 400, 5
 
 
@@ -60,6 +67,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--epochs', type=int, default=2, help='epochs per row (>= 1)')
     parser.add_argument('--rows', nargs='+', default=list(DEFAULT_ROWS), choices=list(ROWS))
+    parser.add_argument('--repeats', type=int, default=1,
+                        help='rounds over the rows (interleaved); the best round is kept')
     parser.add_argument('--one', help=argparse.SUPPRESS)
     parser.add_argument('--json', help='write every row as JSON to this file')
     args = parser.parse_args()
@@ -73,8 +82,8 @@ def main() -> None:
     print(f'command: {shlex.join([sys.executable, *sys.argv])}')
     print(f'load before (1/5/15 min): {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; '
           f'{os.cpu_count()} CPUs; {args.epochs} epochs per row\n')
-    results = {}
-    for name in args.rows:
+    results: dict[str, dict[str, object]] = {}
+    for name in [name for _ in range(args.repeats) for name in args.rows]:
         out = subprocess.run([sys.executable, __file__, '--one', name, '--epochs',
                               str(args.epochs)], capture_output=True, text=True, check=False)
         if out.returncode != 0:
@@ -86,20 +95,25 @@ def main() -> None:
         per_epoch = (row['wall_s'] - validation) / args.epochs
         full_h = (FULL_EPOCHS * per_epoch + FULL_EPOCHS / VALIDATE_EVERY * validation) / 3600
         row.update(per_epoch_s=per_epoch, validation_s=validation, full_schedule_h=full_h)
-        results[name] = row
+        if name not in results or per_epoch < results[name]['per_epoch_s']:
+            results[name] = row
         print(f'{name}: {per_epoch:.1f} s/epoch, validation {validation:.1f} s, '
               f'400 epochs ~ {full_h:.2f} h; {row["env_steps"] / row["collect_s"]:.0f} env '
               f'steps/s collecting, {row["updates"] / timings["update"]:.1f} updates/s in '
               f'update(); peak RSS {row["peak_rss_mb"]:.0f} MB', flush=True)
         for section, seconds in sorted(timings.items(), key=lambda item: -item[1]):
             print(f'    {section:30} {seconds:8.1f} s {100 * seconds / row["wall_s"]:6.1f} %')
+    print('\nbest round per row:')
+    for name, row in results.items():
+        print(f'  {name:40} {row["per_epoch_s"]:6.1f} s/epoch  400 epochs ~ '
+              f'{row["full_schedule_h"]:.2f} h')
     load = os.getloadavg()
     print(f'\nload after: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}')
     if 'magcla sher fp32 sequential' in results:
         base = results['magcla sher fp32 sequential']['per_epoch_s']
         print('s/epoch of fp32 sequential / each row (speed-up):')
         for name, row in results.items():
-            print(f'  {name:32} {base / row["per_epoch_s"]:.2f}x')
+            print(f'  {name:40} {base / row["per_epoch_s"]:.2f}x')
     if args.json:
         with open(args.json, 'w') as stream:
             json.dump(results, stream, indent=1)

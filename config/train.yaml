@@ -32,10 +32,10 @@ defaults:
   norm_clip: 5.0
   norm_eps: 0.01
   grad_clip: null
-  overlap_collection: true  # collect the next cycle on a second thread during the updates
+  overlap_collection: false # true: collect the next cycle on a second thread during updates
   precision: auto       # fp32 | bf16 | auto (bf16 with AMX or a bf16 GPU)
   device: cpu
-  threads: 1           # torch threads; null = all cores (faster only on quiet cores)
+  threads: null         # torch threads; null = all cores. Use 1 on cores shared with other work
 
 presets:
   # The paper's single-worker schedule.
@@ -64,3 +64,4 @@ presets:
     buffer_transitions: 2000
     hidden_sizes: [16, 16]
     precision: fp32
+    threads: 1

@@ -70,6 +70,9 @@ def test_train_from_bags_exports_a_loadable_policy(fault_bag, tmp_path, capsys) 
     out = capsys.readouterr()
     assert 'offline: no env steps collected' in out.out
     assert '2 episodes used, 0 skipped' in out.err
+    # The epoch profile: offline, the time goes to updates and validation, none to collecting.
+    assert 'where the time went' in out.out and '  update ' in out.out
+    assert '\n  env step' not in out.out and 'collector: env' not in out.out
     policy = load_policy(model, expect={'task': 'block', 'algo': 'magcla'})
     action = policy(np.zeros(61, np.float32), np.zeros(7, np.float32), np.zeros(20, np.float32))
     assert action.shape == (20,) and np.isfinite(action).all()

@@ -176,7 +176,8 @@ def test_eval_and_plot_commands(tmp_path: pathlib.Path, capsys: pytest.CaptureFi
         run_dir = tmp_path / f'{algo}-{replay}-{seed}'
         run_dir.mkdir()
         (run_dir / 'run.json').write_text(json.dumps(
-            {'task': 'toy', 'algo': algo, 'replay': replay, 'seed': seed}))
+            {'task': 'toy', 'algo': algo, 'replay': replay, 'seed': seed,
+             'config': {'precision': 'fp32' if seed else 'bf16'}}))
         (run_dir / 'progress.csv').write_text(
             'epoch,validation_success\n1,\n2,%s\n3,\n4,%s\n' % tuple(values))
         runs.append(str(run_dir))
@@ -191,3 +192,10 @@ def test_eval_and_plot_commands(tmp_path: pathlib.Path, capsys: pytest.CaptureFi
     np.testing.assert_allclose(mean, [0.15, 0.6])
     np.testing.assert_allclose(low, [0.1, 0.5])
     np.testing.assert_allclose(high, [0.2, 0.7])
+    # Split by a config field: the two MAGCLA+SHER seeds differ in precision.
+    split = group_curves(read_run(r, ['precision']) for r in runs)['toy']
+    assert sorted(split) == ['DDPG+HER precision=bf16', 'MAGCLA+SHER precision=bf16',
+                             'MAGCLA+SHER precision=fp32']
+    assert magcla(['plot', *runs, '--out', str(png), '--label-with', 'precision']) == 0
+    assert magcla(['plot', *runs, '--out', str(png), '--label-with', 'nonsense']) == 2
+    assert 'no config field' in capsys.readouterr().err

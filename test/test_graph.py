@@ -369,7 +369,7 @@ def test_malformed_messages_are_rejected_and_faults_are_requested_by_cli(
         assert contents.finalized and contents.stopped == ''
         run_info = contents.metadata['magcla']
         assert run_info['task'] == 'block' and run_info['mode'] == 'lockstep'
-        assert run_info['model'].endswith('block-magcla-sher') and run_info['algo'] == 'magcla'
+        assert run_info['model'] == str(model) and run_info['algo'] == 'magcla'
         assert {c.topic for c in contents.channels.values()} >= {
             topics.JOINT_STATES, topics.FAULT_INPUT, topics.FAULT_STATE, topics.MARKERS,
             topics.command_topic('thumb'), topics.effective_topic('little'), topics.CLOCK}

@@ -165,8 +165,10 @@ def test_state_round_trip_keeps_types(tmp_path: pathlib.Path) -> None:
 
 def test_overlapped_collection_is_reproducible_and_collects_on_the_collector_thread(
         tmp_path: pathlib.Path) -> None:
-    first = train(toy_config(epochs=2), tmp_path / 'a', progress_bar=False)
-    again = train(toy_config(epochs=2), tmp_path / 'b', progress_bar=False)
+    first = train(toy_config(epochs=2, overlap_collection=True), tmp_path / 'a',
+                  progress_bar=False)
+    again = train(toy_config(epochs=2, overlap_collection=True), tmp_path / 'b',
+                  progress_bar=False)
     in_line = train(toy_config(epochs=2, overlap_collection=False), tmp_path / 'c',
                     progress_bar=False)
     a, b, c = (learner_tensors(tmp_path / name) for name in 'abc')

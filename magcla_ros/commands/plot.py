@@ -15,6 +15,9 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     parser.add_argument('runs', nargs='+', help='run folders (runs/*)')
     parser.add_argument('--out', default='curves.png', help='PNG to write (default curves.png)')
     parser.add_argument('--title', help='figure title')
+    parser.add_argument('--label-with', default='',
+                        help='comma list of config fields that also split the curves, '
+                             'for example precision,threads')
     parser.set_defaults(run=run)
     return parser
 
@@ -24,7 +27,8 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.core.plots import plot_learning_curves
 
     try:
-        path = plot_learning_curves(args.runs, args.out, args.title)
+        fields = [f.strip() for f in args.label_with.split(',') if f.strip()]
+        path = plot_learning_curves(args.runs, args.out, args.title, fields)
     except ValueError as error:
         print(f'magcla plot: {error}', file=sys.stderr)
         return 2

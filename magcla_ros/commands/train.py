@@ -176,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
     if not math.isnan(result.updates_per_s):
         rates.append(f'{result.updates_per_s:.1f} updates/s while updating')
     if result.timings:
-        print(format_profile(result.timings, result.wall_time_s))
+        print(format_profile(result.timings, result.process_time_s))
     print(f'{result.run_dir}: {result.epochs_completed} epochs, {result.env_steps} env steps, '
           f'{result.updates} updates in {result.wall_time_s:.1f} s'
           + (f' ({", ".join(rates)})' if rates else '')

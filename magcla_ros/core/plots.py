@@ -48,8 +48,12 @@ class RunCurve:
     """(n,) validation success rate at those epochs."""
 
 
-def read_run(run_dir: str | os.PathLike[str]) -> RunCurve:
-    """Read one run folder's configuration and validation curve."""
+def read_run(run_dir: str | os.PathLike[str], label_fields: Sequence[str] = ()) -> RunCurve:
+    """Read one run folder's configuration and validation curve.
+
+    ``label_fields``: config fields appended to the label (``precision``, ...), so that runs
+    differing in them are separate curves.
+    """
     run_dir = pathlib.Path(run_dir)
     try:
         run = json.loads((run_dir / RUN_FILE).read_text())
@@ -63,8 +67,14 @@ def read_run(run_dir: str | os.PathLike[str]) -> RunCurve:
         if value not in ('', None):
             epochs.append(int(row['epoch']))
             success.append(float(value))
-    return RunCurve(run_dir, str(run['task']), configuration_label(run['algo'], run['replay']),
-                    int(run['seed']), np.asarray(epochs, dtype=np.int64),
+    label = configuration_label(run['algo'], run['replay'])
+    config = run.get('config') or {}
+    for field in label_fields:
+        if field not in config:
+            raise ValueError(f'{run_dir}: run.json has no config field {field!r}')
+        label += f' {field}={config[field]}'
+    return RunCurve(run_dir, str(run['task']), label, int(run['seed']),
+                    np.asarray(epochs, dtype=np.int64),
                     np.asarray(success, dtype=np.float64))
 
 
@@ -90,16 +100,19 @@ def mean_and_spread(curves: Sequence[RunCurve]) -> tuple[np.ndarray, np.ndarray,
 
 
 def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]],
-                         out_path: str | os.PathLike[str], title: str | None = None
-                         ) -> pathlib.Path:
-    """Write a PNG of validation success vs epoch for the given run folders."""
+                         out_path: str | os.PathLike[str], title: str | None = None,
+                         label_fields: Sequence[str] = ()) -> pathlib.Path:
+    """Write a PNG of validation success vs epoch for the given run folders.
+
+    ``label_fields``: config fields that split configurations further (see :func:`read_run`).
+    """
     import matplotlib
     matplotlib.use('Agg')  # files only; never needs a display
     import matplotlib.pyplot as plt
 
     from magcla_ros.core.checkpoint import atomic_write_bytes
 
-    curves = [read_run(d) for d in run_dirs]
+    curves = [read_run(d, label_fields) for d in run_dirs]
     if not curves:
         raise ValueError('no runs to plot')
     groups = group_curves(curves)
@@ -110,8 +123,9 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]],
     colors: dict[str, str] = {}
     for axis, (task, by_label) in zip(axes[0], groups.items()):
         for label, runs in by_label.items():
-            color = colors.setdefault(label, CONFIGURATION_COLORS.get(label)
-                                      or next(spare_colors))
+            # Split configurations get colors of their own, not the paper's.
+            paper_color = None if label_fields else CONFIGURATION_COLORS.get(label)
+            color = colors.setdefault(label, paper_color or next(spare_colors))
             epochs, mean, low, high = mean_and_spread(runs)
             axis.plot(epochs, mean, color=color, label=f'{label} (n={len(runs)})',
                       marker='o' if len(epochs) < 30 else None, markersize=3)

@@ -86,21 +86,25 @@ class TrainConfig:
     grad_clip: float | None = None
     """If set, each agent's actor and critic gradient norm (its own slice) is clipped to it."""
 
-    overlap_collection: bool = True
+    overlap_collection: bool = False
     """Collect the next cycle's episodes on a second thread while this cycle's updates run,
     with a frozen copy of the policy from before those updates (so one cycle older than in the
     sequential schedule of the paper). Each epoch's first cycle collects in line, so
-    checkpoints and resume stay exact. False: collect, then update, as Algorithm 1 reads."""
+    checkpoints and resume stay exact. Off by default: it needs the learner on one thread, and
+    on the 2-core machine that was 1.3x slower than the sequential schedule on two threads
+    (bench/bench_train.py: 28.7 against 21.8 s/epoch)."""
 
     precision: Literal['fp32', 'bf16', 'auto'] = 'auto'
     """Matmul precision: bf16 autocast (fp32 master weights) or fp32; auto: bf16 on CPUs with
     AMX and on GPUs with bf16, fp32 elsewhere."""
     device: str = 'cpu'
     """Torch device of the learner: 'cpu', 'cuda' or 'cuda:N'."""
-    threads: int | None = 1
-    """torch intra-op threads; None keeps torch's default (all cores). 1 by default: on cores
-    shared with anything else (the ROS graph, a second run, tests) two OpenMP threads stalled at
-    barriers made updates 5-15x slower here, against 1.7x faster on quiet cores."""
+    threads: int | None = None
+    """torch intra-op threads; None (the default) keeps torch's default, all cores. On the
+    2-core machine with nothing else running, 2 threads made an epoch of the paper's schedule
+    1.4x faster than 1 (bench/bench_train.py); on cores shared with other work (the ROS graph,
+    a second run, tests) use 1: two OpenMP threads then stall at barriers and updates ran
+    5-15x slower."""
 
     @property
     def total_batch_size(self) -> int:

@@ -400,8 +400,10 @@ class TrainResult:
     updates_done: int
     """Updates this process ran."""
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
-    """Seconds per section of the run (the epoch profile); 'collector: ...' sections ran on
-    the background collector's thread, at the same time as the others."""
+    """Seconds per section of this process's training (the epoch profile); 'collector: ...'
+    sections ran on the background collector's thread, at the same time as the others."""
+    process_time_s: float = 0.0
+    """Seconds this process trained (``wall_time_s`` also counts a resumed run's past)."""
     learner: MultiAgentDDPG | None = dataclasses.field(default=None, repr=False)
     """The trained learner (this worker's copy)."""
 
@@ -900,7 +902,8 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
     return TrainResult(run_dir, state.epoch, state.episodes, state.env_steps,
                        learner.n_updates, wall_time, state.validation_success, exported,
                        collect_time, update_time, steps_collected,
-                       learner.n_updates - updates_at_start, timer.seconds, learner)
+                       learner.n_updates - updates_at_start, timer.seconds,
+                       time.perf_counter() - started, learner)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
