@@ -15,7 +15,6 @@ import argparse
 import datetime
 import json
 import os
-import resource
 import shlex
 import subprocess
 import sys
@@ -48,7 +47,7 @@ FULL_EPOCHS, VALIDATE_EVERY = 400, 5
 def run_one(preset: str, overrides: dict[str, object], epochs: int) -> dict[str, object]:
     """Train ``epochs`` epochs (one 50-trial validation at the end) and return the figures."""
     from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.core.trainer import train
+    from magcla_ros.core.trainer import peak_rss_mb, train
 
     config = load_train_config(preset, {**overrides, 'epochs': epochs,
                                         'validate_every': epochs, 'checkpoint_every': epochs})
@@ -59,7 +58,7 @@ def run_one(preset: str, overrides: dict[str, object], epochs: int) -> dict[str,
     return {'wall_s': result.wall_time_s, 'process_s': total, 'timings': result.timings,
             'env_steps': result.steps_collected, 'updates': result.updates_done,
             'collect_s': result.collect_time_s, 'update_s': result.update_time_s,
-            'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+            'peak_rss_mb': peak_rss_mb()}
 
 
 def main() -> None:

@@ -6,7 +6,7 @@ episodes (actors fed the actions executed at the previous step), stores them, up
 normalizers, runs ``batches_per_cycle`` x (hindsight sample, update) and moves the targets once.
 Every ``validate_every`` epochs the deterministic policy runs the 50 validation trials.
 
-With ``overlap_collection`` (the default) the next cycle's episodes are collected on a second
+With ``overlap_collection`` (off by default) the next cycle's episodes are collected on a second
 thread while this cycle's updates run (:class:`BackgroundCollector`), so the envs step on one
 core while the learner updates on the other; the episodes then come from the policy as it was
 one cycle earlier. :class:`SectionTimer` records where the time goes (the epoch profile that
