@@ -46,19 +46,61 @@ def _load() -> str:
     return ', '.join(f'{value:.2f}' for value in os.getloadavg())
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a running process (all its threads), from /proc."""
+    fields = pathlib.Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def _episodes_done(results: pathlib.Path) -> int:
+    try:
+        return sum(1 for line in results.read_text().splitlines() if '"episode"' in line)
+    except FileNotFoundError:
+        return 0
+
+
+def _cpu_snapshot(launcher: Launcher) -> tuple[float, dict[str, float]]:
+    snapshot = {}
+    for name, child in launcher.children.items():
+        try:
+            snapshot[name] = cpu_seconds(child.process.pid)
+        except (FileNotFoundError, ProcessLookupError, IndexError):
+            pass
+    return time.monotonic(), snapshot
+
+
 def run_graph(options: GraphOptions, scratch: pathlib.Path, verbose: bool) -> dict:
-    """Run the graph until the simulator exits; its summary."""
+    """Run the graph until the simulator exits; its summary, with a CPU profile.
+
+    The profile is each process's CPU time per step between the end of the first episode
+    and the end of the last but one (startup, model loading and shutdown left out).
+    """
     results = scratch / f'results-{time.monotonic_ns()}.jsonl'
     options.results_path = str(results)
     specs, _ = graph_specs(options)
     output = sys.stdout if verbose else io.StringIO()
     launcher = Launcher(specs, graph_environment(free_domain_id()), output=output)
     launcher.start()
+    marks = []
     try:
-        code = launcher.wait_for('sim')
+        while 'sim' not in launcher.exit_codes:
+            launcher.poll()
+            done = _episodes_done(results)
+            if options.episodes >= 3 and done in (1, options.episodes - 1) and \
+                    len(marks) < 2 and (not marks or marks[-1][0] != done):
+                marks.append((done, *_cpu_snapshot(launcher)))
+            time.sleep(0.01)
+        code = launcher.exit_codes['sim']
     finally:
         launcher.stop()
-    _, summary = read_results(results)
+    episodes, summary = read_results(results)
+    if summary is not None and len(marks) == 2:
+        (first, t0, cpu0), (last, t1, cpu1) = marks
+        steps = sum(e['steps'] for e in episodes[first:last])
+        summary['cpu_ms_per_step'] = {name: 1000 * (cpu1[name] - cpu0[name]) / steps
+                                      for name in cpu1 if name in cpu0}
+        summary['cpu_ms_per_step_total'] = sum(summary['cpu_ms_per_step'].values())
+        summary['wall_ms_per_step_profiled'] = 1000 * (t1 - t0) / steps
     if code != 0 or summary is None:
         if not verbose:
             print(output.getvalue())
@@ -76,6 +118,9 @@ def main() -> int:
     parser.add_argument('--late-threshold', type=float, default=0.005, help='seconds')
     parser.add_argument('--record', action='store_true', help='also run the recorder')
     parser.add_argument('--markers-every', type=int, default=1)
+    parser.add_argument('--agent-inputs', nargs='+', default=['observation'],
+                        choices=('observation', 'topics'),
+                        help='agent_node inputs: one lockstep run each, side by side')
     parser.add_argument('--skip-lockstep', action='store_true')
     parser.add_argument('--skip-realtime', action='store_true')
     parser.add_argument('--verbose', action='store_true', help='show the nodes\' output')
@@ -91,18 +136,27 @@ def main() -> int:
                                      'late_threshold': args.late_threshold})
         processes = 9 if args.record else 8
         report = {}
-        if not args.skip_lockstep:
+        for inputs in ([] if args.skip_lockstep else args.agent_inputs):
             summary = run_graph(GraphOptions(episodes=args.lockstep_episodes, mode='lockstep',
-                                             **common), scratch, args.verbose)
-            report['lockstep'] = summary
-            print(f'lockstep ({processes} processes): {summary["steps"]} steps, '
-                  f'{summary["steps_per_s"]:.1f} steps/s (target >= 150)')
+                                             agent_overrides={'inputs': inputs}, **common),
+                                scratch, args.verbose)
+            report[f'lockstep_{inputs}'] = summary
+            print(f'lockstep ({processes} processes, agents inputs:={inputs}): '
+                  f'{summary["steps"]} steps, {summary["steps_per_s"]:.1f} steps/s '
+                  '(target >= 150)')
+            if 'cpu_ms_per_step' in summary:
+                print('  CPU ms per step: ' + ', '.join(
+                    f'{name} {ms:.2f}' for name, ms in summary['cpu_ms_per_step'].items())
+                    + f'; total {summary["cpu_ms_per_step_total"]:.2f} over '
+                    f'{summary["wall_ms_per_step_profiled"]:.2f} ms of wall time')
         if not args.skip_realtime:
             episodes = max(1, math.ceil(args.realtime_steps / 100))
-            summary = run_graph(GraphOptions(episodes=episodes, mode='realtime', **common),
-                                scratch, args.verbose)
+            summary = run_graph(GraphOptions(episodes=episodes, mode='realtime',
+                                             agent_overrides={'inputs': args.agent_inputs[-1]},
+                                             **common), scratch, args.verbose)
             report['realtime'] = summary
-            print(f'realtime ({processes} processes): {summary["steps"]} steps, step period '
+            print(f'realtime ({processes} processes, agents inputs:={args.agent_inputs[-1]}): '
+                  f'{summary["steps"]} steps, step period '
                   f'p50 {summary["period_ms_p50"]:.3f} ms, p99 {summary["period_ms_p99"]:.3f} '
                   f'ms, max {summary["period_ms_max"]:.3f} ms; {summary["late_steps"]} late '
                   f'steps (> {summary["late_threshold_ms"]:.1f} ms after the deadline); '

@@ -18,6 +18,7 @@ sim_node:
 
 agent_node:
   ros__parameters:
+    inputs: observation     # observation: /agents/observation | topics: joint_states, odom, ...
     noise: 0.0              # Gaussian exploration noise (std) for data collection
     seed: 0                 # of that noise; the launcher adds the agent's index
 

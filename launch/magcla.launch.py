@@ -67,7 +67,8 @@ def _nodes(context, *args, **kwargs):
     base_seed = int(agent.get('seed', 0))
     for index, finger in enumerate(agents):
         actions.append(Node(package=PACKAGE, executable='agent_node', name=f'agent_{finger}',
-                            parameters=[{**agent, 'finger': finger, 'seed': base_seed + index}],
+                            parameters=[{**agent, 'finger': finger, 'task': task,
+                                         'seed': base_seed + index}],
                             output='screen'))
     if value['record'].lower() in ('true', '1', 'yes'):
         actions.append(Node(package=PACKAGE, executable='recorder_node', name='recorder_node',

@@ -111,6 +111,54 @@ def test_state_from_the_wrong_step_is_rejected() -> None:
 
 
 @settings(max_examples=60, deadline=None)
+@given(arrays(np.float64, 61, elements=finite), arrays(np.float64, 7, elements=finite),
+       arrays(np.float32, 20, elements=st.floats(-1, 1, width=32)), st.integers(0, 10 ** 9))
+def test_observation_message_round_trip_is_bit_exact(obs: np.ndarray, goal: np.ndarray,
+                                                     previous: np.ndarray, tick: int) -> None:
+    obs[54:61] = unit_quaternion(obs[54:61])
+    goal = unit_quaternion(goal)
+    message = conv.observation_message(tick, obs, goal, previous)
+    back, back_goal, back_previous, back_tick = conv.observation_from_array_message(
+        message, 20, expected_tick=tick)
+    assert back.tobytes() == obs.tobytes() and back_goal.tobytes() == goal.tobytes()
+    assert back_previous.astype(np.float32).tobytes() == previous.tobytes()
+    assert back_tick == tick
+
+
+def _set_data(message, index: int, value: float) -> None:
+    data = list(message.data)
+    data[index] = value
+    message.data = data
+
+
+@pytest.mark.parametrize('corrupt, match', [
+    (lambda m: setattr(m.layout.dim[3], 'size', 5), 'layout must be'),
+    (lambda m: setattr(m.layout.dim[1], 'label', 'obs'), 'layout must be'),
+    (lambda m: setattr(m.layout, 'dim', []), 'layout must be'),
+    (lambda m: setattr(m.layout, 'data_offset', 3), 'data_offset'),
+    (lambda m: setattr(m, 'data', list(m.data)[:-1]), 'expected 89 values'),
+    (lambda m: setattr(m, 'data', []), 'expected 89 values'),
+    (lambda m: _set_data(m, 0, 2.5), 'not a step number'),
+    (lambda m: _set_data(m, 0, -1.0), 'not a step number'),
+    (lambda m: _set_data(m, 0, 2.0 ** 60), 'not a step number'),
+    (lambda m: _set_data(m, 0, 6.0), 'expected 5'),
+    (lambda m: _set_data(m, 10, math.nan), 'NaN or inf'),
+    (lambda m: _set_data(m, 30, math.inf), 'NaN or inf'),
+    (lambda m: _set_data(m, 3, 1e9), 'beyond'),
+    (lambda m: _set_data(m, 1 + 57, 5.0), 'quaternion norm'),
+    (lambda m: _set_data(m, 1 + 61 + 3, 0.0) or _set_data(m, 1 + 61 + 4, 0.0)
+     or _set_data(m, 1 + 61 + 5, 0.0) or _set_data(m, 1 + 61 + 6, 0.0), 'goal'),
+    (lambda m: _set_data(m, 1 + 61 + 7 + 19, 1.01), r'outside \[-1, 1\] at indices \[19\]'),
+])
+def test_malformed_observation_message_is_rejected(corrupt, match: str) -> None:
+    obs, goal = real_observation()
+    message = conv.observation_message(5, obs, goal, np.zeros(20, np.float32))
+    corrupt(message)
+    with pytest.raises(MessageError, match=match):
+        conv.observation_from_array_message(message, 20, expected_tick=5)
+
+
+@settings(max_examples=60, deadline=None)
 @given(arrays(np.float32, 5, elements=st.floats(-1, 1, width=32)), st.integers(0, 10 ** 7))
 def test_action_round_trip_is_exact(actions: np.ndarray, tick: int) -> None:
     names = PARTITION.actuator_names_of('thumb')
@@ -153,6 +201,9 @@ def test_ticks_and_stamps() -> None:
     assert conv.clock_message(25).clock == Time(sec=1, nanosec=0)
     with pytest.raises(MessageError, match='not a step'):
         conv.stamp_to_tick(Time(sec=1, nanosec=1))
+    # 0 s + 1.04e9 ns would be tick 26 if added up; a stamp's nanosec must stay below 1e9.
+    with pytest.raises(MessageError, match='not below 1e9'):
+        conv.stamp_to_tick(Time(sec=0, nanosec=1_040_000_000))
     with pytest.raises(ValueError):
         conv.tick_of(0, 101)
 

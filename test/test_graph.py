@@ -195,9 +195,12 @@ def test_lockstep_graph_gives_the_evaluators_episodes_bit_for_bit(
         assert episode['stale_agents'] == [] and episode['faults'] == 'none'
     assert 'episode 3/3 seed' in plain.text()
 
-    # Faults: index disabled from the start (parameter) and thumb from step 30 (schedule).
+    # Faults: index disabled from the start (parameter) and thumb from step 30 (schedule);
+    # the agents read the human-readable topics here (inputs:=topics), so both input paths
+    # are checked against the evaluator.
     faulty = graph(GraphOptions(model=str(model), episodes=2, record=False, faults='index',
-                                fault_schedule='30:thumb', agent_timeout=5.0))
+                                fault_schedule='30:thumb', agent_timeout=5.0,
+                                agent_overrides={'inputs': 'topics'}))
     faulty.wait_until(lambda: faulty.launcher.exit_codes.get('sim') is not None, 150,
                       'the faulty run')
     expected = replay_in_process(
@@ -208,6 +211,7 @@ def test_lockstep_graph_gives_the_evaluators_episodes_bit_for_bit(
     assert [e['success'] for e in got] == [e['success'] for e in expected]
     assert {e['faults'] for e in got} == {'thumb,index'}
     assert got[0]['actions_sha256'] != plain.episodes()[0]['actions_sha256']
+    assert 'inputs topics' in faulty.text() and 'inputs observation' in plain.text()
 
 
 def test_dead_or_hung_agent_is_held_open_reported_stale_and_rejoins(
@@ -308,7 +312,7 @@ def test_malformed_messages_are_rejected_and_faults_are_requested_by_cli(
 
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
     from sensor_msgs.msg import JointState
-    from std_msgs.msg import String
+    from std_msgs.msg import Float64MultiArray, String
 
     from magcla_ros.nodes import conversions, topics
 
@@ -322,7 +326,8 @@ def test_malformed_messages_are_rejected_and_faults_are_requested_by_cli(
         node = listener.node
         bad_command = node.create_publisher(JointState, topics.command_topic('thumb'),
                                             topics.COMMAND_QOS)
-        bad_state = node.create_publisher(JointState, topics.JOINT_STATES, topics.STEP_QOS)
+        bad_state = node.create_publisher(Float64MultiArray, topics.OBSERVATION,
+                                          topics.STEP_QOS)
         faults = node.create_publisher(String, topics.FAULT_INPUT, topics.FAULT_INPUT_QOS)
         names = ['A_THJ4', 'A_THJ3', 'A_THJ2', 'A_THJ1', 'A_THJ0']
         tick = conversions.tick_of(10 ** 6, 0)
@@ -332,13 +337,13 @@ def test_malformed_messages_are_rejected_and_faults_are_requested_by_cli(
                 JointState(name=names, position=[0.0, 5.0, 0.0, 0.0, 0.0]),
                 conversions.action_message(names, np.zeros(5), tick)):
             bad_command.publish(message)
-        bad_state.publish(JointState(name=['robot0:WRJ1'], position=[math.inf]))
+        bad_state.publish(Float64MultiArray(data=[0.0, math.inf]))
         faults.publish(String(data='pinky'))
         time.sleep(2.0)
         text = running.text()
         assert 'rejected command of thumb: command: names do not match' in text
         assert "ignored /fault 'pinky'" in text
-        assert 'dropped' in text  # an agent refused the bad state
+        assert 'dropped observation: observation: layout must be' in text  # agents refused it
 
         result = subprocess.run(
             [sys.executable, '-m', 'magcla_ros.cli', 'fault', 'thumb',

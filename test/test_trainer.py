@@ -213,3 +213,267 @@ def test_an_acting_snapshot_keeps_acting_as_the_learner_did() -> None:
     assert np.array_equal(snapshot.act(obs, goal, prev, explore=False), before)
     with pytest.raises(AttributeError):
         snapshot.update(sampler.sample(buffer, 16, rng))
+
+
+# --------------------------------------------------------------------------------- warm start
+
+def toy_recorded(seed: int, n: int, name: str):
+    """``n`` toy episodes of a random learner, as if read from a bag file ``name``."""
+    import numpy as np
+
+    from magcla_ros.core.layout import ObservationLayout
+    from magcla_ros.core.learner import MultiAgentDDPG
+    from magcla_ros.core.toy_task import BatchedToyEnv
+    from magcla_ros.core.trainer import collect_episodes, RecordedEpisodes
+
+    env = BatchedToyEnv(n)
+    layout = ObservationLayout(env.partition, 'magcla', env.obs_dim, env.goal_dim)
+    learner = MultiAgentDDPG(layout, toy_config(seed=seed))
+    episodes, _ = collect_episodes(env, learner, range(seed, seed + n), 20, True,
+                                   np.random.default_rng(seed))
+    source = {'path': f'/bags/{name}.mcap', 'bytes': 1000 + n, 'sha256': name * 64,
+              'episodes': n}
+    return RecordedEpisodes(episodes, [source])
+
+
+def joined(*parts):
+    import numpy as np
+
+    from magcla_ros.core.replay import EpisodeBatch
+    from magcla_ros.core.trainer import RecordedEpisodes
+
+    batch = EpisodeBatch(*(np.concatenate([getattr(p.episodes, f) for p in parts])
+                           for f in ('obs', 'achieved_goal', 'desired_goal', 'actions')))
+    return RecordedEpisodes(batch, [s for p in parts for s in p.sources])
+
+
+def test_a_warm_start_begins_with_the_source_learner_bit_for_bit(tmp_path: pathlib.Path) -> None:
+    import hashlib
+    import json
+
+    source = tmp_path / 'source'
+    train(toy_config(epochs=2), source, progress_bar=False)
+    saved = {k[len('learner.'):]: v for k, v in learner_tensors(source).items()}
+    assert int(saved['meta.n_updates'][0]) == 18
+    # Adam moments and steps, targets and the normalizers' sums are all in the state.
+    assert {'actor_optim.0.exp_avg', 'critic_optim.0.exp_avg_sq', 'actor_optim.0.step',
+            'target_critic.0.weight', 'obs_norm.sum', 'goal_norm.count'} <= set(saved)
+    assert float(saved['obs_norm.count'][0]) > 0
+
+    start = train(toy_config(seed=7), tmp_path / 'warm0', init_from=source,
+                  progress_bar=False, stop_after_epoch=0).learner.state_dict()
+    assert sorted(start) == sorted(saved)
+    for name in saved:
+        if name == 'meta.n_updates':
+            assert int(start[name][0]) == 0  # the new run counts its own updates
+        else:
+            assert torch.equal(start[name], saved[name]), name
+    # A fresh run with the same seed starts elsewhere: the equality above is the warm start's.
+    fresh = train(toy_config(seed=7), tmp_path / 'fresh0', progress_bar=False,
+                  stop_after_epoch=0).learner.state_dict()
+    assert not torch.equal(fresh['actor.0.weight'], saved['actor.0.weight'])
+
+    # Trained on: its own counters from 0, the source recorded in run.json and the manifest.
+    warm, model = tmp_path / 'warm', tmp_path / 'model'
+    train(toy_config(seed=7), warm, init_from=source, export_dir=model, progress_bar=False)
+    rows = read_csv(warm / 'progress.csv')
+    assert [int(r['epoch']) for r in rows] == [1, 2, 3, 4]
+    assert [int(r['updates']) for r in rows] == [9, 18, 27, 36]
+    assert [int(r['env_steps']) for r in rows] == [120, 240, 360, 480]
+    init = json.loads((warm / 'run.json').read_text())['init']
+    data = (source / CHECKPOINT_FILE).read_bytes()
+    assert init['path'] == str((source / CHECKPOINT_FILE).resolve())
+    assert init['sha256'] == hashlib.sha256(data).hexdigest() and init['bytes'] == len(data)
+    assert init['epoch'] == 2 and init['updates'] == 18 and init['init'] is None
+    assert load_policy(model).manifest['training']['init'] == init
+    assert json.loads((warm / 'run.json').read_text())['seed'] == 7
+
+
+def test_warm_start_on_recorded_episodes_normalizes_only_files_the_source_did_not_see(
+        tmp_path: pathlib.Path) -> None:
+    import json
+
+    first, second = toy_recorded(100, 3, 'a'), toy_recorded(200, 2, 'b')
+    source = tmp_path / 'source'
+    train(toy_config(epochs=1), source, recorded=first, collect=False, progress_bar=False)
+    saved = learner_tensors(source)
+    count = float(saved['learner.obs_norm.count'][0])
+    assert count == 3 * 20  # one hindsight sample per recorded transition
+
+    same = train(toy_config(seed=3), tmp_path / 'same', init_from=source, recorded=first,
+                 collect=False, progress_bar=False, stop_after_epoch=0).learner
+    for key in ('sum', 'sumsq', 'count'):
+        assert torch.equal(getattr(same.obs_norm, key), saved[f'learner.obs_norm.{key}'])
+        assert torch.equal(getattr(same.goal_norm, key), saved[f'learner.goal_norm.{key}'])
+
+    more = train(toy_config(seed=3), tmp_path / 'more', init_from=source,
+                 recorded=joined(first, second), collect=False, progress_bar=False,
+                 stop_after_epoch=0).learner
+    assert float(more.obs_norm.count[0]) == count + 2 * 20
+    assert not torch.equal(more.obs_norm.sum, saved['learner.obs_norm.sum'])
+    run = json.loads((tmp_path / 'more' / 'run.json').read_text())
+    assert run['normalized_sources'] == ['a' * 64, 'b' * 64]
+    assert run['recorded']['episodes'] == 5
+
+
+def test_a_source_of_another_algorithm_size_or_layout_is_refused(tmp_path: pathlib.Path) -> None:
+    import json
+    import pickle
+
+    source = tmp_path / 'source'
+    train(toy_config(epochs=1), source, progress_bar=False)
+    for change, key in (({'algo': 'maddpg'}, 'algo'), ({'hidden_sizes': (32, 32)}, 'hidden'),
+                        ({'norm_clip': 4.0}, 'norm_clip')):
+        run_dir = tmp_path / f'bad-{key}'
+        with pytest.raises(CheckpointError, match=key):
+            train(toy_config(**change), run_dir, init_from=source, progress_bar=False)
+        assert not (run_dir / 'run.json').exists()
+
+    def edited(name: str, edit) -> pathlib.Path:
+        copy = tmp_path / name
+        shutil.copytree(source, copy)
+        run = json.loads((copy / 'run.json').read_text())
+        edit(run)
+        (copy / 'run.json').write_text(json.dumps(run))
+        return copy
+
+    # A source whose agents observed other neighbours (config/hand.yaml changed since).
+    def other_neighbours(run: dict) -> None:
+        run['layout']['agents']['a']['observed_actuators'] = [0]
+
+    with pytest.raises(CheckpointError, match='observation layout'):
+        train(toy_config(), tmp_path / 'w1', init_from=edited('layout', other_neighbours),
+              progress_bar=False)
+
+    # Older runs have no layout in run.json: accepted, and the tensor shapes are still checked
+    # (here a run.json that claims the new run's widths over 16 x 16 tensors).
+    def older(run: dict) -> None:
+        del run['layout']
+
+    train(toy_config(epochs=1), tmp_path / 'w2', init_from=edited('older', older),
+          progress_bar=False)
+
+    def lying(run: dict) -> None:
+        del run['layout']
+        run['config']['hidden_sizes'] = [32, 32]
+
+    with pytest.raises(CheckpointError, match='dims'):
+        train(toy_config(hidden_sizes=(32, 32)), tmp_path / 'w3',
+              init_from=edited('lying', lying), progress_bar=False)
+
+    # Not a checkpoint: a pickle is refused without being unpickled.
+    marker = tmp_path / 'unpickled'
+
+    class Payload:
+        def __reduce__(self):
+            return (pathlib.Path.touch, (marker,))
+
+    trap = tmp_path / 'trap'
+    trap.mkdir()
+    shutil.copy(source / 'run.json', trap / 'run.json')
+    (trap / CHECKPOINT_FILE).write_bytes(pickle.dumps(Payload()))
+    with pytest.raises(CheckpointError, match='not a'):
+        train(toy_config(), tmp_path / 'w4', init_from=trap, progress_bar=False)
+    assert not marker.exists()
+    with pytest.raises(CheckpointError, match='run.json'):
+        lonely = tmp_path / 'lonely'
+        lonely.mkdir()
+        shutil.copy(source / CHECKPOINT_FILE, lonely / CHECKPOINT_FILE)
+        train(toy_config(), tmp_path / 'w5', init_from=lonely, progress_bar=False)
+    with pytest.raises(CheckpointError, match='cannot read'):
+        train(toy_config(), tmp_path / 'w6', init_from=tmp_path / 'missing',
+              progress_bar=False)
+
+
+def test_a_warm_started_run_killed_midway_resumes_exactly(tmp_path: pathlib.Path) -> None:
+    import json
+
+    source = tmp_path / 'source'
+    train(toy_config(epochs=2), source, progress_bar=False)
+    straight, resumed = tmp_path / 'straight', tmp_path / 'resumed'
+    train(toy_config(seed=3), straight, init_from=source, progress_bar=False)
+
+    # Killed before its first checkpoint: resumed without naming the source, it starts over
+    # from the one in run.json.
+    train(toy_config(seed=3), resumed, init_from=source, progress_bar=False, stop_after_epoch=0)
+    assert not (resumed / CHECKPOINT_FILE).exists()
+    train(toy_config(seed=3), resumed, resume=True, progress_bar=False, stop_after_epoch=2)
+    # Killed after epoch 2; meanwhile the source trains on and rewrites its checkpoint: the
+    # resumed run must not read it again.
+    train(toy_config(epochs=3), source, resume=True, progress_bar=False)
+    with pytest.raises(CheckpointError, match='started from'):
+        train(toy_config(seed=3), resumed, resume=True, init_from=straight, progress_bar=False)
+    result = train(toy_config(seed=3), resumed, resume=True, init_from=source,
+                   progress_bar=False)
+    assert result.epochs_completed == 4
+
+    a, b = learner_tensors(straight), learner_tensors(resumed)
+    assert sorted(a) == sorted(b)
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+    rows_a, rows_b = read_csv(straight / 'progress.csv'), read_csv(resumed / 'progress.csv')
+    assert len(rows_a) == len(rows_b) == 4
+    for row_a, row_b in zip(rows_a, rows_b):
+        row_a.pop('wall_time_s'), row_b.pop('wall_time_s')
+        assert row_a == row_b
+    init_a = json.loads((straight / 'run.json').read_text())['init']
+    assert json.loads((resumed / 'run.json').read_text())['init'] == init_a
+
+
+def test_magcla_train_init_from_warm_starts_and_refuses_a_mismatch(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from magcla_ros.cli import main
+
+    common = ['--task', 'toy', '--preset', 'smoke', '--epochs', '1', '--no-progress',
+              '--threads', '1']
+    source = tmp_path / 'source'
+    assert main(['train', *common, '--run-dir', str(source)]) == 0
+    assert main(['train', *common, '--seed', '2', '--run-dir', str(tmp_path / 'warm'),
+                 '--init-from', str(source / CHECKPOINT_FILE)]) == 0
+    init = json.loads((tmp_path / 'warm' / 'run.json').read_text())['init']
+    assert init['path'] == str((source / CHECKPOINT_FILE).resolve()) and init['epoch'] == 1
+    capsys.readouterr()
+    assert main(['train', *common, '--algo', 'ddpg', '--run-dir', str(tmp_path / 'bad'),
+                 '--init-from', str(source)]) == 2
+    assert "algo='magcla'" in capsys.readouterr().out
+
+
+def warm_worker(rank: int, port: int, out: str) -> None:
+    """One of two gloo workers warm-starting from ``out``/source on recorded episodes."""
+    import os
+
+    import torch.distributed as dist
+
+    os.environ.update(MASTER_ADDR='127.0.0.1', MASTER_PORT=str(port), WORLD_SIZE='2',
+                      RANK=str(rank), LOCAL_RANK=str(rank))
+    try:
+        # 3 episodes the source normalized, 1 new one: rank 0's share holds none of the new.
+        recorded = joined(toy_recorded(100, 3, 'a'), toy_recorded(200, 1, 'b'))
+        result = train(toy_config(seed=4), pathlib.Path(out) / 'warm', progress_bar=False,
+                       recorded=recorded, collect=False, init_from=pathlib.Path(out) / 'source',
+                       stop_after_epoch=0)
+        checkpoint.save_tensors(pathlib.Path(out) / f'rank{rank}.safetensors',
+                                result.learner.state_dict())
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def test_two_workers_warm_start_alike_and_normalize_each_new_episode_once(
+        tmp_path: pathlib.Path) -> None:
+    import torch.multiprocessing as mp
+
+    from test_distributed import free_port
+
+    train(toy_config(epochs=1), tmp_path / 'source', recorded=toy_recorded(100, 3, 'a'),
+          collect=False, progress_bar=False)
+    saved = learner_tensors(tmp_path / 'source')
+    mp.spawn(warm_worker, args=(free_port(), str(tmp_path)), nprocs=2, join=True)
+    a, b = (checkpoint.load_tensors(tmp_path / f'rank{r}.safetensors')[0] for r in (0, 1))
+    assert sorted(a) == sorted(b)
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+    assert float(a['obs_norm.count'][0]) == float(saved['learner.obs_norm.count'][0]) + 20
+    assert torch.equal(a['critic_optim.1.exp_avg'], saved['learner.critic_optim.1.exp_avg'])

@@ -42,6 +42,9 @@ STATE_STEPS = 101
 """States per episode: steps 0..100 (the last is the terminal state)."""
 ACTION_STEPS = STATE_STEPS - 1
 COMMAND_TOPIC = re.compile(r'^/agents/([A-Za-z0-9_]+)/command$')
+STATUS_TYPES: dict[str, type] = {
+    'seed': int, 'success': bool, 'done': bool, 'faults': str, 'stale_agents': str}
+"""The ``/episode/status`` values the episodes use, and the JSON type sim_node writes."""
 
 
 def file_fingerprint(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -288,7 +291,7 @@ class _Decoder:
             raise ValueError(f'cannot decode as {cls.__name__}: {error}') from None
         if topic == topics.EPISODE_STATUS:
             tick = conversions.stamp_to_tick(message.header.stamp)
-            return tick, 'status', conversions.episode_status_values(message)
+            return tick, 'status', checked_status(message)
         tick = conversions.stamp_to_tick(message.header.stamp)
         if topic == topics.JOINT_STATES:
             return tick, 'joints', conversions.joints_from_message(message, self.joint_names)
@@ -304,6 +307,24 @@ class _Decoder:
         agent = command.group(1)
         return tick, 'command', (agent, tuple(message.name),
                                  np.array(message.position, dtype=np.float64))
+
+
+def checked_status(message: Any) -> dict[str, Any]:
+    """Key-values of an ``/episode/status`` message; ``ValueError`` unless typed as sim writes.
+
+    A bag is input from outside: a seed that is a list or a string must be a rejected
+    message, not a crash of the reader further on.
+    """
+    from magcla_ros.nodes import conversions
+
+    values = conversions.episode_status_values(message)
+    for key, kind in STATUS_TYPES.items():
+        value = values.get(key)
+        if key in values and (not isinstance(value, kind)
+                              or (kind is int and isinstance(value, bool))):
+            raise ValueError(f'episode status: {key} {str(value)[:40]!r} is not a '
+                             f'{kind.__name__}')
+    return values
 
 
 def _same(a: Any, b: Any) -> bool:

@@ -78,12 +78,12 @@ class BagWriter:
 
     def __init__(self, path: str | os.PathLike[str], compression: str = 'zstd',
                  chunk_size: int = 1024 * 1024, flush_period_s: float = 1.0) -> None:
+        kinds = {'zstd': CompressionType.ZSTD, 'none': CompressionType.NONE}
+        if compression not in kinds:  # checked first: a refused bag leaves no empty file
+            raise ValueError(f'compression must be one of {sorted(kinds)}, got {compression!r}')
         self.path = pathlib.Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._stream = open(self.path, 'xb')
-        kinds = {'zstd': CompressionType.ZSTD, 'none': CompressionType.NONE}
-        if compression not in kinds:
-            raise ValueError(f'compression must be one of {sorted(kinds)}, got {compression!r}')
         self._compression = compression
         self._writer = Writer(self._stream, chunk_size=chunk_size,
                               compression=kinds[compression])
@@ -95,6 +95,8 @@ class BagWriter:
         self._first_ns: int | None = None
         self._last_ns = 0
         self.closed = False
+        self.flushed_messages = 0
+        """Messages written out by the last successful :meth:`flush` (what a crash keeps)."""
 
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
         """Write an MCAP metadata record ``name`` now (so a cut-off bag keeps it too)."""
@@ -152,6 +154,26 @@ class BagWriter:
         """Write the open chunk out now (a killed writer keeps everything up to here)."""
         self._writer.flush()
         self._last_flush = time.monotonic()
+        self.flushed_messages = self.message_count
+
+    @property
+    def message_count(self) -> int:
+        """Messages written so far (some may still be in the open chunk)."""
+        return sum(t.count for t in self._topics.values())
+
+    def abandon(self) -> None:
+        """Close the file without finalizing it, after a write failed (disk full).
+
+        Nothing more is written on purpose; the file keeps what reached it (readable up to the
+        last whole chunk, as after ``kill -9``). Errors of the close itself are ignored.
+        """
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            self._stream.close()
+        except OSError:
+            pass  # the buffered tail could not be written either; the file stays as it is
 
     def metadata(self) -> dict[str, Any]:
         """Return the rosbag2 metadata of the bag, as a ``metadata.yaml`` would hold it."""

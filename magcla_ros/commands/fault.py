@@ -32,10 +32,12 @@ def run(args: argparse.Namespace) -> int:
     """Validate the names, publish once, wait for the acknowledgement."""
     from magcla_ros.core.hand import partition_from_model
     from magcla_ros.nodes.conversions import format_faults, load_hand_model
+    from magcla_ros.nodes.fault_node import parse_request
 
     partition = partition_from_model(load_hand_model('block'))
     try:
-        faults = partition.parse_faults(args.faults)
+        # The rules fault_node applies: an empty request is refused, 'none' clears.
+        faults = parse_request(args.faults, partition)
     except ValueError as error:
         print(f'magcla fault: {error}', file=sys.stderr)
         return 2

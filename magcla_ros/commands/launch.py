@@ -76,6 +76,8 @@ class GraphOptions:
     results_path: str | None = None
     sim_overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
     """Any other sim_node parameter (tests and the benchmark use this)."""
+    agent_overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Any other agent_node parameter, for every agent (e.g. ``inputs``)."""
 
 
 def node_parameters(config: Mapping[str, Any], node: str) -> dict[str, Any]:
@@ -116,9 +118,11 @@ def graph_specs(options: GraphOptions, config: Mapping[str, Any] | None = None
         fault['faults'] = options.faults
     if options.fault_schedule is not None:
         fault['schedule'] = options.fault_schedule
+    check_faults(task, fault)
     agent = node_parameters(config, 'agent_node')
     if options.noise is not None:
         agent['noise'] = options.noise
+    agent.update(options.agent_overrides)
     recorder = node_parameters(config, 'recorder_node')
     recorder.update(task=task, agents=','.join(agents))
     if options.bag_dir is not None:
@@ -138,12 +142,31 @@ def graph_specs(options: GraphOptions, config: Mapping[str, Any] | None = None
     specs.append(ProcessSpec('fault', node_command('fault_node', fault)))
     base_seed = int(agent.get('seed', 0))
     for index, name in enumerate(agents):
-        parameters = {**agent, 'finger': name, 'model': str(model), 'seed': base_seed + index}
+        parameters = {**agent, 'finger': name, 'model': str(model), 'task': task,
+                      'seed': base_seed + index}
         specs.append(ProcessSpec(name, node_command('agent_node', parameters, f'agent_{name}'),
                                  respawn=options.respawn_agents))
     specs.append(ProcessSpec('sim', node_command('sim_node', sim)))
     return specs, {'model': str(model), 'task': task, 'agents': agents,
                    'algo': manifest.get('algo'), 'stop_timeout': launch.get('stop_timeout', 5.0)}
+
+
+def check_faults(task: str, fault: Mapping[str, Any]) -> None:
+    """Refuse bad ``faults``/``schedule`` values before anything starts (``ConfigError``).
+
+    fault_node would exit at start-up with them, and the simulator, waiting for its latched
+    fault state, would then never step.
+    """
+    from magcla_ros.core.config import ConfigError
+    from magcla_ros.core.hand import partition_from_model
+    from magcla_ros.nodes.conversions import load_hand_model, parse_fault_schedule
+
+    partition = partition_from_model(load_hand_model(task))
+    try:
+        partition.parse_faults(str(fault.get('faults', 'none')))
+        parse_fault_schedule(str(fault.get('schedule', '')), partition)
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
 
 
 def read_results(path: pathlib.Path) -> tuple[list[dict[str, Any]], dict[str, Any] | None]:

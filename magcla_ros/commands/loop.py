@@ -1,17 +1,37 @@
-"""``magcla loop``: collect through the graph, train on every bag so far, export, repeat.
+"""``magcla loop``: collect through the graph, train on every bag so far, export, test, repeat.
 
 Round ``r`` (0-based), all under ``--work-dir``:
 
 1. collect ``--episodes`` episodes through the ROS 2 graph with the current policy plus
-   ``--noise`` (round 0: ``--model``, else an untrained learner) into ``bags/``, on training
-   seeds drawn for the round (:func:`round_seed`);
-2. train a fresh run on *all* bags in ``bags/`` (offline: the replay buffer holds only recorded
-   episodes; validation runs the deterministic policy in sim), ``runs/round<r>/``;
-3. export ``models/round<r>/``: the policy of the next round's collection.
+   ``--noise`` into ``bags/``, on training seeds drawn for the round (:func:`round_seed`). The
+   current policy of round 0 is ``--init-run``'s (exported to ``models/init``), else
+   ``--model``, else an untrained learner; of round ``r > 0`` round ``r - 1``'s;
+2. train a new run on *all* bags in ``bags/`` (offline: the replay buffer holds only recorded
+   episodes; validation runs the deterministic policy in sim), ``runs/round<r>/``, starting
+   from (:func:`start_of_round`):
+
+   - ``--continue`` (the default with ``--init-run``): round 0 from ``--init-run``'s
+     checkpoint (from scratch without it), round ``r > 0`` from round ``r - 1``'s final
+     checkpoint: the learner goes on learning round after round (a warm start, see
+     :mod:`magcla_ros.core.trainer`); round ``r`` trains with seed ``--train-seed + r``;
+   - ``--fresh`` (the default without ``--init-run``): every round from the same point:
+     ``--init-run``'s checkpoint, or from scratch; every round with seed ``--train-seed``;
+
+3. export ``models/round<r>/``: the policy of the next round's collection;
+4. with ``--test-trials N`` (default 100, 0: off) evaluate it in this process on the fixed
+   test set (the first N trials, deterministic, healthy hand; :func:`~magcla_ros.core.evaluate.
+   run_test_set`).
+
+``--init-run RUN`` first copies RUN's checkpoint and run.json to ``runs/init/`` (read once, so
+a run still training there is no problem; ``snapshot.json`` says from where and when) and
+exports its policy to ``models/init``; with a test set its score is the first row of
+``loop.csv`` (``round`` = ``init``). The task, algorithm, replay, network sizes and
+normalizer clipping of the rounds' training are the source's (a warm start needs them equal).
 
 ``loop.csv`` gets one row per round: recorded episodes so far, the success rate of the round's
 (noisy) collected episodes, their mean final rotation error, the trained policy's validation
-success, and the times. Training options are ``magcla train``'s preset and ``--set``.
+success, its test success and mean final rotation error, the times, where training started
+from and the exported model. Training options are ``magcla train``'s preset and ``--set``.
 """
 from __future__ import annotations
 
@@ -26,21 +46,44 @@ from typing import Any
 import numpy as np
 
 LOOP_FIELDS = ('round', 'bag_episodes', 'collect_success', 'collect_rotation_error_deg',
-               'validation_success', 'collect_s', 'train_s', 'model')
+               'validation_success', 'test_success', 'test_mean_final_rotation_error_deg',
+               'collect_s', 'train_s', 'test_s', 'started_from', 'model')
+SCRATCH = 'scratch'
+"""``started_from`` of a round trained from a fresh initialization."""
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     """Register ``magcla loop``."""
     from magcla_ros.commands.collect import add_collect_arguments
+    from magcla_ros.core.evaluate import DEFAULT_TEST_TRIALS
 
     parser = subparsers.add_parser(
-        name, help='iterate: collect through the graph, train on all bags, export',
+        name, help='iterate: collect through the graph, train on all bags, export, test',
         description='Rounds of: collect --episodes with the current policy plus --noise '
-                    'through the ROS 2 graph, train on every bag so far, export the policy.')
+                    'through the ROS 2 graph, train on every bag so far (continuing from the '
+                    'previous round with --continue), export the policy, evaluate it on the '
+                    'fixed test set.')
     parser.add_argument('--rounds', type=int, default=3)
     parser.add_argument('--work-dir', required=True,
                         help='folder for bags/, runs/, models/ and loop.csv')
     add_collect_arguments(parser)
+    parser.add_argument('--domain-id', type=int,
+                        help='ROS_DOMAIN_ID of the graph (default: $ROS_DOMAIN_ID, else a free '
+                             'one)')
+    parser.add_argument('--init-run', metavar='RUN_DIR',
+                        help='start from this training run: round 0 collects with its policy '
+                             'and trains from its checkpoint (its task, algorithm and network '
+                             'sizes); excludes --model')
+    start = parser.add_mutually_exclusive_group()
+    start.add_argument('--continue', dest='continue_rounds', action='store_true', default=None,
+                       help='round r > 0 trains from round r-1\'s final checkpoint (default '
+                            'with --init-run)')
+    start.add_argument('--fresh', dest='continue_rounds', action='store_false',
+                       help='every round trains from the same start: --init-run\'s checkpoint, '
+                            'else from scratch (default without --init-run)')
+    parser.add_argument('--test-trials', type=int, default=DEFAULT_TEST_TRIALS,
+                        help='evaluate every exported policy on this many trials of the fixed '
+                             'test set, healthy hand (0: no test)')
     parser.add_argument('--preset', default='smoke', help='train preset (config/train.yaml)')
     parser.add_argument('--epochs', type=int, help='training epochs per round')
     parser.add_argument('--cycles', type=int, help='cycles per epoch')
@@ -48,7 +91,8 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     parser.add_argument('--validation-trials', type=int)
     parser.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                         help='any TrainConfig field (YAML value), repeatable')
-    parser.add_argument('--train-seed', type=int, default=0, help='seed of every training run')
+    parser.add_argument('--train-seed', type=int, default=0,
+                        help='seed of the training runs (--continue: round r uses this + r)')
     parser.set_defaults(run=run)
     return parser
 
@@ -61,10 +105,50 @@ def round_seed(loop_seed: int, round_index: int, episodes: int) -> int:
     return int(state[0] % (TRAINING_SEED_SPACE - episodes))
 
 
-def _train_overrides(args: argparse.Namespace, task: str) -> dict[str, Any]:
+def start_of_round(round_index: int, continue_rounds: bool, init: pathlib.Path | None,
+                   runs: pathlib.Path) -> pathlib.Path | None:
+    """Return the run folder round ``round_index`` trains from; None: from scratch."""
+    if continue_rounds and round_index > 0:
+        return runs / f'round{round_index - 1}'
+    return init
+
+
+def snapshot_run(source: str | pathlib.Path, destination: pathlib.Path) -> Any:
+    """Copy a run's checkpoint (read once) and run.json to ``destination``; return it read.
+
+    The source may go on training (its checkpoint is replaced atomically every epoch): the
+    copy is one complete version, and the rounds and ``models/init`` all use that one.
+    """
+    from magcla_ros.core.checkpoint import (atomic_write_bytes, atomic_write_json,
+                                            CheckpointError)
+    from magcla_ros.core.trainer import (CHECKPOINT_FILE, init_checkpoint_path,
+                                         read_init_source, RUN_FILE, SNAPSHOT_FILE)
+
+    checkpoint = init_checkpoint_path(source)
+    try:
+        data = checkpoint.read_bytes()
+        run_text = (checkpoint.parent / RUN_FILE).read_text()
+    except OSError as error:
+        raise CheckpointError(f'--init-run {source}: {error}') from error
+    atomic_write_bytes(destination / CHECKPOINT_FILE, data)
+    atomic_write_bytes(destination / RUN_FILE, run_text.encode())
+    init = read_init_source(destination)
+    atomic_write_json(destination / SNAPSHOT_FILE, {
+        'source': str(checkpoint.resolve()), 'sha256': init.sha256, 'epoch': init.epoch,
+        'copied': time.strftime('%Y-%m-%d %H:%M:%S %Z')})
+    return init
+
+
+def _train_overrides(args: argparse.Namespace, task: str, init: Any) -> dict[str, Any]:
     from magcla_ros.commands.train import set_overrides
+    from magcla_ros.core.trainer import INIT_STRUCTURE
 
     overrides: dict[str, Any] = {'task': task, 'seed': args.train_seed, 'algo': args.algo}
+    if init is not None:
+        # What the source's weights mean; --set may still change it (the trainer refuses then).
+        source = init.run.get('config') or {}
+        overrides.update({key: source[key] for key in INIT_STRUCTURE if key in source})
+        overrides['replay'] = init.run.get('replay', source.get('replay', 'sher'))
     for flag, field in (('epochs', 'epochs'), ('cycles', 'cycles_per_epoch'),
                         ('batches', 'batches_per_cycle'),
                         ('validation_trials', 'validation_trials')):
@@ -72,6 +156,22 @@ def _train_overrides(args: argparse.Namespace, task: str) -> dict[str, Any]:
             overrides[field] = getattr(args, flag)
     overrides.update(set_overrides(args.set, 'loop'))
     return overrides
+
+
+def evaluate_on_test_set(model: str | pathlib.Path, trials: int) -> dict[str, str]:
+    """Evaluate an exported policy on the test set; loop.csv's test columns."""
+    from magcla_ros.bag.report import rotation_error_degrees
+    from magcla_ros.core.evaluate import run_test_set
+
+    if trials <= 0:
+        return {'test_success': '', 'test_mean_final_rotation_error_deg': '', 'test_s': ''}
+    started = time.perf_counter()
+    results = run_test_set(model, trials)
+    errors = [rotation_error_degrees(r.final_achieved_goal, r.final_desired_goal)
+              for r in results]
+    return {'test_success': f'{np.mean([r.success for r in results]):.3f}',
+            'test_mean_final_rotation_error_deg': f'{np.mean(errors):.1f}',
+            'test_s': f'{time.perf_counter() - started:.0f}'}
 
 
 def _append_row(path: pathlib.Path, row: dict[str, Any]) -> None:
@@ -83,6 +183,13 @@ def _append_row(path: pathlib.Path, row: dict[str, Any]) -> None:
         writer.writerow(row)
 
 
+def _say_test(name: str, row: dict[str, Any], trials: int) -> None:
+    if row['test_success']:
+        print(f'{name}: test success {row["test_success"]} on {trials} trials, mean final '
+              f'rotation error {row["test_mean_final_rotation_error_deg"]} deg '
+              f'({row["test_s"]} s)', flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the rounds; print one line per round and the table."""
     from magcla_ros.bag.report import rotation_error_degrees
@@ -92,21 +199,49 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.core.config import ConfigError
     from magcla_ros.core.policy import PolicyError, read_manifest
     from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.core.trainer import train
+    from magcla_ros.core.trainer import (check_init_source, CHECKPOINT_FILE,
+                                         export_checkpoint_policy, train)
 
     work = pathlib.Path(args.work_dir)
     bags, runs, models = work / 'bags', work / 'runs', work / 'models'
     table = work / 'loop.csv'
-    if table.exists() or any(runs.glob('round*')):
+    if table.exists() or any(runs.glob('round*')) or (runs / 'init').exists():
         print(f'magcla loop: {work} already holds a loop; choose a new --work-dir',
               file=sys.stderr)
         return 2
+    if args.init_run and args.model:
+        print('magcla loop: --init-run and --model exclude each other (round 0 collects with '
+              "the init run's policy)", file=sys.stderr)
+        return 2
+    if args.test_trials < 0:
+        print(f'magcla loop: --test-trials must not be negative, got {args.test_trials}',
+              file=sys.stderr)
+        return 2
+    continue_rounds = (args.continue_rounds if args.continue_rounds is not None
+                       else args.init_run is not None)
     model = args.model
     try:
+        init, init_dir = None, None
+        if args.init_run:
+            init_dir = runs / 'init'
+            init = snapshot_run(args.init_run, init_dir)
+            if args.task and args.task != init.run.get('task'):
+                raise ConfigError(f'--task {args.task}: the init run is a '
+                                  f'{init.run.get("task")} run')
+            model = str(export_checkpoint_policy(init, models / 'init'))
+            print(f'init: {args.init_run} at epoch {init.epoch} ({init.updates} updates, '
+                  f'sha256 {init.sha256[:12]}) -> {init_dir}, {model}', flush=True)
         task = args.task or (read_manifest(model)['task'] if model else 'block')
         loop_seed = args.seed if args.seed is not None else 0
-        overrides = _train_overrides(args, task)
-        load_train_config(args.preset, overrides)  # a bad option fails before any round
+        overrides = _train_overrides(args, task, init)
+        config = load_train_config(args.preset, overrides)  # bad options fail before any round
+        if init is not None:
+            check_init_source(init, config)
+            row = {'round': 'init', 'bag_episodes': 0, 'collect_s': '', 'train_s': '',
+                   'started_from': init.manifest().get('copied_from') or str(init.checkpoint),
+                   'model': model, **evaluate_on_test_set(model, args.test_trials)}
+            _append_row(table, row)
+            _say_test('init', row, args.test_trials)
         for round_index in range(args.rounds):
             options = options_from_args(args)
             options.model, options.task, options.bag_dir = model, task, str(bags)
@@ -118,11 +253,14 @@ def run(args: argparse.Namespace) -> int:
                   f'{collected.wall_time_s:.0f} s, success {collected.success_rate:.2f}, '
                   f'{len(used)} whole in {collected.bag.name}', flush=True)
             recorded = load_recorded(sorted(bags.glob('*.mcap')), task)
+            start = start_of_round(round_index, continue_rounds, init_dir, runs)
+            seed = args.train_seed + round_index if continue_rounds else args.train_seed
             started = time.perf_counter()
-            config = load_train_config(args.preset, overrides)
+            config = load_train_config(args.preset, {**overrides, 'seed': seed})
             result = train(config, runs / f'round{round_index}',
                            export_dir=models / f'round{round_index}', preset=args.preset,
-                           progress_bar=not args.quiet, recorded=recorded, collect=False)
+                           progress_bar=not args.quiet, recorded=recorded, collect=False,
+                           init_from=start)
             train_s = time.perf_counter() - started
             model = str(result.export_dir)
             row = {
@@ -132,14 +270,19 @@ def run(args: argparse.Namespace) -> int:
                 'validation_success': '' if result.validation_success is None
                 else f'{result.validation_success:.3f}',
                 'collect_s': f'{collected.wall_time_s:.0f}', 'train_s': f'{train_s:.0f}',
+                'started_from': SCRATCH if start is None else str(start / CHECKPOINT_FILE),
                 'model': model,
             }
-            _append_row(table, row)
             print(f'round {round_index}: trained on {row["bag_episodes"]} recorded episodes '
-                  f'({result.updates} updates, {train_s:.0f} s), validation success '
-                  f'{row["validation_success"] or "-"} -> {model}', flush=True)
+                  f'from {row["started_from"]} ({result.updates} updates, {train_s:.0f} s), '
+                  f'validation success {row["validation_success"] or "-"} -> {model}',
+                  flush=True)
+            row.update(evaluate_on_test_set(model, args.test_trials))
+            _say_test(f'round {round_index}', row, args.test_trials)
+            _append_row(table, row)
     except (ConfigError, CheckpointError, PolicyError) as error:
         print(f'magcla loop: {error}', file=sys.stderr)
         return 2
-    print(table.read_text(), end='')
+    if table.exists():
+        print(table.read_text(), end='')
     return 0

@@ -8,6 +8,11 @@ From recorded bags (``docs/bags.md``): ``--bags 'bags/*.mcap'`` fills the replay
 bags' whole episodes and trains on them alone (``--offline``, the default with ``--bags``: no env
 episodes; epochs are updates + validation in sim), or together with collected ones
 (``--online``). ``--resume`` re-reads the bags listed in run.json and refuses changed files.
+
+Warm start (``docs/training.md``): ``--init-from RUN`` starts a new run whose learner (networks,
+targets, Adam states, normalizers) is RUN's last checkpoint instead of a fresh initialization;
+counters, replay buffer and seed are the new run's. A source of another task, algorithm,
+observation layout or network size is refused.
 """
 from __future__ import annotations
 
@@ -47,6 +52,10 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     parser.add_argument('--run-dir', required=True, help='run folder, for example runs/b0')
     parser.add_argument('--resume', action='store_true',
                         help='continue the run in --run-dir from its last checkpoint')
+    parser.add_argument('--init-from', metavar='RUN',
+                        help='warm start: a new run starting from the learner of this run '
+                             'folder (or its checkpoint.safetensors); same task, algorithm '
+                             'and network sizes')
     parser.add_argument('--export', metavar='DIR',
                         help='write the final policy here, for example models/block-magcla')
     group = parser.add_argument_group('overrides of the preset')
@@ -163,7 +172,8 @@ def run(args: argparse.Namespace) -> int:
             collect = bool(saved.get('collect', collect)) if args.online is None else collect
         result = train(config, args.run_dir, resume=args.resume, export_dir=args.export,
                        preset=args.preset, progress_bar=not args.no_progress,
-                       env_threads=args.env_threads, recorded=recorded, collect=collect)
+                       env_threads=args.env_threads, recorded=recorded, collect=collect,
+                       init_from=args.init_from)
     except (ConfigError, CheckpointError) as error:
         print(f'magcla train: {error}')
         return 2

@@ -178,6 +178,10 @@ class TrialResult:
     """(T, n_actuators) actions the env executed (after the fault override), if recorded."""
     policy_actions: np.ndarray | None = None
     """(T, n_actuators) actions the policy asked for, if recorded."""
+    final_achieved_goal: np.ndarray | None = None
+    """The achieved goal (object pose) after the last step: what success is judged on."""
+    final_desired_goal: np.ndarray | None = None
+    """The desired goal of the episode."""
 
 
 def run_trial(policy: PolicyFunction, env: SingleEnv, seed: int, faults: Iterable[str],
@@ -201,7 +205,23 @@ def run_trial(policy: PolicyFunction, env: SingleEnv, seed: int, faults: Iterabl
     success = bool(is_success(obs['achieved_goal'], obs['desired_goal']) > 0.5)
     return TrialResult(seed, success,
                        np.stack(executed_log) if record else None,
-                       np.stack(policy_log) if record else None)
+                       np.stack(policy_log) if record else None,
+                       np.array(obs['achieved_goal']), np.array(obs['desired_goal']))
+
+
+def run_test_set(model_dir: str | os.PathLike[str], trials: int = DEFAULT_TEST_TRIALS
+                 ) -> list[TrialResult]:
+    """Run the first ``trials`` test trials of an exported model, healthy hand, in this process.
+
+    The same deterministic episodes as :func:`evaluate_model`'s fault-free column, with each
+    trial's final achieved and desired goal (for the final rotation error).
+    """
+    from magcla_ros.core.policy import load_policy, read_manifest
+
+    task = read_manifest(model_dir)['task']
+    policy, env = load_policy(model_dir), make_single_env(task)
+    steps, is_success = episode_steps(task), success_function(task)
+    return [run_trial(policy, env, seed, (), steps, is_success) for seed in test_seeds(trials)]
 
 
 # Per-process state of the trial pool: each worker loads the model and builds its env once.

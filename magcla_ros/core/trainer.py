@@ -39,6 +39,20 @@ written atomically (:mod:`~magcla_ros.core.checkpoint`), the main checkpoint las
 at any moment leaves the previous consistent checkpoint; rows, events and chunks written after
 it are discarded on resume.
 
+Warm start (``init_from``: another run's folder or its ``checkpoint.safetensors``): a *new* run
+whose learner (actors, critics, targets, both Adam states, the normalizers' running sums) is
+the source checkpoint's, bit for bit, instead of a fresh initialization. Everything else is the
+new run's own: epoch, episode, step and update counters start at 0, the replay buffer starts
+empty (offline: only the recorded episodes), and the seed (exploration, sampling, normalizer
+draws) is its config's. The source file is read once, as safetensors bytes (never unpickled),
+next to its run.json; a source of another task, algorithm, observation layout, network sizes
+or normalizer clipping is refused (:data:`INIT_STRUCTURE`, :class:`CheckpointError`). run.json
+and the exported manifest's ``training`` block record the source (``init``: path, size,
+SHA-256, its epoch and updates, and the source's own ``init``, so a chain of warm starts keeps
+its lineage). A warm-started run resumes from its own checkpoint like any other (the source is
+not read again; it may have changed since); killed before its first checkpoint, it starts over
+from the source named in run.json.
+
 Several workers (``torchrun --nproc_per_node N -m magcla_ros.core.trainer ...``, or
 ``magcla train`` under torchrun) each collect their own episodes with their own seeds and keep
 their own replay buffer, as baselines' MPI workers; gradients are averaged and normalizer sums
@@ -73,11 +87,13 @@ from magcla_ros.core.checkpoint import (
     generator_state,
     load_metadata,
     load_tensors,
+    METADATA_KEY,
+    read_safetensors_metadata,
     save_tensors,
     set_generator_state,
     unflatten_state,
 )
-from magcla_ros.core.config import ConfigError
+from magcla_ros.core.config import ConfigError, from_mapping
 from magcla_ros.core.layout import ObservationLayout
 from magcla_ros.core.learner import configure_torch, MultiAgentDDPG
 from magcla_ros.core.replay import EpisodeBatch, EpisodeReplayBuffer, HindsightSampler
@@ -94,6 +110,9 @@ CSV_FIELDS = ('epoch', 'episodes', 'env_steps', 'updates', 'wall_time_s', 'train
 """progress.csv columns; everything but wall_time_s is identical for a resumed run."""
 # Config fields a resumed run may change: how far to train, how often to log, where to run.
 RESUMABLE_CHANGES = ('epochs', 'validate_every', 'checkpoint_every', 'device', 'threads')
+# Config fields a warm-started run must share with its source: what the networks' weights and
+# the normalizers' sums mean (task, actor inputs, widths, how observations are normalized).
+INIT_STRUCTURE = ('task', 'algo', 'hidden_sizes', 'clip_obs', 'norm_clip', 'norm_eps')
 AllReduce = Callable[[torch.Tensor], None]
 
 
@@ -439,7 +458,8 @@ EXPLORE_RNG, SAMPLE_RNG = 11, 12
 
 
 def _run_manifest(config: TrainConfig, preset: str | None, workers: Workers,
-                  recorded: RecordedEpisodes | None, collect: bool) -> dict[str, Any]:
+                  recorded: RecordedEpisodes | None, collect: bool,
+                  layout: ObservationLayout) -> dict[str, Any]:
     return {
         'task': config.task, 'algo': config.algo, 'replay': config.replay, 'seed': config.seed,
         'preset': preset, 'world_size': workers.world_size,
@@ -447,6 +467,9 @@ def _run_manifest(config: TrainConfig, preset: str | None, workers: Workers,
         'config': json.loads(json.dumps(dataclasses.asdict(config))),
         'collect': collect,
         'recorded': recorded.manifest() if recorded is not None else None,
+        # What a warm start from this run checks the new run's layout against.
+        'layout': json.loads(json.dumps(layout.manifest())),
+        'init': None,
     }
 
 
@@ -607,6 +630,266 @@ def _restore_checkpoint(run_dir: pathlib.Path, workers: Workers, learner: MultiA
                      episodes_stored=stored, chunk_start=stored)
 
 
+# ------------------------------------------------------------------------------ warm start
+
+@dataclasses.dataclass
+class InitSource:
+    """A run's checkpoint that a new run starts from, read once (safetensors, never pickle).
+
+    Attributes:
+        checkpoint: the ``checkpoint.safetensors`` file.
+        sha256, bytes: of the file's bytes as read (the tensors come from these bytes).
+        metadata: the checkpoint's JSON metadata (epoch, episodes, env steps, ...).
+        run: the source's run.json (task, algorithm, config, its own ``init``).
+        tensors: the learner's state (:meth:`MultiAgentDDPG.state_dict` names).
+    """
+
+    checkpoint: pathlib.Path
+    sha256: str
+    bytes: int
+    metadata: dict[str, Any]
+    run: dict[str, Any]
+    tensors: dict[str, torch.Tensor] = dataclasses.field(repr=False)
+
+    @property
+    def epoch(self) -> int:
+        """Epochs the source had completed at this checkpoint."""
+        return int(self.metadata['epoch'])
+
+    @property
+    def updates(self) -> int:
+        """Updates the source's learner had made at this checkpoint."""
+        return int(self.tensors['meta.n_updates'][0])
+
+    def manifest(self) -> dict[str, Any]:
+        """Describe the source: the ``init`` entry of run.json and the exported manifest."""
+        about = {
+            'path': str(self.checkpoint.resolve()), 'bytes': self.bytes, 'sha256': self.sha256,
+            'epoch': self.epoch, 'updates': self.updates,
+            'episodes': self.metadata.get('episodes'), 'env_steps': self.metadata.get('env_steps'),
+            'validation_success': self.metadata.get('validation_success'),
+            'task': self.run.get('task'), 'algo': self.run.get('algo'),
+            'replay': self.run.get('replay'), 'seed': self.run.get('seed'),
+            'collect': self.run.get('collect', True),
+            'recorded_episodes': (self.run.get('recorded') or {}).get('episodes'),
+            # The source's own start: a chain of warm starts keeps its whole lineage.
+            'init': self.run.get('init'),
+        }
+        snapshot = self.checkpoint.parent / SNAPSHOT_FILE
+        if snapshot.is_file():
+            about['copied_from'] = json.loads(snapshot.read_text()).get('source')
+        return about
+
+    def normalized_sources(self) -> set[str]:
+        """SHA-256 of every recorded file whose episodes are already in the normalizers."""
+        if 'normalized_sources' in self.run:
+            return set(self.run['normalized_sources'])
+        sources = (self.run.get('recorded') or {}).get('sources', [])
+        return {source['sha256'] for source in sources}
+
+
+SNAPSHOT_FILE = 'snapshot.json'
+"""Beside a copied checkpoint (``magcla loop --init-run``): where and when it was copied from."""
+
+
+def init_checkpoint_path(path: str | os.PathLike[str]) -> pathlib.Path:
+    """Return the checkpoint file of ``path``: a run folder or the file itself."""
+    path = pathlib.Path(path)
+    return path / CHECKPOINT_FILE if path.is_dir() else path
+
+
+def read_init_source(path: str | os.PathLike[str]) -> InitSource:
+    """Read a run's checkpoint (``path``: the run folder or the file) and its run.json.
+
+    The bytes are read once, so the SHA-256 describes exactly the tensors loaded, even while
+    the source run goes on writing checkpoints (each written atomically). Nothing is
+    unpickled: a pickle (``torch.save``) file is refused as not being safetensors.
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import load as load_safetensors_bytes
+
+    checkpoint = init_checkpoint_path(path)
+    try:
+        data = checkpoint.read_bytes()
+    except OSError as error:
+        raise CheckpointError(f'cannot read the init checkpoint {checkpoint}: {error}') from error
+    metadata_text = read_safetensors_metadata(data, checkpoint).get(METADATA_KEY, 'null')
+    try:
+        metadata = json.loads(metadata_text)
+        tensors = load_safetensors_bytes(data)
+    except (json.JSONDecodeError, SafetensorError, ValueError, RuntimeError) as error:
+        raise CheckpointError(f'{checkpoint}: not a valid checkpoint: {error}') from error
+    if not isinstance(metadata, dict) or metadata.get('format') != CHECKPOINT_FORMAT:
+        raise CheckpointError(f'{checkpoint}: not a {CHECKPOINT_FORMAT} file (give a run '
+                              f'folder or its {CHECKPOINT_FILE}, as the trainer writes it)')
+    run_file = checkpoint.parent / RUN_FILE
+    try:
+        run = json.loads(run_file.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise CheckpointError(f'{checkpoint}: a warm start needs the run.json beside it (task, '
+                              f'algorithm, config): {error}') from error
+    learner_tensors = {k[len('learner.'):]: v for k, v in tensors.items()
+                       if k.startswith('learner.')}
+    if 'meta.dims' not in learner_tensors or 'meta.n_updates' not in learner_tensors:
+        raise CheckpointError(f'{checkpoint}: holds no learner state')
+    import hashlib
+
+    return InitSource(checkpoint, hashlib.sha256(data).hexdigest(), len(data), metadata, run,
+                      learner_tensors)
+
+
+def check_init_source(init: InitSource, config: TrainConfig,
+                      layout: ObservationLayout | None = None) -> None:
+    """Refuse a source whose task, algorithm, layout, widths or normalizing differ from ours.
+
+    ``layout`` is compared with the source's run.json ``layout`` where it has one (runs
+    started before it was written have none; their tensor shapes are still checked when the
+    learner is loaded).
+    """
+    source_config = init.run.get('config') or {}
+    ours = json.loads(json.dumps(dataclasses.asdict(config)))
+    for key in INIT_STRUCTURE:
+        theirs = source_config.get(key, init.run.get(key))
+        if theirs != ours[key]:
+            raise CheckpointError(
+                f'{init.checkpoint}: cannot start this run from it: the source has '
+                f'{key}={theirs!r}, this run {key}={ours[key]!r} (a warm start needs the same '
+                f'{", ".join(INIT_STRUCTURE)})')
+    if layout is not None and 'layout' in init.run:
+        if init.run['layout'] != json.loads(json.dumps(layout.manifest())):
+            raise CheckpointError(
+                f'{init.checkpoint}: cannot start this run from it: its observation layout '
+                '(agents, actuators, observed neighbour actions) differs from this run\'s '
+                '(config/hand.yaml changed?)')
+
+
+def warm_start(learner: MultiAgentDDPG, init: InitSource, config: TrainConfig) -> None:
+    """Load ``init``'s learner state into ``learner`` (checked); the update count starts at 0.
+
+    Networks, targets, Adam moments and steps and the normalizers' running sums become the
+    source's, bit for bit. ``n_updates`` is reset: it counts this run's updates (the source's
+    are in ``init``); Adam's own step counts go on, so its bias correction continues as in an
+    uninterrupted run.
+    """
+    check_init_source(init, config, learner.layout)
+    try:
+        learner.load_state_dict(init.tensors)
+    except (KeyError, ValueError) as error:
+        raise CheckpointError(f'{init.checkpoint}: cannot start this run from it: '
+                              f'{error}') from error
+    learner.n_updates = 0
+
+
+def learner_from_checkpoint(path: str | os.PathLike[str] | InitSource,
+                            device: str = 'cpu') -> MultiAgentDDPG:
+    """Rebuild a run's learner from its checkpoint, with the run's config (``n_updates`` kept).
+
+    For exporting a checkpoint's policy without training (``magcla loop --init-run``).
+    """
+    init = path if isinstance(path, InitSource) else read_init_source(path)
+    config = from_mapping(TrainConfig, {**(init.run.get('config') or {}), 'device': device},
+                          f'{init.checkpoint.parent / RUN_FILE}:config')
+    env = evaluate.make_batched_env(config.task, 1, 1)
+    try:
+        layout = ObservationLayout(env.partition, config.algo, env.obs_dim, env.goal_dim)
+    finally:
+        env.close()
+    learner = MultiAgentDDPG(layout, config, device=device,
+                             horizon=evaluate.episode_steps(config.task))
+    updates = init.updates
+    warm_start(learner, init, config)
+    learner.n_updates = updates
+    return learner
+
+
+def export_checkpoint_policy(path: str | os.PathLike[str] | InitSource,
+                             export_dir: str | os.PathLike[str]) -> pathlib.Path:
+    """Export the policy of a run's checkpoint as the trainer would have exported it there."""
+    from magcla_ros.core.policy import export_policy
+
+    init = path if isinstance(path, InitSource) else read_init_source(path)
+    learner = learner_from_checkpoint(init)
+    config = learner.config
+    meta = init.metadata
+    return export_policy(learner, export_dir, {
+        'task': config.task, 'replay': config.replay, 'seed': config.seed,
+        'preset': init.run.get('preset'),
+        'validation_success': meta.get('validation_success'),
+        'run_dir': str(init.checkpoint.parent),
+        'training': {
+            'epochs': init.epoch, 'cycles_per_epoch': config.cycles_per_epoch,
+            'batches_per_cycle': config.batches_per_cycle,
+            'episodes': meta.get('episodes'), 'env_steps': meta.get('env_steps'),
+            'updates': init.updates, 'wall_time_s': meta.get('wall_time_s'),
+            'collect': init.run.get('collect', True),
+            'recorded': init.run.get('recorded'),
+            'init': init.run.get('init'),
+            'exported_from_checkpoint': {k: v for k, v in init.manifest().items()
+                                         if k in ('path', 'bytes', 'sha256', 'epoch')},
+        },
+    })
+
+
+def _new_recorded_mask(recorded: RecordedEpisodes, seen: set[str]) -> np.ndarray:
+    """Which recorded episodes come from files whose episodes the normalizers have not seen.
+
+    Sources give their episode counts in batch order (:func:`magcla_ros.commands.train.
+    load_recorded`); without counts every episode counts as new.
+    """
+    n = recorded.episodes.n_episodes
+    counts = [source.get('episodes') for source in recorded.sources]
+    if not seen or any(c is None for c in counts) or sum(counts) != n:
+        return np.ones(n, dtype=bool)
+    return np.concatenate([np.full(int(c), source['sha256'] not in seen, dtype=bool)
+                           for c, source in zip(counts, recorded.sources)] or
+                          [np.zeros(0, dtype=bool)])
+
+
+def _select(episodes: EpisodeBatch, keep: np.ndarray) -> EpisodeBatch:
+    return EpisodeBatch(episodes.obs[keep], episodes.achieved_goal[keep],
+                        episodes.desired_goal[keep], episodes.actions[keep])
+
+
+def _normalize_recorded(learner: MultiAgentDDPG, recorded: RecordedEpisodes,
+                        seen: set[str], workers: Workers) -> int:
+    """Update the normalizers from the recorded episodes they have not seen; return how many.
+
+    The normalizers go on learning from new data after a warm start, as in online training,
+    where every episode enters their running sums once, when it is collected: episodes of a
+    file the source already normalized (its run.json ``normalized_sources``, else its recorded
+    sources) are left out, so a chain of warm starts on a growing set of bags (``magcla
+    loop``) counts each bag once instead of once per round. The replay buffer still holds every
+    recorded episode.
+    """
+    mask = _new_recorded_mask(recorded, seen)
+    if not mask.any():
+        return 0
+    mine = _select(recorded.for_worker(workers.rank, workers.world_size),
+                   mask[workers.rank::workers.world_size])
+    if mine.n_episodes:
+        learner.update_normalizers(mine, workers.all_reduce)
+    else:
+        # Another worker has new episodes: take part in its all_reduce with empty sums.
+        learner.obs_norm.update(np.zeros((0, learner.layout.obs_dim), np.float32),
+                                workers.all_reduce)
+        learner.goal_norm.update(np.zeros((0, learner.layout.goal_dim), np.float32),
+                                 workers.all_reduce)
+    return int(mask.sum())
+
+
+def _check_same_init(saved: Mapping[str, Any] | None, init_path: pathlib.Path | None,
+                     run_dir: pathlib.Path) -> None:
+    """On resume, refuse an ``init_from`` other than the one the run was started from."""
+    if init_path is None:
+        return
+    if saved is None:
+        raise CheckpointError(f'{run_dir}: the run was started from scratch, not from '
+                              f'{init_path}; resume it without an init source')
+    if pathlib.Path(saved['path']) != init_path.resolve():
+        raise CheckpointError(f'{run_dir}: the run was started from {saved["path"]}, not from '
+                              f'{init_path}; resume it with the same (or no) init source')
+
+
 def _truncate_progress_csv(path: pathlib.Path, epoch: int) -> None:
     """Keep the header and the rows of epochs <= ``epoch`` (later ones were never saved)."""
     if not path.exists():
@@ -643,14 +926,18 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
           export_dir: str | os.PathLike[str] | None = None, preset: str | None = None,
           progress_bar: bool = True, stop_after_epoch: int | None = None,
           env_threads: int | None = None, recorded: RecordedEpisodes | None = None,
-          collect: bool = True) -> TrainResult:
+          collect: bool = True, init_from: str | os.PathLike[str] | None = None
+          ) -> TrainResult:
     """Train ``config`` into ``run_dir``; see the module docstring for the files and resume.
 
     ``stop_after_epoch`` ends the run after that epoch's checkpoint as if the process were
-    killed there (no export): the resume tests use it. ``env_threads`` sets the hand envs'
-    stepping threads (default: all CPUs). ``recorded`` fills the replay buffer before the
-    first cycle; ``collect=False`` trains on them alone (no env episodes, only updates and
-    validation).
+    killed there (no export): the resume tests use it; 0 returns right after the setup, as a
+    run killed before its first checkpoint (``TrainResult.learner`` is the learner it starts
+    with). ``env_threads`` sets the hand envs' stepping threads (default: all CPUs).
+    ``recorded`` fills the replay buffer before the first cycle; ``collect=False`` trains on
+    them alone (no env episodes, only updates and validation). ``init_from`` (a run folder or
+    its checkpoint file) warm-starts a new run from that learner (module docstring); on resume
+    it may be left out.
     """
     run_dir = pathlib.Path(run_dir)
     workers = init_workers(config.device)
@@ -687,11 +974,15 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
     validation_env = None
 
     # The run folder: fresh, or resumed from its last checkpoint.
-    run_manifest = _run_manifest(config, preset, workers, recorded, collect)
+    run_manifest = _run_manifest(config, preset, workers, recorded, collect, layout)
     checkpoint_exists = (run_dir / CHECKPOINT_FILE).exists()
+    init_path = init_checkpoint_path(init_from) if init_from is not None else None
     if resume and checkpoint_exists:
         saved = json.loads((run_dir / RUN_FILE).read_text())
         _check_resumable(saved, config, workers, run_dir, run_manifest)
+        # The run's own checkpoint holds the learner: the init source is not read again.
+        _check_same_init(saved.get('init'), init_path, run_dir)
+        run_manifest['init'] = saved.get('init')
         state = _restore_checkpoint(run_dir, workers, learner, buffer, explore_rng, sample_rng,
                                     my_recorded)
     else:
@@ -699,6 +990,21 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
             raise CheckpointError(f'{run_dir} already holds a run; pass --resume to continue '
                                   'it or choose a new --run-dir')
         state = _Progress()
+        if resume and init_path is None and (run_dir / RUN_FILE).exists():
+            # Killed before its first checkpoint: start over from the same source.
+            saved_init = json.loads((run_dir / RUN_FILE).read_text()).get('init')
+            init_path = pathlib.Path(saved_init['path']) if saved_init else None
+        seen_by_normalizers: set[str] = set()
+        if init_path is not None:
+            init = read_init_source(init_path)
+            warm_start(learner, init, config)
+            run_manifest['init'] = init.manifest()
+            seen_by_normalizers = init.normalized_sources()
+        own_sources = {s['sha256'] for s in recorded.sources} if recorded is not None else set()
+        if own_sources or seen_by_normalizers:
+            # For a later warm start from this run: files the normalizers hold (see
+            # _normalize_recorded).
+            run_manifest['normalized_sources'] = sorted(seen_by_normalizers | own_sources)
         if workers.distributed:
             # Every worker starts from rank 0's parameters (equal by seeding; made sure here).
             learner.load_state_dict(workers.broadcast_state(learner.state_dict()))
@@ -714,7 +1020,9 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
         if my_recorded is not None:
             # Recorded episodes are episodes 0..n-1 of the ring; the chunks start after them.
             buffer.store(my_recorded)
-            learner.update_normalizers(my_recorded, workers.all_reduce)
+            # The normalizers keep learning from new data, also after a warm start (as online
+            # training does); episodes they already saw through the source are not added twice.
+            _normalize_recorded(learner, recorded, seen_by_normalizers, workers)
             state.chunk_start = buffer.episodes_stored
 
     writer = None
@@ -896,6 +1204,7 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
                 'batch_size': config.total_batch_size,
                 'collect': collect,
                 'recorded': recorded.manifest() if recorded is not None else None,
+                'init': run_manifest['init'],
             },
         })
     workers.barrier()

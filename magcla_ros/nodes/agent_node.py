@@ -1,15 +1,25 @@
 """agent_node: one finger's actor (one process per agent), answering every simulator step.
 
 ``agent_node --ros-args -p finger:=thumb -p model:=models/<name>`` loads only the thumb's
-actor (``load_agent_policy``). For each step it collects the state (``/hand/joint_states``,
-``/object/odom``, ``/object/goal_pose``) and, for MAGCLA, the effective actions of itself and
-its neighbours at the previous step (from ``/agents/effective``, all actuators in one message;
-zeros at step 0), runs the
-actor and publishes ``/agents/<finger>/command``: its actuators' normalized actions, stamped
-with the step it answers. ``finger:=all`` runs a single-policy model (DDPG) in one node.
+actor (``load_agent_policy``). For each step it takes the state, the goal and, for MAGCLA, the
+effective actions of itself and its neighbours at the previous step (zeros at step 0), runs
+the actor and publishes ``/agents/<finger>/command``: its actuators' normalized actions,
+stamped with the step it answers. ``finger:=all`` runs a single-policy model (DDPG) in one node.
 
-Parameters: ``finger``, ``model``, ``noise`` (std of Gaussian exploration noise added to the
-actions, clipped to [-1, 1]; 0 for evaluation), ``seed`` (of that noise).
+Where the inputs come from (parameter ``inputs``):
+
+- ``observation`` (default): ``/agents/observation``, one ``std_msgs/Float64MultiArray`` per
+  step with all of them. One message instead of four: on this rmw every received message costs
+  an agent more CPU than its actor (docs/graph.md).
+- ``topics``: the human-readable topics, for a state that comes from elsewhere (a real hand's
+  driver): ``/hand/joint_states``, ``/object/odom``, ``/object/goal_pose`` and, for MAGCLA,
+  ``/agents/effective`` (all actuators in one message).
+
+Both give the same actions bit for bit (the same float64 values travel either way).
+
+Parameters: ``finger``, ``model``, ``task`` (refuse a model of another task; empty: no
+check; ``magcla launch`` sets it), ``inputs``, ``noise`` (std of Gaussian exploration noise
+added to the actions, clipped to [-1, 1]; 0 for evaluation), ``seed`` (of that noise).
 
 A message that fails validation is dropped with a throttled warning (if the step's real one
 never comes, the simulator holds the finger open). A simulator that restarts (its ticks go
@@ -26,6 +36,7 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
 
 from magcla_ros.core.hand import partition_from_model
 from magcla_ros.core.hand_env import EPISODE_STEPS
@@ -37,6 +48,7 @@ BUFFERED_TICKS = 64
 RESTART_TICKS = 3
 """A state this many ticks older than the newest seen means the simulator restarted."""
 STATE_PARTS = ('joints', 'odom', 'goal')
+INPUTS = ('observation', 'topics')
 
 
 def _subscription_qos(profile: QoSProfile, depth: int = 10) -> QoSProfile:
@@ -54,12 +66,18 @@ class AgentNode(Node):
         model_dir = self.declare_parameter('model', '').value
         noise = float(self.declare_parameter('noise', 0.0).value)
         seed = int(self.declare_parameter('seed', 0).value)
+        inputs = self.declare_parameter('inputs', 'observation').value
+        expected_task = self.declare_parameter('task', '').value
         if not self.finger or not model_dir:
             raise ValueError('parameters finger and model are required, e.g. '
                              '--ros-args -p finger:=thumb -p model:=models/magcla_block')
+        if inputs not in INPUTS:
+            raise ValueError(f'inputs must be one of {INPUTS}, got {inputs!r}')
         if noise < 0:
             raise ValueError(f'noise must not be negative, got {noise}')
-        self.policy = load_agent_policy(model_dir, self.finger)
+        # A model of another task of the same hand would run (same shapes) and fail silently.
+        self.policy = load_agent_policy(model_dir, self.finger,
+                                        expect={'task': expected_task} if expected_task else None)
         self.noise = noise
         self.rng = np.random.default_rng(seed)
         task = self.policy.manifest['task']
@@ -77,13 +95,17 @@ class AgentNode(Node):
         self.newest_tick = -1
 
         state_qos = _subscription_qos(topics.STEP_QOS)
-        self.create_subscription(JointState, topics.JOINT_STATES,
-                                 lambda m: self.on_state('joints', m), state_qos)
-        self.create_subscription(Odometry, topics.OBJECT_ODOM,
-                                 lambda m: self.on_state('odom', m), state_qos)
-        self.create_subscription(PoseStamped, topics.GOAL_POSE,
-                                 lambda m: self.on_state('goal', m), state_qos)
-        if self.observed_fingers:
+        if inputs == 'observation':
+            self.create_subscription(Float64MultiArray, topics.OBSERVATION,
+                                     self.on_observation, state_qos)
+        else:
+            self.create_subscription(JointState, topics.JOINT_STATES,
+                                     lambda m: self.on_state('joints', m), state_qos)
+            self.create_subscription(Odometry, topics.OBJECT_ODOM,
+                                     lambda m: self.on_state('odom', m), state_qos)
+            self.create_subscription(PoseStamped, topics.GOAL_POSE,
+                                     lambda m: self.on_state('goal', m), state_qos)
+        if inputs == 'topics' and self.observed_fingers:
             # One combined message per step instead of one per observed finger: every
             # received message costs the agent more than the actor itself (docs/graph.md).
             self.create_subscription(JointState, topics.EFFECTIVE, self.on_effective,
@@ -93,7 +115,31 @@ class AgentNode(Node):
         self.get_logger().info(
             f'{self.finger}: {self.policy.manifest["algo"]} actor of {model_dir} '
             f'({len(self.policy.actuators)} actuators; previous actions of '
-            f'{", ".join(self.observed_fingers) or "nobody"}; noise {noise})')
+            f'{", ".join(self.observed_fingers) or "nobody"}; inputs {inputs}; noise {noise})')
+
+    def on_observation(self, message: Float64MultiArray) -> None:
+        """Take a step's inputs (state, goal, previous actions) and answer it."""
+        try:
+            obs, goal, previous, tick = conversions.observation_from_array_message(
+                message, self.partition.n_actuators)
+        except conversions.MessageError as error:
+            self.get_logger().warning(f'dropped observation: {error}',
+                                      throttle_duration_sec=1.0)
+            return
+        self._follow_restart(tick)
+        _, step = conversions.split_tick(tick)
+        if step >= EPISODE_STEPS:  # the terminal state of an episode: nothing to answer
+            return
+        # float32 as the effective actions are (exact: they were widened from float32).
+        self.act(tick, obs, goal, previous.astype(np.float32))
+
+    def _follow_restart(self, tick: int) -> None:
+        if tick < self.newest_tick - RESTART_TICKS:
+            self.get_logger().info('the simulator restarted (its time went back); following')
+            self.states.clear()
+            self.effective.clear()
+            self.newest_tick = tick
+        self.newest_tick = max(self.newest_tick, tick)
 
     def on_state(self, part: str, message: JointState | Odometry | PoseStamped) -> None:
         """Take one of the three state messages of a step: check it now, use it when all are in."""
@@ -109,12 +155,7 @@ class AgentNode(Node):
             self.get_logger().warning(f'dropped {part} message: {error}',
                                       throttle_duration_sec=1.0)
             return
-        if tick < self.newest_tick - RESTART_TICKS:
-            self.get_logger().info('the simulator restarted (its time went back); following')
-            self.states.clear()
-            self.effective.clear()
-            self.newest_tick = tick
-        self.newest_tick = max(self.newest_tick, tick)
+        self._follow_restart(tick)
         self._bounded_entry(self.states, tick, {})[part] = values
         self.try_act(tick)
 
@@ -158,8 +199,11 @@ class AgentNode(Node):
             previous[:] = executed
         del self.states[tick]
         self.effective.pop(tick - 1, None)
-        obs = np.concatenate([parts['joints'], parts['odom']])
-        actions = self.policy(obs, parts['goal'], previous)
+        self.act(tick, np.concatenate([parts['joints'], parts['odom']]), parts['goal'], previous)
+
+    def act(self, tick: int, obs: np.ndarray, goal: np.ndarray, previous: np.ndarray) -> None:
+        """Run the actor (plus exploration noise) and publish the command for ``tick``."""
+        actions = self.policy(obs, goal, previous)
         if self.noise > 0:
             actions = np.clip(actions + self.rng.normal(0.0, self.noise, actions.shape),
                               -1.0, 1.0).astype(np.float32)

@@ -11,7 +11,10 @@ The observation travels bit for bit (every field is float64 and copied, never re
 | 54:57 object position | ``/object/odom`` ``pose.pose.position`` |
 | 57:61 object quaternion w, x, y, z | ``/object/odom`` ``pose.pose.orientation`` (x, y, z, w) |
 
-The goal (7) is ``/object/goal_pose`` the same way. Commands and effective actions are
+The goal (7) is ``/object/goal_pose`` the same way. ``/agents/observation`` carries all of a
+step's inputs of the agents in one ``std_msgs/Float64MultiArray`` (see
+:func:`observation_message`): one message per step instead of four, because every received
+message costs an agent more CPU than its actor does. Commands and effective actions are
 ``sensor_msgs/JointState`` with the agent's actuator names (without ``robot0:``) and the
 *normalized* action in ``position`` (in [-1, 1], the policy's output, not radians).
 
@@ -38,6 +41,7 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from visualization_msgs.msg import Marker, MarkerArray
 
 from magcla_ros.core.hand import HandPartition, NO_FAULT
@@ -82,6 +86,8 @@ def tick_to_stamp(tick: int) -> Time:
 
 def stamp_to_tick(stamp: Time) -> int:
     """Tick of a stamp; :class:`MessageError` if it is negative or not on a step boundary."""
+    if not 0 <= int(stamp.nanosec) < 1_000_000_000:
+        raise MessageError(f'stamp nanosec {stamp.nanosec} is not below 1e9')
     total = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
     tick, rest = divmod(total, STEP_NS)
     if total < 0 or rest:
@@ -292,6 +298,73 @@ def observation_from_messages(joints: JointState, odom: Odometry, goal_pose: Pos
     return observation, goal_from_message(goal_pose), tick
 
 
+OBSERVATION_SEGMENTS = ('tick', 'observation', 'desired_goal', 'previous_actions')
+"""Labels of ``/agents/observation``'s layout dims, in data order (see observation_message)."""
+MAX_TICK = 2 ** 53
+"""Ticks are exact in float64 below this."""
+
+
+def observation_message(tick: int, observation: np.ndarray, goal: np.ndarray,
+                        previous_actions: np.ndarray) -> Float64MultiArray:
+    """All inputs of the agents for one step in one message (``/agents/observation``).
+
+    ``data`` is the concatenation of four segments, named and sized by ``layout.dim`` in this
+    order: ``tick`` (1, the step as an exact float64 integer, since the message has no
+    header), ``observation`` (61, float64 as MuJoCo computed it), ``desired_goal`` (7) and
+    ``previous_actions`` (what the hand executed at the previous step for all actuators in
+    model order: the float32 values widened exactly; zeros at step 0). Each dim's ``stride``
+    equals its ``size``: the dims describe consecutive segments, not nested axes.
+    """
+    observation = np.asarray(observation, dtype=np.float64)
+    goal = np.asarray(goal, dtype=np.float64)
+    previous = np.asarray(previous_actions, dtype=np.float64)
+    if observation.shape != (OBS_DIM,) or goal.shape != (GOAL_DIM,) or previous.ndim != 1:
+        raise ValueError(f'expected obs ({OBS_DIM},), goal ({GOAL_DIM},) and 1-D previous '
+                         f'actions, got {observation.shape}, {goal.shape}, {previous.shape}')
+    message = Float64MultiArray()
+    sizes = (1, OBS_DIM, GOAL_DIM, previous.size)
+    message.layout.dim = [MultiArrayDimension(label=label, size=size, stride=size)
+                          for label, size in zip(OBSERVATION_SEGMENTS, sizes)]
+    message.data = _float_array(np.concatenate([[float(tick)], observation, goal, previous]))
+    return message
+
+
+def observation_from_array_message(message: Float64MultiArray, n_actuators: int,
+                                   expected_tick: int | None = None
+                                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """(obs (61,), goal (7,), previous actions (n_actuators,), tick) of an observation message.
+
+    Checks the layout (labels, sizes), finiteness, the state's range and quaternions, the
+    previous actions' range [-1, 1] and the tick (an integer step, ``expected_tick`` if given).
+    """
+    sizes = (1, OBS_DIM, GOAL_DIM, n_actuators)
+    dims = [(d.label, d.size) for d in message.layout.dim]
+    if dims != list(zip(OBSERVATION_SEGMENTS, sizes)):
+        raise MessageError(f'observation: layout must be {list(zip(OBSERVATION_SEGMENTS, sizes))}'
+                           f', got {dims[:8]}{" ..." if len(dims) > 8 else ""}')
+    if message.layout.data_offset != 0:
+        raise MessageError(f'observation: data_offset must be 0, got {message.layout.data_offset}')
+    values = _doubles(message.data, 'observation data', sum(sizes))
+    tick_value = values[0]
+    if not (0 <= tick_value < MAX_TICK and tick_value == int(tick_value)):
+        raise MessageError(f'observation: tick {tick_value!r} is not a step number')
+    tick = int(tick_value)
+    if expected_tick is not None and tick != expected_tick:
+        raise MessageError(f'observation: tick {tick}, expected {expected_tick}')
+    observation = values[1:1 + OBS_DIM]
+    goal = values[1 + OBS_DIM:1 + OBS_DIM + GOAL_DIM]
+    previous = values[1 + OBS_DIM + GOAL_DIM:]
+    if np.abs(observation).max() > MAX_ABS_STATE:
+        raise MessageError(f'observation: value beyond {MAX_ABS_STATE:g}')
+    _check_pose_vector(observation[2 * N_ROBOT_JOINTS + 6:], 'observation object pose')
+    _check_pose_vector(goal, 'observation goal')
+    outside = np.flatnonzero(np.abs(previous) > 1.0)
+    if outside.size:
+        raise MessageError(f'observation: previous actions outside [-1, 1] at indices '
+                           f'{outside.tolist()}')
+    return observation, goal, previous, tick
+
+
 # ---------------------------------------------------------------- actions (agents <-> sim)
 
 def action_message(actuator_names: Sequence[str], actions: np.ndarray, tick: int) -> JointState:
@@ -443,7 +516,7 @@ def episode_status_values(message: DiagnosticArray) -> dict[str, Any]:
     for kv in message.status[0].values:
         try:
             out[kv.key] = json.loads(kv.value)
-        except ValueError:
+        except (ValueError, RecursionError):  # not JSON, or nested beyond the parser's depth
             out[kv.key] = kv.value
     return out
 

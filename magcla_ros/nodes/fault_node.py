@@ -1,8 +1,10 @@
 """fault_node: takes fault requests on ``/fault``, keeps the fault set and publishes it latched.
 
 ``ros2 topic pub --once /fault std_msgs/msg/String "{data: thumb}"`` (or ``magcla fault thumb``)
-disables the thumb; ``index,middle`` disables two fingers; ``none`` clears. An unknown name is
-refused with a warning and changes nothing. The ``schedule`` parameter (``'30:thumb;60:none'``)
+disables the thumb; ``index,middle`` disables two fingers; ``none`` clears. An unknown name, an
+empty request (only blanks or commas: ``none`` clears, nothing else does) and one longer than
+``MAX_REQUEST_CHARS`` are refused with a warning and change nothing; duplicates collapse
+(``thumb,thumb`` is ``thumb``). The ``schedule`` parameter (``'30:thumb;60:none'``)
 disables fingers from a given step of every episode.
 
 Design (one direction): this node decides *what* is disabled; ``sim_node`` applies it. The
@@ -24,8 +26,33 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from magcla_ros.core.hand import partition_from_model
+from magcla_ros.core.hand import HandPartition, partition_from_model
 from magcla_ros.nodes import conversions, spinning, topics
+
+MAX_REQUEST_CHARS = 256
+"""A /fault request longer than this is refused unread (every finger, spelled out, is 36)."""
+SHOWN_CHARS = 200
+"""How much of a refused request (and of the reason) a warning repeats."""
+
+
+def parse_request(text: str, partition: HandPartition) -> frozenset[str]:
+    """Parse a ``/fault`` request; ``ValueError`` with a short reason if it is refused.
+
+    ``none`` clears; an empty request does not (a publisher's default ``''`` is no request).
+    """
+    if len(text) > MAX_REQUEST_CHARS:
+        raise ValueError(f'{len(text)} characters, more than any fault set '
+                         f'(at most {MAX_REQUEST_CHARS})')
+    if not any(item.strip() for item in text.split(',')):
+        raise ValueError("empty request; name fingers, or send 'none' to clear")
+    return partition.parse_faults(text)
+
+
+def shorten(text: str) -> str:
+    """``text`` cut to ``SHOWN_CHARS`` characters: a warning stays one short line."""
+    if len(text) <= SHOWN_CHARS:
+        return text
+    return f'{text[:SHOWN_CHARS]}... ({len(text)} characters)'
 
 
 class FaultNode(Node):
@@ -72,9 +99,10 @@ class FaultNode(Node):
     def on_fault(self, message: String) -> None:
         """Take a request on ``/fault``: a finger, a comma list or ``none``."""
         try:
-            requested = self.partition.parse_faults(message.data)
+            requested = parse_request(message.data, self.partition)
         except ValueError as error:
-            self.get_logger().warning(f'ignored /fault {message.data!r}: {error}')
+            self.get_logger().warning(
+                f'ignored /fault {shorten(repr(message.data))}: {shorten(str(error))}')
             return
         self.requested = requested
         self.get_logger().info(
@@ -88,7 +116,9 @@ class FaultNode(Node):
         try:
             values = conversions.episode_status_values(message)
             step = int(values['step'])
-        except (conversions.MessageError, KeyError, TypeError, ValueError):
+        except (conversions.MessageError, KeyError, TypeError, ValueError, OverflowError,
+                RecursionError):
+            # OverflowError: a step of 'Infinity'; RecursionError: deeply nested JSON.
             self.get_logger().warning('malformed /episode/status ignored',
                                       throttle_duration_sec=5.0)
             return

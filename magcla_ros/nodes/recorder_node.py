@@ -6,7 +6,10 @@ profile (:mod:`magcla_ros.bag.writer`). Messages are stored as the CDR bytes tha
 (:func:`magcla_ros.nodes.topics.graph_topics`) are subscribed at start, so the first steps are
 in the bag; any other topic that appears is added within ``discover_period`` s, with QoS
 adapted to its publishers as rosbag2 does. Chunks are flushed every ``flush_period`` s, so a
-``kill -9`` loses at most that much; SIGINT/SIGTERM finalize the file.
+``kill -9`` loses at most that much; SIGINT/SIGTERM finalize the file. If writing fails (disk
+full, file size limit), the recorder says so on stderr, closes the file without writing more
+(readable up to its last flush, as after ``kill -9``) and exits with code 1; a bad parameter
+(or an existing ``path``) exits with code 2 before anything is recorded.
 
 Parameters: ``task`` (for the file name), ``bag_dir`` (``bags``), ``path`` (overrides the
 name), ``agents`` (command topics to subscribe up front; ``''``: the six fingers),
@@ -25,6 +28,7 @@ import time
 from typing import Any
 
 import rclpy
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -38,6 +42,10 @@ RECORDER_DEPTH = 100
 SKIPPED_TOPICS = ('/rosout', '/parameter_events')
 RUN_INFO_RECORD = 'magcla'
 """Name of the metadata record holding ``run_info``."""
+
+
+class RecordingError(RuntimeError):
+    """Writing the bag failed (disk full, file too large): recording stopped."""
 
 
 def bag_path(bag_dir: str, task: str) -> pathlib.Path:
@@ -99,7 +107,9 @@ class RecorderNode(Node):
         for topic, (type_name, profile) in graph.items():
             self.subscribe(topic, type_name, profile)
         self.create_timer(discover_period, self.discover)
-        self.create_timer(min(flush_period, 0.5), self.writer.maybe_flush)
+        # Every period, unconditionally: a timer that asked "has a period passed?" skipped
+        # ticks that came a hair early and flushed only every 1.5 periods.
+        self.create_timer(flush_period, self.flush)
         self.get_logger().info(f'recording to {self.writer.path}')
 
     def subscribe(self, topic: str, type_name: str, profile: QoSProfile) -> None:
@@ -144,33 +154,77 @@ class RecorderNode(Node):
             infos = self.get_publishers_info_by_topic(topic)
             offered = [profile_dict(i.qos_profile) for i in infos] or \
                 [profile_dict(self.declared_qos[topic])]
-            self.writer.add_topic(topic, self.subscribed[topic], offered)
-        self.writer.write(topic, data, time.time_ns())
+            try:
+                self.writer.add_topic(topic, self.subscribed[topic], offered)
+            except OSError as error:
+                self.fail(error)
+        try:
+            self.writer.write(topic, data, time.time_ns())
+        except OSError as error:
+            self.fail(error)
         self.messages += 1
 
-    def close(self) -> None:
-        """Finalize the bag."""
-        if not self.writer.closed:
+    def flush(self) -> None:
+        """Write the open chunk out (every ``flush_period``)."""
+        try:
+            self.writer.flush()
+        except OSError as error:
+            self.fail(error)
+
+    def fail(self, error: OSError) -> None:
+        """Stop recording after a failed write: close the file as it is, raise RecordingError."""
+        self.writer.abandon()
+        raise RecordingError(
+            f'writing {self.writer.path} failed: {error}; recording stopped. The bag keeps the '
+            f'{self.writer.flushed_messages} messages written up to its last flush: read it '
+            f'(magcla bag info) or finalize a copy with magcla_ros.bag.reader.recover') from None
+
+    def close(self) -> bool:
+        """Finalize the bag; False (after saying why) if it could not be written."""
+        if self.writer.closed:
+            return True
+        try:
             self.writer.close()
-            # print: the node's logger may already be gone with the context (SIGINT).
-            print(f'wrote {self.messages} messages to {self.writer.path}', flush=True)
+        except OSError as error:
+            self.writer.abandon()
+            print(f'recorder_node: finalizing {self.writer.path} failed: {error}; it keeps the '
+                  f'{self.writer.flushed_messages} messages written up to its last flush '
+                  f'(magcla_ros.bag.reader.recover finalizes a copy)', file=sys.stderr,
+                  flush=True)
+            return False
+        # print: the node's logger may already be gone with the context (SIGINT).
+        print(f'wrote {self.messages} messages to {self.writer.path}', flush=True)
+        return True
 
 
 def main(args: list[str] | None = None) -> int:
-    """Record until SIGINT/SIGTERM, then finalize the bag."""
+    """Record until SIGINT/SIGTERM, then finalize the bag.
+
+    Exit codes: 0 after a normal stop, 1 if writing the bag failed, 2 for a bad parameter.
+    """
     rclpy.init(args=args)
     node = None
+    code = 0
     try:
-        node = RecorderNode()
+        try:
+            node = RecorderNode()
+        except (ValueError, OSError, ParameterException) as error:
+            # A bad parameter, an existing path, a folder that cannot be written.
+            print(f'recorder_node: {error}', file=sys.stderr)
+            return 2
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RecordingError as error:
+        print(f'recorder_node: {error}', file=sys.stderr, flush=True)
+        code = 1
     finally:
         if node is not None:
-            node.close()
+            if not node.close():
+                code = 1
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return code
 
 
 if __name__ == '__main__':

@@ -2,8 +2,9 @@
 
 Per step (``tick``, see :mod:`magcla_ros.nodes.conversions`), in this order: the effective
 actions of the step just executed (``/agents/effective``, then ``/agents/<finger>/effective``),
-then ``/clock``, the state (``/hand/joint_states``, ``/object/odom``, ``/object/goal_pose``),
-``/episode/status`` and ``/hand/markers``. Agents answer a state with
+then ``/agents/observation`` (the step's state, goal and previous actions in one message: what
+the agents read), ``/clock``, the state (``/hand/joint_states``, ``/object/odom``,
+``/object/goal_pose``), ``/episode/status`` and ``/hand/markers``. Agents answer a state with
 ``/agents/<agent>/command`` stamped with its tick.
 
 Modes (parameter ``mode``):
@@ -44,10 +45,12 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
@@ -105,6 +108,11 @@ class SimNode(Node):
         results_path = self.declare_parameter('results_path', '').value
         if self.mode not in MODES:
             raise ValueError(f'mode must be one of {MODES}, got {self.mode!r}')
+        if not (self.period > 0 and self.agent_timeout > 0):
+            raise ValueError(f'period and agent_timeout must be positive, got {self.period} '
+                             f'and {self.agent_timeout}')
+        # Realtime: a command answering a state more than agent_timeout older is not taken.
+        self.max_lag_steps = max(1, int(np.ceil(self.agent_timeout / self.period)))
         if self.seed_base < 0 or self.episodes < 0:
             raise ValueError('seed and episodes must not be negative')
 
@@ -150,6 +158,8 @@ class SimNode(Node):
         self.markers_pub = self.create_publisher(MarkerArray, topics.MARKERS, topics.STEP_QOS)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS,
                                                      topics.COMMAND_QOS)
+        self.observation_pub = self.create_publisher(Float64MultiArray, topics.OBSERVATION,
+                                                     topics.STEP_QOS)
         self.effective_pub = self.create_publisher(JointState, topics.EFFECTIVE,
                                                    topics.STEP_QOS)
         self.effective_pubs = {
@@ -211,6 +221,13 @@ class SimNode(Node):
             elif tick > self.current_tick:
                 link.rejected += 1
                 self.get_logger().warning(f'rejected command of {agent} from a future step',
+                                          throttle_duration_sec=1.0)
+            elif (tick < self.current_tick - self.max_lag_steps
+                  or (agent in self.latest and tick < self.latest[agent].tick)):
+                # An answer to an old state (a restarted agent answering the history it was
+                # handed, or a reordered one) must not become the latest command.
+                link.rejected += 1
+                self.get_logger().warning(f'rejected command of {agent} from an old step',
                                           throttle_duration_sec=1.0)
             else:
                 self.latest[agent] = Command(actions, tick, now)
@@ -315,6 +332,7 @@ class SimNode(Node):
         """One seeded episode; None if stopped midway."""
         seed = self.seed_base + episode
         obs = self.env.reset(seed)
+        previous = np.zeros(self.partition.n_actuators, dtype=np.float32)
         faults_seen: set[str] = set()
         stale_seen: set[str] = set()
         executed_rows: list[np.ndarray] = []
@@ -327,7 +345,7 @@ class SimNode(Node):
         while True:
             tick = conversions.tick_of(episode, step)
             faults = self.faults_at(step)
-            self.publish_state(tick, obs, faults, seed, done=step == EPISODE_STEPS)
+            self.publish_state(tick, obs, previous, faults, seed, done=step == EPISODE_STEPS)
             if step == EPISODE_STEPS:
                 break
             if not self.wait_while_paused():
@@ -349,6 +367,7 @@ class SimNode(Node):
             else:
                 self.timed_steps += 1
             executed_rows.append(executed)
+            previous = executed
             self.publish_effective(tick, executed)
             step += 1
         success = bool(is_success(obs['achieved_goal'], obs['desired_goal']) > 0.5)
@@ -480,15 +499,21 @@ class SimNode(Node):
         # float32 as in the evaluator and the replay buffer: the bits the hand executes.
         return self.partition.apply_faults(actions, faults).astype(np.float32)
 
-    def publish_state(self, tick: int, obs: dict[str, np.ndarray], faults: frozenset[str],
-                      seed: int, done: bool) -> None:
-        """Clock, state, status and markers of ``tick`` (commands for it are awaited first)."""
+    def publish_state(self, tick: int, obs: dict[str, np.ndarray], previous: np.ndarray,
+                      faults: frozenset[str], seed: int, done: bool) -> None:
+        """Observation, clock, state, status and markers of ``tick`` (then commands are awaited).
+
+        ``/agents/observation`` goes first: it is all the agents wait for; the other topics
+        are for people, the recorder and agents run with ``inputs:=topics``.
+        """
         with self.cond:
             # Before publishing: an agent's answer may arrive before this function returns.
             self.waiting_tick = None if done else tick
             self.pending = {}
             self.current_tick = tick
             stale = sorted(a for a, link in self.links.items() if not link.alive)
+        self.observation_pub.publish(conversions.observation_message(
+            tick, obs['observation'], obs['desired_goal'], previous))
         joints, odom, goal = conversions.state_messages(
             obs['observation'], obs['desired_goal'], tick, self.names.joints)
         episode, step = conversions.split_tick(tick)
@@ -578,7 +603,7 @@ def main(args: list[str] | None = None) -> int:
         return node.exit_code
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
-    except ValueError as error:  # a bad parameter: say which, no traceback
+    except (ValueError, ParameterException) as error:  # a bad parameter: say which, no traceback
         print(f'sim_node: {error}', file=sys.stderr)
         return 2
     finally:

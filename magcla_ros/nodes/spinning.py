@@ -5,6 +5,7 @@ import sys
 from typing import Callable, Sequence
 
 import rclpy
+from rclpy.exceptions import ParameterException
 from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
@@ -40,8 +41,10 @@ def run_node(name: str, make_node: Callable[[], Node],
     """Run a node's whole life: init, build, spin until SIGINT/SIGTERM, shut down.
 
     Returns the process exit code: 0 after a normal stop, 2 when building the node raised one
-    of ``setup_errors`` (a bad parameter or model), printed as one line without a traceback.
+    of ``setup_errors`` (a bad parameter or model) or a parameter of the wrong type
+    (``-p faults:=3``), printed as one line without a traceback.
     """
+    setup_errors = (*setup_errors, ParameterException)
     rclpy.init(args=args)
     node = None
     try:

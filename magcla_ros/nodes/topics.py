@@ -40,7 +40,9 @@ FAULT_STATE = '/faults/active'
 
 
 EFFECTIVE = '/agents/effective'
-"""sensor_msgs/JointState: what the simulator executed for all actuators (the agents' input)."""
+"""sensor_msgs/JointState: what the simulator executed for all actuators (``inputs:=topics``)."""
+OBSERVATION = '/agents/observation'
+"""std_msgs/Float64MultiArray: tick, state, goal and previous actions: all an agent reads."""
 
 
 def command_topic(agent: str) -> str:
@@ -115,6 +117,7 @@ def graph_topics(command_agents: Sequence[str], fingers: Sequence[str]
         FAULT_STATE: ('diagnostic_msgs/msg/DiagnosticStatus', LATCHED_QOS),
     }
     graph[EFFECTIVE] = ('sensor_msgs/msg/JointState', STEP_QOS)
+    graph[OBSERVATION] = ('std_msgs/msg/Float64MultiArray', STEP_QOS)
     for agent in command_agents:
         graph[command_topic(agent)] = ('sensor_msgs/msg/JointState', COMMAND_QOS)
     for finger in fingers:

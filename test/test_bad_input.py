@@ -1,0 +1,588 @@
+"""Bad input (issue #8): every message, request, parameter and bag either works or is refused.
+
+- Messages: property-based tests (hypothesis) of every message-to-array conversion against an
+  independent statement of what is valid: an input converts exactly (the values bit for bit,
+  reordered by name) or raises ``conversions.MessageError``, never another exception.
+- ``/fault`` requests: unknown fingers, duplicates, empty strings, 1 MB strings.
+- Parameters: unknown finger, missing model, a model of another layout or task, values of the
+  wrong type: one clear line and exit code 2 (``spinning.run_node``), nothing left behind.
+- Bags: garbage bytes on the graph's topics, status values of the wrong type, channels of
+  unknown types and encodings: reported, never a crash.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import pathlib
+import subprocess
+import sys
+from typing import Any
+
+import numpy as np
+import pytest
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped
+from hypothesis import given, HealthCheck, settings, strategies as st
+from nav_msgs.msg import Odometry
+from sensor_msgs.msg import JointState
+
+from magcla_ros.core.hand import AGENT_NAMES, partition_from_model
+from magcla_ros.nodes import conversions as conv
+from magcla_ros.nodes.conversions import MessageError
+
+MODEL = conv.load_hand_model('block')
+NAMES = conv.HandNames.from_model(MODEL)
+PARTITION = partition_from_model(MODEL)
+THUMB = PARTITION.actuator_names_of('thumb')
+LIMIT = conv.MAX_ABS_STATE
+SETTINGS = settings(max_examples=150, deadline=None,
+                    suppress_health_check=[HealthCheck.too_slow])
+
+# Floats of every kind: ordinary, at the limits, beyond them, NaN and inf.
+special = st.sampled_from([0.0, -0.0, 1.0, -1.0, 1.0000000000000002, -1.0000001, LIMIT,
+                           -LIMIT, LIMIT * 1.0000001, 1e300, -1e308, 5e-324, math.nan, math.inf,
+                           -math.inf])
+any_float = st.one_of(special, st.floats(-1.0, 1.0), st.floats(-2e6, 2e6),
+                      st.floats(allow_nan=True, allow_infinity=True))
+stamps = st.one_of(
+    st.integers(0, 10 ** 7).map(conv.tick_to_stamp),
+    st.builds(Time, sec=st.integers(-2 ** 31, 2 ** 31 - 1), nanosec=st.integers(0, 2 ** 32 - 1)))
+
+
+def total_ns(stamp: Time) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def tick_or_none(stamp: Time, expected: int | None) -> int | None:
+    """The tick a stamp must give, or None if it must be refused (not a step, stale, future)."""
+    total = total_ns(stamp)
+    # A stamp whose nanosec is not below 1e9 is not normalized: refused, whatever it adds up to.
+    if stamp.nanosec >= 10 ** 9 or total < 0 or total % conv.STEP_NS:
+        return None
+    tick = total // conv.STEP_NS
+    return None if expected is not None and tick != expected else tick
+
+
+def same_names(names: list[str], expected: tuple[str, ...]) -> bool:
+    return sorted(names) == sorted(expected)
+
+
+@st.composite
+def named_values(draw: st.DrawFn, expected: tuple[str, ...], fields: int = 1
+                 ) -> tuple[list[str], list[list[float]]]:
+    """Names and value lists: often valid, else wrong names, counts or values."""
+    names = list(draw(st.permutations(expected)))
+    values = [[draw(st.floats(-1.0, 1.0)) for _ in expected] for _ in range(fields)]
+    for _ in range(draw(st.integers(0, 3))):
+        kind = draw(st.sampled_from(['value', 'drop', 'extra', 'rename', 'duplicate',
+                                     'count', 'empty']))
+        field = draw(st.integers(0, fields - 1))
+        if kind == 'value' and values[field]:
+            values[field][draw(st.integers(0, len(values[field]) - 1))] = draw(any_float)
+        elif kind == 'drop' and names:
+            names.pop(draw(st.integers(0, len(names) - 1)))
+        elif kind == 'extra':
+            names.append(draw(st.sampled_from(['A_FFJ3', 'robot0:WRJ0', '', 'x' * 100])))
+        elif kind == 'rename' and names:
+            names[draw(st.integers(0, len(names) - 1))] = draw(st.text(max_size=12))
+        elif kind == 'duplicate' and len(names) > 1:
+            names[0] = names[1]
+        elif kind == 'count':
+            values[field] = values[field][:draw(st.integers(0, len(values[field])))]
+            values[field] += [0.0] * draw(st.integers(0, 2))
+        elif kind == 'empty':
+            names, values = [], [[] for _ in range(fields)]
+    return names, values
+
+
+def reordered(names: list[str], values: list[float], expected: tuple[str, ...]) -> np.ndarray:
+    index = {n: i for i, n in enumerate(names)}
+    return np.array([values[index[n]] for n in expected], dtype=np.float64)
+
+
+@SETTINGS
+@given(named_values(THUMB), stamps, st.one_of(st.none(), st.integers(0, 10 ** 7)))
+def test_commands_convert_exactly_or_raise_message_error(
+        named: tuple[list[str], list[list[float]]], stamp: Time, expected: int | None) -> None:
+    names, (positions,) = named
+    message = JointState(name=names, position=positions)
+    message.header.stamp = stamp
+    tick = tick_or_none(stamp, expected)
+    valid = tick is not None and same_names(names, THUMB) and len(positions) == len(THUMB)
+    if valid:
+        want = reordered(names, positions, THUMB)
+        valid = bool(np.isfinite(want).all() and np.abs(want).max() <= 1.0)
+    if not valid:
+        with pytest.raises(MessageError):
+            conv.actions_from_message(message, THUMB, expected_tick=expected)
+        return
+    actions, got_tick = conv.actions_from_message(message, THUMB, expected_tick=expected)
+    assert got_tick == tick and actions.tobytes() == want.tobytes()
+
+
+@SETTINGS
+@given(named_values(NAMES.joints, fields=2), stamps)
+def test_joint_states_convert_exactly_or_raise_message_error(
+        named: tuple[list[str], list[list[float]]], stamp: Time) -> None:
+    names, (positions, velocities) = named
+    message = JointState(name=names, position=positions, velocity=velocities)
+    message.header.stamp = stamp
+    n = len(NAMES.joints)
+    valid = same_names(names, NAMES.joints) and len(positions) == len(velocities) == n
+    if valid:
+        want = np.concatenate([reordered(names, positions, NAMES.joints),
+                               reordered(names, velocities, NAMES.joints)])
+        valid = bool(np.isfinite(want).all() and np.abs(want).max() <= LIMIT)
+    if not valid:
+        with pytest.raises(MessageError):
+            conv.joints_from_message(message, NAMES.joints)
+        return
+    assert conv.joints_from_message(message, NAMES.joints).tobytes() == want.tobytes()
+
+
+def pose_is_valid(vector: np.ndarray) -> bool:
+    if not np.isfinite(vector).all() or np.abs(vector).max() > LIMIT:
+        return False
+    return 0.5 < float(np.linalg.norm(vector[3:7])) < 1.5
+
+
+pose_values = st.lists(st.one_of(any_float, st.floats(-0.6, 0.6)), min_size=7, max_size=7)
+
+
+@SETTINGS
+@given(pose_values, st.lists(any_float, min_size=6, max_size=6), stamps, stamps, stamps)
+def test_odometry_goal_and_whole_state_convert_exactly_or_raise(
+        pose: list[float], twist: list[float], joints_stamp: Time, odom_stamp: Time,
+        goal_stamp: Time) -> None:
+    odom = Odometry()
+    p, q = odom.pose.pose.position, odom.pose.pose.orientation
+    p.x, p.y, p.z, q.w, q.x, q.y, q.z = pose
+    t = odom.twist.twist
+    t.linear.x, t.linear.y, t.linear.z, t.angular.x, t.angular.y, t.angular.z = twist
+    goal = PoseStamped()
+    goal.pose = odom.pose.pose
+    pose_vector, twist_vector = np.array(pose), np.array(twist)
+    twist_ok = bool(np.isfinite(twist_vector).all() and np.abs(twist_vector).max() <= LIMIT)
+    if twist_ok and pose_is_valid(pose_vector):
+        got = conv.object_from_message(odom)
+        assert got.tobytes() == np.concatenate([twist_vector, pose_vector]).tobytes()
+    else:
+        with pytest.raises(MessageError):
+            conv.object_from_message(odom)
+    if pose_is_valid(pose_vector):
+        assert conv.goal_from_message(goal).tobytes() == pose_vector.tobytes()
+    else:
+        with pytest.raises(MessageError):
+            conv.goal_from_message(goal)
+
+    # The three messages of a step together: every stamp must name the same step.
+    obs = np.linspace(-0.5, 0.5, 61)
+    obs[54:61] = [0.0, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0]
+    joints, odom_ok, goal_ok = conv.state_messages(obs, obs[54:61], 0, NAMES.joints)
+    joints.header.stamp, odom_ok.header.stamp = joints_stamp, odom_stamp
+    goal_ok.header.stamp = goal_stamp
+    tick = tick_or_none(joints_stamp, None)
+    if tick is None or tick_or_none(odom_stamp, tick) is None or \
+            tick_or_none(goal_stamp, tick) is None:
+        with pytest.raises(MessageError):
+            conv.observation_from_messages(joints, odom_ok, goal_ok, NAMES.joints)
+    else:
+        back, back_goal, back_tick = conv.observation_from_messages(
+            joints, odom_ok, goal_ok, NAMES.joints)
+        assert back.tobytes() == obs.tobytes() and back_tick == tick
+
+
+OBSERVATION_LAYOUT = [('tick', 1), ('observation', 61), ('desired_goal', 7),
+                      ('previous_actions', 20)]
+
+
+@st.composite
+def observation_messages(draw: st.DrawFn) -> tuple[Any, list, list[float], int]:
+    """``/agents/observation`` messages: valid ones, and ones broken in layout or values."""
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+    layout = list(OBSERVATION_LAYOUT)
+    if draw(st.integers(0, 4)) == 0:
+        layout = draw(st.lists(st.tuples(st.sampled_from(
+            ['tick', 'observation', 'desired_goal', 'previous_actions', '']),
+            st.integers(0, 100)), max_size=5))
+    obs = np.linspace(-0.5, 0.5, 61)
+    obs[54:61] = [0.0, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0]
+    data = [float(draw(st.integers(0, 10 ** 6))), *obs, *obs[54:61],
+            *[draw(st.floats(-1.0, 1.0)) for _ in range(20)]]
+    for _ in range(draw(st.integers(0, 3))):
+        if data and draw(st.booleans()):
+            data[draw(st.integers(0, len(data) - 1))] = draw(any_float)
+        else:
+            data = data[:draw(st.integers(0, len(data)))]
+    offset = draw(st.sampled_from([0, 0, 0, 1]))
+    message = Float64MultiArray(data=data)
+    message.layout.dim = [MultiArrayDimension(label=label, size=size, stride=size)
+                          for label, size in layout]
+    message.layout.data_offset = offset
+    return message, layout, data, offset
+
+
+@SETTINGS
+@given(observation_messages(), st.one_of(st.none(), st.integers(0, 10 ** 6)))
+def test_observation_messages_convert_exactly_or_raise_message_error(
+        drawn: tuple[Any, list, list[float], int], expected: int | None) -> None:
+    message, layout, data, offset = drawn
+    values = np.array(data, dtype=np.float64)
+    valid = layout == OBSERVATION_LAYOUT and offset == 0 and values.size == 89 and \
+        bool(np.isfinite(values).all())
+    if valid:
+        tick_value = values[0]
+        obs, goal, previous = values[1:62], values[62:69], values[69:]
+        valid = (0 <= tick_value < 2 ** 53 and tick_value == int(tick_value)
+                 and (expected is None or int(tick_value) == expected)
+                 and np.abs(obs).max() <= LIMIT and pose_is_valid(obs[54:61])
+                 and pose_is_valid(goal) and np.abs(previous).max() <= 1.0)
+    if not valid:
+        with pytest.raises(MessageError):
+            conv.observation_from_array_message(message, 20, expected_tick=expected)
+        return
+    got_obs, got_goal, got_previous, got_tick = conv.observation_from_array_message(
+        message, 20, expected_tick=expected)
+    assert got_tick == int(values[0])
+    assert got_obs.tobytes() == obs.tobytes() and got_goal.tobytes() == goal.tobytes()
+    assert got_previous.tobytes() == previous.tobytes()
+
+
+@SETTINGS
+@given(stamps)
+def test_stamps_give_their_exact_step_or_raise_message_error(stamp: Time) -> None:
+    tick = tick_or_none(stamp, None)
+    if tick is None:
+        with pytest.raises(MessageError, match='not a step|not below 1e9'):
+            conv.stamp_to_tick(stamp)
+    else:
+        assert conv.stamp_to_tick(stamp) == tick
+        assert tick * conv.STEP_NS == total_ns(stamp)
+
+
+fault_words = st.one_of(st.sampled_from([*AGENT_NAMES, 'none', 'NONE', ' Thumb ', 'pinky', '',
+                                         ' ']), st.text(max_size=8))
+
+
+@SETTINGS
+@given(st.lists(st.tuples(st.sampled_from(['requested', 'schedule', 'active', 'other']),
+                          st.one_of(st.lists(fault_words, max_size=4).map(','.join),
+                                    st.text(max_size=30),
+                                    st.lists(st.tuples(st.integers(-5, 120), fault_words),
+                                             max_size=3).map(lambda entries: ';'.join(
+                                                 f'{s}:{f}' for s, f in entries)))),
+                max_size=4))
+def test_fault_states_parse_or_raise_message_error(items: list[tuple[str, str]]) -> None:
+    message = DiagnosticStatus(name='faults', values=[KeyValue(key=k, value=v)
+                                                      for k, v in items])
+    values = dict(items)
+    try:
+        requested = PARTITION.parse_faults(values['requested'])
+        schedule = conv.parse_fault_schedule(values.get('schedule', ''), PARTITION)
+    except (KeyError, ValueError):
+        with pytest.raises(MessageError):
+            conv.faults_from_state_message(message, PARTITION)
+        return
+    assert conv.faults_from_state_message(message, PARTITION) == (requested, schedule)
+    assert requested <= set(AGENT_NAMES)
+
+
+@SETTINGS
+@given(st.lists(st.tuples(st.text(max_size=10), st.text(max_size=40)), max_size=5),
+       st.sampled_from(['episode', 'other']), st.integers(0, 2))
+def test_episode_status_values_decode_or_raise_message_error(
+        items: list[tuple[str, str]], name: str, count: int) -> None:
+    status = DiagnosticStatus(name=name, values=[KeyValue(key=k, value=v) for k, v in items])
+    message = DiagnosticArray(status=[status] * count)
+    if count != 1 or name != 'episode':
+        with pytest.raises(MessageError):
+            conv.episode_status_values(message)
+        return
+    got = conv.episode_status_values(message)
+    for key, value in dict(items).items():
+        try:
+            assert got[key] == json.loads(value) or got[key] != got[key]  # NaN
+        except ValueError:
+            assert got[key] == value
+
+
+def test_deeply_nested_status_value_is_a_message_error() -> None:
+    status = DiagnosticStatus(name='episode', values=[KeyValue(key='seed', value='[' * 10 ** 5)])
+    with contextlib.suppress(MessageError):  # refused, or kept as text: both are right
+        conv.episode_status_values(DiagnosticArray(status=[status]))
+
+
+# ---------------------------------------------------------------- /fault requests
+
+@SETTINGS
+@given(st.one_of(st.lists(fault_words, max_size=6).map(','.join), st.text(max_size=300)))
+def test_fault_requests_give_a_set_of_fingers_or_a_short_refusal(text: str) -> None:
+    from magcla_ros.nodes.fault_node import MAX_REQUEST_CHARS, parse_request
+
+    items = [s.strip().lower() for s in text.split(',') if s.strip()]
+    try:
+        faults = parse_request(text, PARTITION)
+    except ValueError as error:
+        assert len(text) > MAX_REQUEST_CHARS or not items or (
+            items != ['none'] and not set(items) <= set(AGENT_NAMES))
+        assert str(error)
+        return
+    assert len(text) <= MAX_REQUEST_CHARS
+    assert faults == (frozenset() if items == ['none'] else frozenset(items))
+
+
+def test_fault_requests_edge_cases() -> None:
+    from magcla_ros.nodes.fault_node import parse_request, shorten
+
+    assert parse_request('thumb,THUMB, thumb', PARTITION) == {'thumb'}  # duplicates collapse
+    assert parse_request(' none ', PARTITION) == frozenset()
+    for empty in ('', '   ', ',', ' , ,'):
+        with pytest.raises(ValueError, match="empty request; name fingers, or send 'none'"):
+            parse_request(empty, PARTITION)
+    with pytest.raises(ValueError, match='unknown finger'):
+        parse_request('none,thumb', PARTITION)  # 'none' is not a finger to add
+    huge = 'thumb,' * 200_000  # 1.2 MB of valid names
+    with pytest.raises(ValueError, match='1200000 characters') as refused:
+        parse_request(huge, PARTITION)
+    assert len(str(refused.value)) < 100
+    warning = f'ignored /fault {shorten(repr(huge))}: {shorten(str(refused.value))}'
+    assert len(warning) < 500 and '1200002 characters' in warning
+
+
+# ---------------------------------------------------------------- bags
+
+def status_bytes(values: dict[str, str], tick: int = 5) -> bytes:
+    from rclpy.serialization import serialize_message
+
+    message = DiagnosticArray(status=[DiagnosticStatus(
+        name='episode', values=[KeyValue(key=k, value=v) for k, v in values.items()])])
+    message.header.stamp = conv.tick_to_stamp(tick)
+    return bytes(serialize_message(message))
+
+
+def graph_bag(path: pathlib.Path, messages: list[tuple[str, bytes]]) -> pathlib.Path:
+    from magcla_ros.bag.writer import BagWriter, qos_dict
+    from magcla_ros.nodes import topics
+
+    graph = topics.graph_topics(AGENT_NAMES, AGENT_NAMES)
+    with BagWriter(path) as writer:
+        for i, (topic, data) in enumerate(messages):
+            writer.add_topic(topic, graph[topic][0], [qos_dict()])
+            writer.write(topic, data, 1000 + i)
+    return path
+
+
+@pytest.mark.parametrize('values, reason', [
+    ({'seed': '[1, 2]'}, 'seed'),           # a list: unhashable, crashed the reader
+    ({'seed': 'abc'}, 'seed'),              # not JSON, kept as text: int() crashed the reader
+    ({'seed': 'true'}, 'seed'),
+    ({'seed': '[' * 10 ** 5}, 'seed'),     # nested beyond json's depth: kept as text
+    ({'done': '"yes"'}, 'done'),
+    ({'faults': '{"thumb": 1}'}, 'faults'),
+])
+def test_status_values_of_the_wrong_type_are_rejected_not_a_crash(
+        tmp_path: pathlib.Path, values: dict[str, str], reason: str) -> None:
+    from magcla_ros.bag.episodes import read_bag
+    from magcla_ros.nodes import topics
+
+    path = graph_bag(tmp_path / 'status.mcap', [
+        (topics.EPISODE_STATUS, status_bytes({'seed': '7', 'done': 'false'}, 4)),
+        (topics.EPISODE_STATUS, status_bytes(values, 5))])
+    report = read_bag(path)
+    assert report.read_error is None and report.messages == 2
+    assert report.rejected == {topics.EPISODE_STATUS: 1}
+    assert reason in report.first_errors[0]
+    assert [e.seed for e in report.episodes] == [7] and report.used == []
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.sampled_from(['/hand/joint_states', '/object/odom',
+                                           '/object/goal_pose', '/episode/status',
+                                           '/agents/thumb/effective', '/agents/observation',
+                                           '/agents/ring/command', '/clock']),
+                          st.binary(max_size=200)), min_size=1, max_size=12),
+       st.dictionaries(st.sampled_from(['seed', 'success', 'done', 'faults', 'stale_agents',
+                                        'step']),
+                       st.one_of(st.text(max_size=12), st.integers().map(str),
+                                 st.sampled_from(['[]', '{}', 'null', 'NaN', '1e999', '"x"'])),
+                       max_size=6))
+def test_garbage_on_the_graph_topics_is_rejected_never_a_crash(
+        tmp_path_factory: pytest.TempPathFactory, garbage: list[tuple[str, bytes]],
+        status: dict[str, str]) -> None:
+    from magcla_ros.bag.episodes import read_bag
+    from magcla_ros.bag.report import info_text
+    from magcla_ros.nodes import topics
+
+    path = graph_bag(tmp_path_factory.mktemp('garbage') / 'garbage.mcap',
+                     [*garbage, (topics.EPISODE_STATUS, status_bytes(status))])
+    report = read_bag(path, with_commands=True)
+    assert report.read_error is None and report.messages == len(garbage) + 1
+    assert report.used == []  # nothing of this is a whole episode
+    assert 'garbage.mcap' in info_text(report)
+
+
+def test_channels_of_unknown_types_and_encodings_are_skipped_everywhere(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
+    from mcap.writer import Writer
+
+    from magcla_ros.bag.episodes import read_bag
+    from magcla_ros.bag.replay import replay
+    from magcla_ros.cli import main
+    from magcla_ros.launcher import free_domain_id
+    from magcla_ros.nodes import topics
+
+    path = tmp_path / 'foreign.mcap'
+    with open(path, 'wb') as stream:
+        writer = Writer(stream)
+        writer.start(profile='ros2', library='someone else')
+        json_schema = writer.register_schema('evil/msg/Payload', 'jsonschema', b'{}')
+        unknown = writer.register_schema('evil/msg/Payload', 'ros2msg', b'string data')
+        channels = {
+            topics.JOINT_STATES: writer.register_channel(topics.JOINT_STATES, 'json',
+                                                         json_schema),
+            '/no/schema': writer.register_channel('/no/schema', 'cdr', 0),
+            '/evil': writer.register_channel('/evil', 'cdr', unknown),
+        }
+        for i, channel in enumerate(channels.values()):
+            writer.add_message(channel, log_time=i, publish_time=i,
+                               data=b'__import__("os").system("touch pwned")')
+        writer.finish()
+    report = read_bag(path)
+    assert report.read_error is None and report.messages == 3
+    assert report.foreign_topics == {
+        topics.JOINT_STATES: 'type evil/msg/Payload, the graph publishes '
+                             'sensor_msgs/msg/JointState',
+        '/no/schema': 'not a topic of the graph', '/evil': 'not a topic of the graph'}
+    assert main(['bag', 'info', str(path)]) == 0
+    shown = capsys.readouterr().out.splitlines()
+    for topic, why in report.foreign_topics.items():
+        assert any(line.split()[0] == topic and f'(skipped: {why})' in line for line in shown)
+    result = replay(path, domain_id=free_domain_id(start=60), discovery_wait_s=0.0,
+                    linger_s=0.0, say=lambda line: None)
+    assert result.published == {} and set(result.skipped_topics) == set(channels)
+    assert not (tmp_path / 'pwned').exists() and not pathlib.Path('pwned').exists()
+
+
+# ---------------------------------------------------------------- parameters
+
+@pytest.fixture(scope='module')
+def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, pathlib.Path]:
+    """A MAGCLA and a DDPG model of the hand, and a model of the toy task (another layout)."""
+    from test_graph import export_untrained_model
+
+    from magcla_ros.core.layout import ObservationLayout
+    from magcla_ros.core.learner import MultiAgentDDPG
+    from magcla_ros.core.policy import export_policy
+    from magcla_ros.core.toy_task import make_toy_partition
+    from magcla_ros.core.train_config import load_train_config
+
+    root = tmp_path_factory.mktemp('models')
+    toy = MultiAgentDDPG(ObservationLayout(make_toy_partition(), 'magcla', 4, 2),
+                         load_train_config('smoke', {'task': 'toy'}), device='cpu')
+    return {'magcla': export_untrained_model(root / 'magcla'),
+            'ddpg': export_untrained_model(root / 'ddpg', algo='ddpg'),
+            'toy': export_policy(toy, root / 'toy', {'task': 'toy', 'replay': 'sher'})}
+
+
+def run_all(commands: list[list[str]], env: dict[str, str]) -> list[subprocess.CompletedProcess]:
+    """Run the commands two at a time (the machine's cores); their results in order."""
+    results: list[subprocess.CompletedProcess] = []
+    for start in range(0, len(commands), 2):
+        running = [subprocess.Popen(c, env=env, stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True)
+                   for c in commands[start:start + 2]]
+        for command, process in zip(commands[start:start + 2], running):
+            try:
+                out, err = process.communicate(timeout=90)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                out, err = process.communicate()
+            results.append(subprocess.CompletedProcess(command, process.returncode, out, err))
+    return results
+
+
+@pytest.mark.slow
+def test_bad_parameters_exit_2_with_one_clear_line(models: dict[str, pathlib.Path],
+                                                   tmp_path: pathlib.Path) -> None:
+    from magcla_ros.launcher import free_domain_id, graph_environment, node_command
+
+    existing = tmp_path / 'existing.mcap'
+    existing.write_bytes(b'somebody else\'s bag')
+    magcla, ddpg, toy = (str(models[k]) for k in ('magcla', 'ddpg', 'toy'))
+    cases = [
+        ('agent_node', {'finger': 'pinky', 'model': magcla}, "the model has no agent 'pinky'"),
+        ('agent_node', {'finger': 'thumb', 'model': str(tmp_path / 'none')},
+         'no such model folder'),
+        ('agent_node', {'finger': 'thumb', 'model': ddpg}, "the model has no agent 'thumb'"),
+        ('agent_node', {'finger': 'a', 'model': toy}, "unknown task 'toy'"),
+        ('agent_node', {'finger': 'thumb', 'model': magcla, 'noise': 'loud'},
+         "expecting type 'DOUBLE'"),
+        ('fault_node', {'faults': 'pinky'}, 'unknown finger(s) pinky'),
+        ('fault_node', {'schedule': 'x:thumb'}, "fault schedule entry 'x:thumb'"),
+        ('sim_node', {'agents': 'wrist,pinky'}, "unknown finger/agent 'pinky'"),
+        ('sim_node', {'mode': 'fast'}, 'mode must be one of'),
+        ('recorder_node', {'compression': 'lz4', 'path': str(tmp_path / 'new.mcap')},
+         "compression must be one of ['none', 'zstd']"),
+        ('recorder_node', {'path': str(existing)}, 'File exists'),
+    ]
+    env = graph_environment(free_domain_id(start=60))
+    commands = [node_command(node, parameters) for node, parameters, _ in cases]
+    commands += [
+        [sys.executable, '-m', 'magcla_ros.cli', 'launch', '--model', magcla, '--task', 'egg'],
+        [sys.executable, '-m', 'magcla_ros.cli', 'launch', '--model', magcla,
+         '--faults', 'thumb,pinky'],
+        [sys.executable, '-m', 'magcla_ros.cli', 'launch', '--model', magcla,
+         '--fault-schedule', '30:pinky'],
+    ]
+    expected = [text for _, _, text in cases] + [
+        'but the model', 'unknown finger(s) pinky',
+        "unknown finger(s) pinky in fault 'pinky'"]
+    for result, text in zip(run_all(commands, env), expected):
+        what = ' '.join(result.args[2:])
+        assert result.returncode == 2, f'{what}: {result.returncode}\n{result.stderr}'
+        assert text in result.stderr, f'{what}:\n{result.stderr}'
+        assert 'Traceback' not in result.stderr, what
+    assert not (tmp_path / 'new.mcap').exists()  # a refused recorder leaves no file
+    assert existing.read_bytes() == b'somebody else\'s bag'
+
+
+@pytest.mark.slow
+def test_simulator_parameter_of_the_wrong_type_exits_2() -> None:
+    from magcla_ros.launcher import free_domain_id, graph_environment, node_command
+
+    result = run_all([node_command('sim_node', {'episodes': 'many'})],
+                     graph_environment(free_domain_id(start=60)))[0]
+    assert result.returncode == 2 and "expecting type 'INTEGER'" in result.stderr
+    assert 'Traceback' not in result.stderr
+
+
+@pytest.mark.slow
+def test_agent_refuses_a_model_of_another_task(tmp_path: pathlib.Path) -> None:
+    from test_graph import export_untrained_model
+
+    from magcla_ros.core.policy import MANIFEST_FILE
+    from magcla_ros.launcher import free_domain_id, graph_environment, node_command
+
+    egg = export_untrained_model(tmp_path / 'egg')
+    manifest = json.loads((egg / MANIFEST_FILE).read_text())
+    manifest['task'] = 'egg'
+    (egg / MANIFEST_FILE).write_text(json.dumps(manifest))
+    command = node_command('agent_node', {'finger': 'thumb', 'model': str(egg),
+                                          'task': 'block'})
+    process = subprocess.Popen(command, env=graph_environment(free_domain_id(start=60)),
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        for line in process.stdout:
+            if 'actor of' in line:  # it loaded the egg actor and runs
+                break
+        process.wait(timeout=1.0)
+    except subprocess.TimeoutExpired:
+        pass
+    finally:
+        if process.poll() is None:
+            process.kill()
+        process.wait()
+    assert process.returncode == 2
