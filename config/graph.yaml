@@ -15,6 +15,8 @@ sim_node:
     period: 0.04            # s: realtime step period (the task's control step)
     late_threshold: 0.005   # s: realtime, a step starting later than this is late
     markers_every: 1        # publish /hand/markers every n steps (0: never)
+    recorder_lag_steps: 50  # lockstep: wait while the recorder is more steps behind (0: never)
+    recorder_timeout: 2.0   # s: then go on without waiting for it
 
 agent_node:
   ros__parameters:

@@ -545,3 +545,38 @@ def test_killed_training_resumes_to_the_same_parameters(
     assert sorted(tensors) == sorted(want_tensors)
     assert all(bool((tensors[k] == want_tensors[k]).all()) for k in tensors)
     assert rows == want_rows
+
+
+def test_a_stopped_recorder_holds_the_lockstep_graph_and_its_bag_loses_no_step(
+        tmp_path: pathlib.Path, model: pathlib.Path) -> None:
+    """SIGSTOP the recorder mid-run: the simulator waits for it, then every episode is whole."""
+    from magcla_ros.bag.episodes import read_bag
+
+    episodes, lag = 4, 50
+    running = Graph(GraphOptions(model=str(model), episodes=episodes, record=True,
+                                 bag_dir=str(tmp_path / 'bags'), agent_timeout=5.0,
+                                 sim_overrides={'recorder_lag_steps': lag,
+                                                'recorder_timeout': 60.0}), tmp_path)
+    running.launcher.start()
+    try:
+        running.wait_until(lambda: len(running.episodes()) >= 1, 120, 'the first episode')
+        recorder = running.launcher.children['recorder'].process.pid
+        os.kill(recorder, signal.SIGSTOP)
+        try:
+            before = len(running.episodes())
+            time.sleep(4.0)  # unheld, the graph steps ~100-190 steps/s: 4-7 episodes
+            during = len(running.episodes())
+        finally:
+            os.kill(recorder, signal.SIGCONT)
+        # Held within lag steps (plus the step in progress) of where the recorder stopped.
+        assert during - before <= 1, running.text()
+        running.wait_until(lambda: running.launcher.exit_codes.get('sim') is not None, 180,
+                           'the run to end')
+        assert running.launcher.exit_codes['sim'] == 0, running.text()
+        assert 'going on without waiting' not in running.text()
+    finally:
+        running.launcher.stop()
+    bags = list((tmp_path / 'bags').glob('magcla_block_*.mcap'))
+    assert len(bags) == 1
+    report = read_bag(bags[0])
+    assert len(report.episodes) == episodes and report.skipped == [], report.text()

@@ -17,12 +17,17 @@ name), ``agents`` (command topics to subscribe up front; ``''``: the six fingers
 ``run_info`` (a JSON object of strings, e.g. the model, noise and seeds ``magcla launch`` ran
 the graph with; written at once as the bag's metadata record ``magcla``, which
 ``magcla bag info`` prints).
+
+``/recorder/progress`` (rosgraph_msgs/Clock, every 50 ms when it moved) carries the stamp of
+the newest ``/episode/status`` written: a lockstep simulator with ``recorder_lag_steps`` waits
+for it, so a recorder that falls behind slows the graph down instead of losing steps.
 """
 from __future__ import annotations
 
 import importlib
 import json
 import pathlib
+import struct
 import sys
 import time
 from typing import Any
@@ -33,15 +38,35 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from builtin_interfaces.msg import Time
+from rosgraph_msgs.msg import Clock
+
 from magcla_ros.bag.writer import BagWriter, qos_dict
 from magcla_ros.core.hand import AGENT_NAMES
 from magcla_ros.nodes import topics
 
 RECORDER_DEPTH = 100
 """Reader history: the recorder may fall behind a few steps under load and loses nothing."""
-SKIPPED_TOPICS = ('/rosout', '/parameter_events')
+SKIPPED_TOPICS = ('/rosout', '/parameter_events', topics.RECORDER_PROGRESS)
 RUN_INFO_RECORD = 'magcla'
 """Name of the metadata record holding ``run_info``."""
+PROGRESS_PERIOD_S = 0.05
+"""How often ``/recorder/progress`` is published (when it moved)."""
+PROGRESS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+
+
+def header_stamp(data: bytes) -> Time | None:
+    """The ``header.stamp`` of a serialized message that starts with a Header, or None.
+
+    CDR: a 4-byte encapsulation header (byte 1: 1 little endian, 0 big endian), then the
+    stamp's int32 sec and uint32 nanosec. Read without deserializing the rest.
+    """
+    if len(data) < 12 or data[1] not in (0, 1):
+        return None
+    sec, nanosec = struct.unpack_from('<iI' if data[1] == 1 else '>iI', data, 4)
+    return Time(sec=sec, nanosec=nanosec)
 
 
 class RecordingError(RuntimeError):
@@ -110,6 +135,13 @@ class RecorderNode(Node):
         # Every period, unconditionally: a timer that asked "has a period passed?" skipped
         # ticks that came a hair early and flushed only every 1.5 periods.
         self.create_timer(flush_period, self.flush)
+        # How far the bag has got, for a lockstep simulator that waits for a slow recorder
+        # instead of letting DDS drop what the recorder did not take in time.
+        self.progress: Time | None = None
+        self.progress_sent: Time | None = None
+        self.progress_pub = self.create_publisher(Clock, topics.RECORDER_PROGRESS,
+                                                  PROGRESS_QOS)
+        self.create_timer(PROGRESS_PERIOD_S, self.publish_progress)
         self.get_logger().info(f'recording to {self.writer.path}')
 
     def subscribe(self, topic: str, type_name: str, profile: QoSProfile) -> None:
@@ -163,6 +195,14 @@ class RecorderNode(Node):
         except OSError as error:
             self.fail(error)
         self.messages += 1
+        if topic == topics.EPISODE_STATUS:
+            self.progress = header_stamp(bytes(data))
+
+    def publish_progress(self) -> None:
+        """Publish the newest written step on ``/recorder/progress`` (if it moved)."""
+        if self.progress is not None and self.progress != self.progress_sent:
+            self.progress_pub.publish(Clock(clock=self.progress))
+            self.progress_sent = self.progress
 
     def flush(self) -> None:
         """Write the open chunk out (every ``flush_period``)."""

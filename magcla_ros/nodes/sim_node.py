@@ -24,7 +24,10 @@ from ``fault_node`` (``/faults/active``). Services: ``/sim/reset`` (Trigger: end
 Other parameters: ``task``, ``seed`` (episode i uses ``seed + i``; default the test set's
 first seed), ``episodes`` (0: run until stopped), ``agents`` (``''``: the six fingers, ``all``:
 one single-policy agent), ``wait_for_faults`` (lockstep: wait for the latched fault state before
-the first step), ``markers_every``, ``late_threshold`` (realtime: a step starting later than
+the first step), ``markers_every``, ``recorder_lag_steps`` (lockstep: once a recorder reports on
+``/recorder/progress``, a step waits while the bag is more than this many steps behind, at
+most ``recorder_timeout`` s, so a slow recorder slows the graph instead of losing steps; 0:
+never wait), ``late_threshold`` (realtime: a step starting later than
 this after its deadline is late), ``results_path`` (JSON lines: one per episode, then a
 summary).
 """
@@ -105,6 +108,8 @@ class SimNode(Node):
         self.period = float(self.declare_parameter('period', conversions.CONTROL_DT).value)
         self.late_threshold = float(self.declare_parameter('late_threshold', 0.005).value)
         self.markers_every = int(self.declare_parameter('markers_every', 1).value)
+        self.recorder_lag_steps = int(self.declare_parameter('recorder_lag_steps', 50).value)
+        self.recorder_timeout = float(self.declare_parameter('recorder_timeout', 2.0).value)
         results_path = self.declare_parameter('results_path', '').value
         if self.mode not in MODES:
             raise ValueError(f'mode must be one of {MODES}, got {self.mode!r}')
@@ -145,6 +150,8 @@ class SimNode(Node):
         self.paused = False
         self.step_budget = 0
         self.reset_requested = False
+        self.recorder_tick: int | None = None
+        self.recorder_waited = True  # False once the recorder missed recorder_timeout
         self.stopping = threading.Event()
         self.done = threading.Event()
         self.exit_code = 0
@@ -173,6 +180,9 @@ class SimNode(Node):
                 topics.COMMAND_QOS)
         self.create_subscription(DiagnosticStatus, topics.FAULT_STATE, self.on_fault_state,
                                  topics.LATCHED_QOS)
+        if self.mode == 'lockstep' and self.recorder_lag_steps > 0:
+            self.create_subscription(Clock, topics.RECORDER_PROGRESS, self.on_recorder_progress,
+                                     topics.CLOCK_QOS)
         self.create_service(Trigger, topics.RESET_SERVICE, self.on_reset)
         self.create_service(SetBool, topics.PAUSE_SERVICE, self.on_pause)
         self.create_service(Trigger, topics.STEP_SERVICE, self.on_step)
@@ -233,6 +243,45 @@ class SimNode(Node):
                 self.latest[agent] = Command(actions, tick, now)
         if changed:
             self.publish_diagnostics()
+
+    def on_recorder_progress(self, message: Clock) -> None:
+        """Take the newest step the recorder has written; wake a step waiting for it."""
+        try:
+            tick = conversions.stamp_to_tick(message.clock)
+        except conversions.MessageError as error:
+            self.get_logger().warning(f'dropped recorder progress: {error}',
+                                      throttle_duration_sec=1.0)
+            return
+        with self.cond:
+            self.recorder_tick = tick
+            if not self.recorder_waited and tick >= self.current_tick - self.recorder_lag_steps:
+                self.recorder_waited = True
+                self.get_logger().info('the recorder caught up; waiting for it again')
+            self.cond.notify_all()
+
+    def wait_for_recorder(self, tick: int) -> None:
+        """Lockstep: hold step ``tick`` while a recorder is more than recorder_lag_steps behind.
+
+        Only once a recorder has reported (a graph without one never waits), at most
+        ``recorder_timeout`` s: a recorder that stays behind longer (dead, or starved) is
+        warned about and not waited for until it catches up again.
+        """
+        with self.cond:
+            if self.recorder_tick is None or not self.recorder_waited:
+                return
+            deadline = time.monotonic() + self.recorder_timeout
+            while tick - self.recorder_tick > self.recorder_lag_steps:
+                remaining = deadline - time.monotonic()
+                if self.stopping.is_set():
+                    return
+                if remaining <= 0:
+                    self.recorder_waited = False
+                    self.get_logger().warning(
+                        f'the recorder is {tick - self.recorder_tick} steps behind after '
+                        f'{self.recorder_timeout} s; going on without waiting for it (its bag '
+                        'may miss steps)')
+                    return
+                self.cond.wait(remaining)
 
     def on_fault_state(self, message: DiagnosticStatus) -> None:
         """Take the latched fault state of fault_node: requested set and schedule."""
@@ -345,6 +394,8 @@ class SimNode(Node):
         while True:
             tick = conversions.tick_of(episode, step)
             faults = self.faults_at(step)
+            if self.mode == 'lockstep' and self.recorder_lag_steps > 0:
+                self.wait_for_recorder(tick)
             self.publish_state(tick, obs, previous, faults, seed, done=step == EPISODE_STEPS)
             if step == EPISODE_STEPS:
                 break

@@ -42,6 +42,8 @@ FAULT_STATE = '/faults/active'
 EFFECTIVE = '/agents/effective'
 """sensor_msgs/JointState: what the simulator executed for all actuators (``inputs:=topics``)."""
 OBSERVATION = '/agents/observation'
+RECORDER_PROGRESS = '/recorder/progress'
+"""rosgraph_msgs/Clock: the stamp of the newest ``/episode/status`` the recorder has written."""
 """std_msgs/Float64MultiArray: tick, state, goal and previous actions: all an agent reads."""
 
 
