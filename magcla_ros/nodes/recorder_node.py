@@ -58,7 +58,7 @@ PROGRESS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 
 
 def header_stamp(data: bytes) -> Time | None:
-    """The ``header.stamp`` of a serialized message that starts with a Header, or None.
+    """Return the ``header.stamp`` of a serialized message starting with a Header, or None.
 
     CDR: a 4-byte encapsulation header (byte 1: 1 little endian, 0 big endian), then the
     stamp's int32 sec and uint32 nanosec. Read without deserializing the rest.
