@@ -46,6 +46,13 @@ def _load() -> str:
     return ', '.join(f'{value:.2f}' for value in os.getloadavg())
 
 
+def print_header() -> None:
+    """Print the date, the command line and the load before a benchmark starts."""
+    print(f'date: {datetime.datetime.now().isoformat(timespec="seconds")}')
+    print(f'command: {" ".join(shlex.quote(a) for a in [sys.executable, *sys.argv])}')
+    print(f'load average before: {_load()}')
+
+
 def cpu_seconds(pid: int) -> float:
     """User + system CPU time of a running process (all its threads), from /proc."""
     fields = pathlib.Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
@@ -125,9 +132,7 @@ def main() -> int:
     parser.add_argument('--skip-realtime', action='store_true')
     parser.add_argument('--verbose', action='store_true', help='show the nodes\' output')
     args = parser.parse_args()
-    print(f'date: {datetime.datetime.now().isoformat(timespec="seconds")}')
-    print(f'command: {" ".join(shlex.quote(a) for a in [sys.executable, *sys.argv])}')
-    print(f'load average before: {_load()}')
+    print_header()
     with tempfile.TemporaryDirectory(prefix='bench-graph-') as scratch_dir:
         scratch = pathlib.Path(scratch_dir)
         model = args.model or str(export_untrained_model(scratch / 'model'))

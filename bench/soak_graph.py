@@ -21,7 +21,6 @@ import json
 import math
 import os
 import pathlib
-import shlex
 import sys
 import tempfile
 import threading
@@ -165,18 +164,13 @@ def main() -> int:
                                                        'window to PATH')
     parser.add_argument('--verbose', action='store_true', help="show the nodes' output")
     args = parser.parse_args()
-    print(f'date: {datetime.datetime.now().isoformat(timespec="seconds")}')
-    print(f'command: {" ".join(shlex.quote(a) for a in [sys.executable, *sys.argv])}')
-    print(f'load average before: {", ".join(f"{v:.2f}" for v in os.getloadavg())}')
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+    from bench_graph import export_untrained_model, print_header
+
+    print_header()
     with tempfile.TemporaryDirectory(prefix='soak-graph-') as scratch_dir:
         scratch = pathlib.Path(scratch_dir)
-        if args.model:
-            model = args.model
-        else:
-            sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-            from bench_graph import export_untrained_model
-
-            model = str(export_untrained_model(scratch / 'model'))
+        model = args.model or str(export_untrained_model(scratch / 'model'))
         results = Results(scratch / 'results.jsonl')
         bag_dir = pathlib.Path(args.bag_dir) if args.bag_dir else scratch / 'bags'
         options = GraphOptions(model=model, episodes=math.ceil(args.steps / 100),

@@ -193,6 +193,12 @@ def load_tensors(path: str | os.PathLike[str]) -> tuple[dict[str, torch.Tensor],
         data = path.read_bytes()
     except OSError as error:
         raise CheckpointError(f'cannot read {path}: {error}') from error
+    return decode_tensors(data, path)
+
+
+def decode_tensors(data: bytes, path: str | os.PathLike[str]) -> tuple[dict[str, torch.Tensor],
+                                                                       Any]:
+    """Decode the bytes of a :func:`save_tensors` file: ``(tensors, metadata)``."""
     metadata_text = read_safetensors_metadata(data, path).get(METADATA_KEY, 'null')
     try:
         tensors = load_safetensors_bytes(data)

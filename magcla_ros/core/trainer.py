@@ -64,6 +64,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import hashlib
 import io
 import json
 import math
@@ -83,12 +84,11 @@ from magcla_ros.core.checkpoint import (
     atomic_write_json,
     atomic_write_text,
     CheckpointError,
+    decode_tensors,
     flatten_state,
     generator_state,
     load_metadata,
     load_tensors,
-    METADATA_KEY,
-    read_safetensors_metadata,
     save_tensors,
     set_generator_state,
     unflatten_state,
@@ -705,20 +705,12 @@ def read_init_source(path: str | os.PathLike[str]) -> InitSource:
     the source run goes on writing checkpoints (each written atomically). Nothing is
     unpickled: a pickle (``torch.save``) file is refused as not being safetensors.
     """
-    from safetensors import SafetensorError
-    from safetensors.torch import load as load_safetensors_bytes
-
     checkpoint = init_checkpoint_path(path)
     try:
         data = checkpoint.read_bytes()
     except OSError as error:
         raise CheckpointError(f'cannot read the init checkpoint {checkpoint}: {error}') from error
-    metadata_text = read_safetensors_metadata(data, checkpoint).get(METADATA_KEY, 'null')
-    try:
-        metadata = json.loads(metadata_text)
-        tensors = load_safetensors_bytes(data)
-    except (json.JSONDecodeError, SafetensorError, ValueError, RuntimeError) as error:
-        raise CheckpointError(f'{checkpoint}: not a valid checkpoint: {error}') from error
+    tensors, metadata = decode_tensors(data, checkpoint)
     if not isinstance(metadata, dict) or metadata.get('format') != CHECKPOINT_FORMAT:
         raise CheckpointError(f'{checkpoint}: not a {CHECKPOINT_FORMAT} file (give a run '
                               f'folder or its {CHECKPOINT_FILE}, as the trainer writes it)')
@@ -732,8 +724,6 @@ def read_init_source(path: str | os.PathLike[str]) -> InitSource:
                        if k.startswith('learner.')}
     if 'meta.dims' not in learner_tensors or 'meta.n_updates' not in learner_tensors:
         raise CheckpointError(f'{checkpoint}: holds no learner state')
-    import hashlib
-
     return InitSource(checkpoint, hashlib.sha256(data).hexdigest(), len(data), metadata, run,
                       learner_tensors)
 
