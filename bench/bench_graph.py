@@ -6,8 +6,15 @@
 Lockstep: steps per second with all processes (sim, six agents, fault; ``--record`` adds the
 recorder), timed by the simulator from its first executed step. Realtime: the period between
 step starts (p50, p99, max) and the number of late steps (started more than
-``--late-threshold`` after the deadline). Without ``--model`` an untrained model is exported
-to a temporary folder (inference cost does not depend on the weights).
+``--late-threshold`` after the deadline) and of late commands (a step executing an agent's
+answer to an older state, or none). Without ``--model`` an untrained model is exported to a
+temporary folder (inference cost does not depend on the weights).
+
+Beside each realtime run, ``bench/stall_probe.py`` (SCHED_FIFO priority 99, above the
+graph's, 1 ms sleeps) records when
+the machine itself stalled; a late step or command whose window overlaps such a stall is
+counted as the machine's (``--no-probe`` to leave it out). ``--fifo-priority 0 50`` runs
+realtime once per value, side by side (50: sim and agents under SCHED_FIFO; needs root).
 """
 from __future__ import annotations
 
@@ -19,6 +26,8 @@ import math
 import os
 import pathlib
 import shlex
+import signal
+import subprocess
 import sys
 import tempfile
 import time
@@ -115,6 +124,61 @@ def run_graph(options: GraphOptions, scratch: pathlib.Path, verbose: bool) -> di
     return summary
 
 
+PROBE = pathlib.Path(__file__).with_name('stall_probe.py')
+
+
+def start_probe(out: pathlib.Path, gap_ms: float) -> subprocess.Popen:
+    """Start the stall probe (SCHED_FIFO if allowed) until SIGTERM; it writes ``out``."""
+    argv = [sys.executable, str(PROBE), '--seconds', '1e9', '--gap-ms', str(gap_ms),
+            '--quiet', '--out', str(out)]
+    fifo = os.geteuid() == 0
+    return subprocess.Popen(argv + (['--fifo'] if fifo else []), stdout=subprocess.DEVNULL)
+
+
+def stop_probe(probe: subprocess.Popen, out: pathlib.Path) -> list[tuple[float, float]]:
+    """Stop the probe; the machine's stalls as (start, end) monotonic seconds."""
+    probe.send_signal(signal.SIGTERM)
+    probe.wait(timeout=10)
+    stalls = json.loads(out.read_text())['stalls']
+    return [(s['t'] - s['gap_ms'] / 1e3, s['t']) for s in stalls]
+
+
+def attribute(summary: dict, stalls: list[tuple[float, float]], period: float) -> dict:
+    """Sort the late steps and late commands by cause: the machine or the graph.
+
+    A late step (start ``t``, late by ``d``) is the machine's if a stall overlaps [t - d, t],
+    when the simulator should have been running; else *catching up* if the late step before
+    it started less than two periods earlier (after a stall the missed deadlines are run back
+    to back, each ready after its deadline); else the simulator *overran* (still busy at the
+    deadline) or *woke late*. A late command at step start ``t`` is the machine's if a stall
+    overlaps [t - period, t], when the agents should have been answering.
+    """
+    def overlaps(begin: float, end: float) -> bool:
+        return any(s < end and e > begin for s, e in stalls)
+
+    causes = {'machine': 0, 'catching_up': 0, 'overran': 0, 'woke_late': 0}
+    previous = -math.inf
+    for start, late, ready in summary.get('late_step_times', []):
+        if overlaps(start - late, start):
+            cause = 'machine'
+        elif start - previous < 2 * period:
+            cause = 'catching_up'
+        else:
+            cause = 'overran' if ready > 0 else 'woke_late'
+        causes[cause] += 1
+        previous = start
+    commands = [overlaps(t - period, t) for t in summary.get('late_command_times', [])]
+    first, last = summary['stepping_window']
+    stepping = [(s, e) for s, e in stalls if e > first and s < last]  # start-up left out
+    return {'machine_stalls': len(stepping),
+            'machine_stalls_max_ms': max((1e3 * (e - s) for s, e in stepping), default=0.0),
+            'machine_stalls_over_35_ms': sum(e - s > 0.035 for s, e in stepping),
+            'late_steps_by_cause': causes,
+            'late_commands_in_machine_stalls': sum(commands),
+            'late_commands_not_explained': len(commands) - sum(commands),
+            'machine_stall_list': stepping}
+
+
 def main() -> int:
     """Run the benchmarks the arguments ask for and print their results."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
@@ -128,6 +192,10 @@ def main() -> int:
     parser.add_argument('--agent-inputs', nargs='+', default=['observation'],
                         choices=('observation', 'topics'),
                         help='agent_node inputs: one lockstep run each, side by side')
+    parser.add_argument('--fifo-priority', type=int, nargs='+', default=[0],
+                        help='realtime runs, one per value (0: ordinary scheduling)')
+    parser.add_argument('--probe', action=argparse.BooleanOptionalAction, default=True,
+                        help='run bench/stall_probe.py beside each realtime run')
     parser.add_argument('--skip-lockstep', action='store_true')
     parser.add_argument('--skip-realtime', action='store_true')
     parser.add_argument('--verbose', action='store_true', help='show the nodes\' output')
@@ -154,18 +222,39 @@ def main() -> int:
                     f'{name} {ms:.2f}' for name, ms in summary['cpu_ms_per_step'].items())
                     + f'; total {summary["cpu_ms_per_step_total"]:.2f} over '
                     f'{summary["wall_ms_per_step_profiled"]:.2f} ms of wall time')
-        if not args.skip_realtime:
+        for fifo in ([] if args.skip_realtime else args.fifo_priority):
             episodes = max(1, math.ceil(args.realtime_steps / 100))
-            summary = run_graph(GraphOptions(episodes=episodes, mode='realtime',
-                                             agent_overrides={'inputs': args.agent_inputs[-1]},
-                                             **common), scratch, args.verbose)
-            report['realtime'] = summary
-            print(f'realtime ({processes} processes, agents inputs:={args.agent_inputs[-1]}): '
-                  f'{summary["steps"]} steps, step period '
+            probe_out = scratch / f'probe-{fifo}.json'
+            probe = start_probe(probe_out, 1e3 * args.late_threshold) if args.probe else None
+            try:
+                summary = run_graph(GraphOptions(
+                    episodes=episodes, mode='realtime', fifo_priority=fifo,
+                    agent_overrides={'inputs': args.agent_inputs[-1]}, **common),
+                    scratch, args.verbose)
+            finally:
+                stalls = stop_probe(probe, probe_out) if probe is not None else None
+            if stalls is not None:
+                summary['attribution'] = attribute(summary, stalls, 0.04)
+            report[f'realtime_fifo{fifo}' if fifo else 'realtime'] = summary
+            print(f'realtime ({processes} processes, agents inputs:={args.agent_inputs[-1]}, '
+                  f'fifo priority {fifo or "off"}): {summary["steps"]} steps, step period '
                   f'p50 {summary["period_ms_p50"]:.3f} ms, p99 {summary["period_ms_p99"]:.3f} '
                   f'ms, max {summary["period_ms_max"]:.3f} ms; {summary["late_steps"]} late '
-                  f'steps (> {summary["late_threshold_ms"]:.1f} ms after the deadline); '
+                  f'steps (> {summary["late_threshold_ms"]:.1f} ms after the deadline), '
+                  f'{summary["late_commands"]} steps with a late command; '
                   f'agent timeouts {sum(summary["timeouts"].values())}')
+            if stalls is not None:
+                a = summary['attribution']
+                c = a['late_steps_by_cause']
+                print(f'  machine stalls while stepping (probe, > '
+                      f'{1e3 * args.late_threshold:.0f} ms): {a["machine_stalls"]}, '
+                      f'{a["machine_stalls_over_35_ms"]} over 35 ms, longest '
+                      f'{a["machine_stalls_max_ms"]:.1f} ms; late steps: in a machine stall '
+                      f'{c["machine"]}, catching up after a late step {c["catching_up"]}, '
+                      f'the simulator overran {c["overran"]}, woke late {c["woke_late"]}; '
+                      f'late commands: in a machine stall '
+                      f'{a["late_commands_in_machine_stalls"]}, not '
+                      f'{a["late_commands_not_explained"]}')
         print(f'load average after: {_load()}')
         print(json.dumps(report, indent=2))
     return 0

@@ -43,4 +43,5 @@ recorder_node:
 launch:
   ros__parameters:
     stop_timeout: 5.0       # s between SIGINT, SIGTERM and SIGKILL when stopping
+    fifo_priority: 0        # 1-99: sim and agents under SCHED_FIFO (needs root); 0: off
     model: models/block-magcla-sher   # the shipped MAGCLA+SHER block policy

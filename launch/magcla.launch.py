@@ -28,6 +28,8 @@ ARGUMENTS = {
     'faults': ('none', 'fingers disabled from the start'),
     'fault_schedule': ('', "e.g. '30:thumb' (from step 30 of every episode)"),
     'noise': ('0.0', 'exploration noise of the agents'),
+    'fifo_priority': ('', 'sim and agents under SCHED_FIFO at this priority, via chrt (needs '
+                      'CAP_SYS_NICE); default graph.yaml launch.fifo_priority, 0 = off'),
 }
 
 
@@ -45,6 +47,9 @@ def _nodes(context, *args, **kwargs):
     with open(config_path) as stream:
         config = yaml.safe_load(stream)
     task, agents = manifest['task'], list(manifest['agents'])
+    fifo = int(value['fifo_priority'] or _section(config, 'launch').get('fifo_priority', 0))
+    # As magcla launch: the processes on a step's path (sim, agents) get the priority.
+    prefix = f'chrt -f {fifo}' if fifo > 0 else None
 
     sim = {**_section(config, 'sim_node'), 'task': task, 'agents': ','.join(agents),
            'episodes': int(value['episodes']), 'mode': value['mode']}
@@ -56,7 +61,7 @@ def _nodes(context, *args, **kwargs):
                 'bag_dir': value['bag_dir']}
 
     sim_node = Node(package=PACKAGE, executable='sim_node', name='sim_node',
-                    parameters=[sim], output='screen')
+                    parameters=[sim], output='screen', prefix=prefix)
     actions = [
         sim_node,
         Node(package=PACKAGE, executable='fault_node', name='fault_node',
@@ -69,7 +74,7 @@ def _nodes(context, *args, **kwargs):
         actions.append(Node(package=PACKAGE, executable='agent_node', name=f'agent_{finger}',
                             parameters=[{**agent, 'finger': finger, 'task': task,
                                          'seed': base_seed + index}],
-                            output='screen'))
+                            output='screen', prefix=prefix))
     if value['record'].lower() in ('true', '1', 'yes'):
         actions.append(Node(package=PACKAGE, executable='recorder_node', name='recorder_node',
                             parameters=[recorder], output='screen'))

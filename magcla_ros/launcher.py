@@ -90,11 +90,37 @@ def format_parameter(value: object) -> str:
 
 @dataclasses.dataclass
 class ProcessSpec:
-    """One child: a label for its output, its command line, whether to restart it."""
+    """One child: a label, its command line, whether to restart it, its FIFO priority.
+
+    ``fifo_priority`` > 0 runs the child under SCHED_FIFO at that priority (what
+    ``chrt -f <priority> ros2 run ...`` does on a ROS install): a process with work on the
+    step's path then runs before every ordinary one that wants the same CPU.
+    """
 
     name: str
     argv: list[str]
     respawn: bool = False
+    fifo_priority: int = 0
+
+
+class SchedulingError(RuntimeError):
+    """A child could not get the real-time scheduling it was asked for."""
+
+
+def set_fifo_priority(pid: int, priority: int) -> None:
+    """Put process ``pid`` under SCHED_FIFO at ``priority`` (SchedulingError if not allowed).
+
+    Set right after the child's exec, before Python has started any thread: the DDS and
+    executor threads it starts later inherit the policy of its main thread.
+    """
+    try:
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError:
+        raise SchedulingError(
+            f'SCHED_FIFO priority {priority} is not allowed for this user: run as root, '
+            'give CAP_SYS_NICE, or raise the real-time priority limit (ulimit -r)') from None
+    except (OSError, ValueError) as error:  # e.g. a priority outside 1..99
+        raise SchedulingError(f'cannot set SCHED_FIFO priority {priority}: {error}') from None
 
 
 @dataclasses.dataclass
@@ -139,6 +165,13 @@ class Launcher:
         process = subprocess.Popen(
             spec.argv, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL, text=True, bufsize=1, start_new_session=True)
+        if spec.fifo_priority > 0:
+            try:
+                set_fifo_priority(process.pid, spec.fifo_priority)
+            except SchedulingError:
+                process.kill()
+                process.wait()
+                raise
         reader = threading.Thread(target=self._pump, args=(spec.name, process.stdout),
                                   name=f'output-{spec.name}', daemon=True)
         reader.start()

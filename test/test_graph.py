@@ -380,3 +380,58 @@ def test_malformed_messages_are_rejected_and_faults_are_requested_by_cli(
             topics.command_topic('thumb'), topics.effective_topic('little'), topics.CLOCK}
     finally:
         listener.close()
+
+
+def test_fifo_priority_goes_to_the_step_path_only_and_is_checked(model: pathlib.Path) -> None:
+    from magcla_ros.core.config import ConfigError
+
+    specs, _ = graph_specs(GraphOptions(model=str(model), fifo_priority=40))
+    priorities = {spec.name: spec.fifo_priority for spec in specs}
+    assert priorities == {'recorder': 0, 'fault': 0, 'sim': 40, **dict.fromkeys(FINGERS, 40)}
+    specs, _ = graph_specs(GraphOptions(model=str(model)))
+    assert all(spec.fifo_priority == 0 for spec in specs)  # graph.yaml: off
+    for bad in (-1, 100):
+        with pytest.raises(ConfigError, match='fifo_priority'):
+            graph_specs(GraphOptions(model=str(model), fifo_priority=bad))
+
+
+def test_a_refused_fifo_priority_starts_nothing() -> None:
+    from magcla_ros.launcher import ProcessSpec, SchedulingError
+
+    # Priority 150 is outside SCHED_FIFO's 1..99 for root and not allowed for anyone else.
+    launcher = Launcher([ProcessSpec('sleeper', [sys.executable, '-c', 'import time; '
+                                                 'time.sleep(60)'], fifo_priority=150)],
+                        dict(os.environ), output=io.StringIO())
+    with pytest.raises(SchedulingError, match='150'):
+        launcher.start()
+    child = launcher.children.get('sleeper')
+    assert child is None or child.process.poll() is not None
+
+
+def test_realtime_counts_the_steps_a_paused_agent_answers_late(
+        graph: Callable[[GraphOptions], Graph], model: pathlib.Path) -> None:
+    """A paused agent (shorter than agent_timeout): late commands, no timeout, steps on time.
+
+    As root, the graph runs under SCHED_FIFO (the benchmark's setting), checked per process.
+    """
+    fifo = 30 if os.geteuid() == 0 else 0
+    running = graph(GraphOptions(model=str(model), episodes=3, mode='realtime', record=False,
+                                 agent_timeout=0.5, fifo_priority=fifo))
+    running.wait_until(lambda: len(running.episodes()) >= 1, 120, 'the first episode')
+    if fifo:
+        for name in ('sim', *FINGERS):
+            assert os.sched_getscheduler(running.pid(name)) == os.SCHED_FIFO, name
+            # The threads started after the exec (DDS, executor) inherited it.
+            tasks = pathlib.Path(f'/proc/{running.pid(name)}/task').iterdir()
+            assert all(os.sched_getscheduler(int(t.name)) == os.SCHED_FIFO for t in tasks)
+        assert os.sched_getscheduler(running.pid('fault')) == os.SCHED_OTHER
+    os.kill(running.pid('thumb'), signal.SIGSTOP)
+    time.sleep(0.3)
+    os.kill(running.pid('thumb'), signal.SIGCONT)
+    assert running.launcher.wait_for('sim', timeout=60) == 0, running.text()
+    summary = json.loads(running.results.read_text().splitlines()[-1])['summary']
+    assert summary['steps'] == 300 and summary['timeouts']['thumb'] == 0, running.text()
+    # 0.3 s is 7.5 periods: at least 6 steps executed an older answer of the thumb.
+    assert 6 <= summary['late_commands'] < 300
+    assert len(summary['late_command_times']) == summary['late_commands']
+    assert abs(summary['period_ms_p50'] - 40.0) < 2.0

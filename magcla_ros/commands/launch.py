@@ -21,7 +21,8 @@ from typing import Any, Mapping
 import magcla_ros
 
 from magcla_ros.launcher import (
-    describe_exit, free_domain_id, graph_environment, Launcher, node_command, ProcessSpec)
+    describe_exit, free_domain_id, graph_environment, Launcher, node_command, ProcessSpec,
+    SchedulingError)
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -50,6 +51,10 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
                              'finger open')
     parser.add_argument('--respawn-agents', action='store_true',
                         help='restart an agent process that exits')
+    parser.add_argument('--fifo-priority', type=int, metavar='1-99',
+                        help='run the simulator and the agents under SCHED_FIFO at this '
+                        'priority (needs root or CAP_SYS_NICE; default: graph.yaml '
+                        'launch.fifo_priority, 0 = off)')
     parser.add_argument('--domain-id', type=int,
                         help='ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else a free one)')
     parser.add_argument('--results', help='also keep the per-episode JSON lines here')
@@ -74,6 +79,7 @@ class GraphOptions:
     agent_timeout: float | None = None
     respawn_agents: bool = False
     results_path: str | None = None
+    fifo_priority: int | None = None
     sim_overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
     """Any other sim_node parameter (tests and the benchmark use this)."""
     agent_overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
@@ -136,6 +142,10 @@ def graph_specs(options: GraphOptions, config: Mapping[str, Any] | None = None
         'faults': fault.get('faults', ''), 'fault_schedule': fault.get('schedule', ''),
         'magcla_ros': magcla_ros.__version__})
 
+    fifo = int(options.fifo_priority if options.fifo_priority is not None
+               else launch.get('fifo_priority', 0))
+    if not 0 <= fifo <= 99:
+        raise ConfigError(f'fifo_priority must be 0 (off) or 1 to 99, got {fifo}')
     specs = []
     if options.record:
         specs.append(ProcessSpec('recorder', node_command('recorder_node', recorder)))
@@ -145,8 +155,9 @@ def graph_specs(options: GraphOptions, config: Mapping[str, Any] | None = None
         parameters = {**agent, 'finger': name, 'model': str(model), 'task': task,
                       'seed': base_seed + index}
         specs.append(ProcessSpec(name, node_command('agent_node', parameters, f'agent_{name}'),
-                                 respawn=options.respawn_agents))
-    specs.append(ProcessSpec('sim', node_command('sim_node', sim)))
+                                 respawn=options.respawn_agents, fifo_priority=fifo))
+    # The recorder and fault_node stay ordinary: neither is on a step's path.
+    specs.append(ProcessSpec('sim', node_command('sim_node', sim), fifo_priority=fifo))
     return specs, {'model': str(model), 'task': task, 'agents': agents,
                    'algo': manifest.get('algo'), 'stop_timeout': launch.get('stop_timeout', 5.0)}
 
@@ -200,7 +211,8 @@ def print_summary(episodes: list[dict[str, Any]], summary: dict[str, Any] | None
         line += f'; {summary["steps"]} steps at {summary["steps_per_s"]:.0f} steps/s'
         if 'period_ms_p50' in summary:
             line += (f'; step period p50 {summary["period_ms_p50"]:.2f} ms, p99 '
-                     f'{summary["period_ms_p99"]:.2f} ms, {summary["late_steps"]} late')
+                     f'{summary["period_ms_p99"]:.2f} ms, {summary["late_steps"]} late '
+                     f'steps, {summary.get("late_commands", 0)} late commands')
     print(line)
 
 
@@ -216,7 +228,7 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed, record=args.record, bag_dir=args.bag_dir, faults=args.faults,
             fault_schedule=args.fault_schedule, noise=args.noise,
             agent_timeout=args.agent_timeout, respawn_agents=args.respawn_agents,
-            results_path=str(results))
+            results_path=str(results), fifo_priority=args.fifo_priority)
         try:
             specs, about = graph_specs(options)
         except (ConfigError, PolicyError) as error:
@@ -234,7 +246,7 @@ def run(args: argparse.Namespace) -> int:
                             stop_timeout=float(about['stop_timeout']))
         # SIGTERM (a service manager, a CI timeout) stops the graph like Ctrl-C does.
         previous = signal.signal(signal.SIGTERM, _raise_interrupt)
-        interrupted = False
+        interrupted = refused = False
         sim_code: int | None = None
         try:
             launcher.start()
@@ -242,6 +254,9 @@ def run(args: argparse.Namespace) -> int:
         except KeyboardInterrupt:
             interrupted = True
             print('magcla launch: stopping the graph')
+        except SchedulingError as error:  # nothing stepped yet: a refused option, like a bad one
+            print(f'magcla launch: {error}', file=sys.stderr)
+            refused = True
         finally:
             codes = launcher.stop()
             signal.signal(signal.SIGTERM, previous)
@@ -249,6 +264,8 @@ def run(args: argparse.Namespace) -> int:
         print_summary(*read_results(results))
         if interrupted:
             return 130
+        if refused:
+            return 2
         return 0 if sim_code == 0 else 1
 
 

@@ -362,6 +362,10 @@ class SimNode(Node):
         self.results: list[dict[str, Any]] = []
         self.step_starts: list[float] = []
         self.late_steps = 0
+        # (start, how late, when the step was ready to wait relative to its deadline)
+        self.late_step_times: list[tuple[float, float, float]] = []
+        self.late_commands = 0  # steps executing an agent's answer to an older state (or none)
+        self.late_command_times: list[float] = []
         self.started = time.monotonic()
         self.timing_start: float | None = None
         self.timed_steps = 0
@@ -488,10 +492,13 @@ class SimNode(Node):
             self.first_step = False
             self.wait_for_first_commands()
             self.deadline = time.monotonic()
+        ready = time.monotonic()  # this step's work (publishing, the last step) is done
         self.sleep_until(self.deadline)
         start = time.monotonic()
         if start - self.deadline > self.late_threshold:
             self.late_steps += 1
+            # Ready after the deadline: the simulator's own work overran; before: it woke late.
+            self.late_step_times.append((start, start - self.deadline, ready - self.deadline))
         self.step_starts.append(start)
         # Absolute deadlines: a late step does not shift the ones after it.
         self.deadline = max(self.deadline + self.period, start - self.period)
@@ -499,13 +506,20 @@ class SimNode(Node):
         changed = False
         with self.cond:
             self.current_tick = tick
+            late = False
             for agent, link in self.links.items():
                 command = self.latest.get(agent)
                 if command is not None and start - command.received <= self.agent_timeout:
                     commands[agent] = command.actions
+                    # The answer to this step's state had not come by its deadline: the step
+                    # executes the agent's answer to an older state.
+                    late = late or command.tick < tick
                 elif link.alive:
                     self.mark_stale(agent, tick, self.agent_timeout)
                     changed = True
+        if late or changed:
+            self.late_commands += 1
+            self.late_command_times.append(start)
         if changed:
             self.publish_diagnostics()
         return commands, [a for a in self.links if a not in commands]
@@ -524,8 +538,14 @@ class SimNode(Node):
         with self.cond:
             while not self.stopping.is_set() and time.monotonic() < deadline:
                 if all(a in self.latest for a in self.links):
-                    return
+                    break
                 self.cond.wait(0.05)
+            # The first to answer waited for the last one to start: an answer to the state
+            # being executed is fresh however long ago it came (the age is for dead agents).
+            now = time.monotonic()
+            for agent, command in self.latest.items():
+                if command.tick == self.current_tick:
+                    self.latest[agent] = dataclasses.replace(command, received=now)
 
     def mark_stale(self, agent: str, tick: int, timeout: float) -> None:
         """(Lock held.) The agent missed ``tick``: hold its finger open, stop waiting for it."""
@@ -626,7 +646,13 @@ class SimNode(Node):
             summary.update(period_ms_p50=float(np.percentile(periods, 50)),
                            period_ms_p99=float(np.percentile(periods, 99)),
                            period_ms_max=float(periods.max()), late_steps=self.late_steps,
-                           late_threshold_ms=self.late_threshold * 1e3)
+                           late_threshold_ms=self.late_threshold * 1e3,
+                           late_commands=self.late_commands,
+                           stepping_window=[self.step_starts[0], self.step_starts[-1]],
+                           # Monotonic times (the first 1,000), to set beside the machine's own
+                           # stalls (bench/stall_probe.py, same clock).
+                           late_step_times=self.late_step_times[:1000],
+                           late_command_times=self.late_command_times[:1000])
         self.get_logger().info(
             f'summary: {successes}/{len(self.results)} episodes succeeded, {steps} steps in '
             f'{wall:.1f} s ({summary["steps_per_s"]:.0f} steps/s after the first)')
