@@ -9,6 +9,10 @@ import csv
 import hashlib
 import json
 import pathlib
+import shutil
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -129,6 +133,54 @@ def test_loop_from_an_init_run_continues_round_after_round_and_tests_each_policy
     assert len(run1['normalized_sources']) == 2 == len(run1['recorded']['sources'])
     manifest1 = load_policy(work / 'models' / 'round1').manifest
     assert manifest1['training']['init']['sha256'] == sha256(round0)
+
+
+@pytest.mark.slow
+def test_a_killed_loop_resumes_without_collecting_its_round_again(
+        block_source: pathlib.Path, tmp_path: pathlib.Path, capsys) -> None:
+    from magcla_ros.cli import main
+    from magcla_ros.launcher import free_domain_id
+
+    domain = free_domain_id(start=60, avoid=USED_DOMAINS)
+    USED_DOMAINS.append(domain)
+    work = tmp_path / 'loop'
+    anew = ['--work-dir', str(work), '--domain-id', str(domain), '--quiet']
+    assert main(['loop', '--init-run', str(block_source), '--rounds', '1', '--episodes', '1',
+                 '--noise', '0.2', '--test-trials', '1', '--validation-trials', '1',
+                 '--epochs', '4', '--agent-timeout', '5', *anew]) == 0
+    # Extended to two rounds, then killed once round 1's collection is on record.
+    extended = subprocess.Popen(
+        [sys.executable, '-m', 'magcla_ros.cli', 'loop', '--resume', '--rounds', '2', *anew],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 240
+    while '1' not in json.loads((work / 'loop.json').read_text())['collected']:
+        assert extended.poll() is None and time.monotonic() < deadline, extended.stdout.read()
+        time.sleep(0.05)
+    extended.kill()
+    extended.wait()
+    assert not (work / 'models' / 'round1').exists()  # killed before round 1 was exported
+    bags = sorted((work / 'bags').glob('*.mcap'))
+    assert len(bags) == 2
+    # What a collection killed midway leaves: a bag no finished collection wrote.
+    shutil.copy(bags[0], work / 'bags' / 'magcla_block_killed.mcap')
+    capsys.readouterr()
+
+    assert main(['loop', '--resume', '--noise', '0.5', *anew]) == 2
+    assert 'keeps the settings' in capsys.readouterr().err
+    assert main(['loop', '--init-run', str(block_source), *anew]) == 2  # no --resume
+    assert '--resume' in capsys.readouterr().err
+    assert main(['loop', '--resume', '--rounds', '2', *anew]) == 0
+    out = capsys.readouterr().out
+    assert 'magcla_block_killed.mcap' in out and 'round 1: collected before' in out
+    rows = read_rows(work / 'loop.csv')
+    assert [r['round'] for r in rows] == ['init', '0', '1']
+    assert [r['bag_episodes'] for r in rows] == ['0', '1', '2']  # the stray bag left out
+    assert sorted((work / 'bags').glob('*.mcap')) == bags
+    assert (work / 'bags' / 'incomplete' / 'magcla_block_killed.mcap').is_file()
+    run1 = json.loads((work / 'runs' / 'round1' / 'run.json').read_text())
+    assert run1['init']['path'] == str((work / 'runs' / 'round0' / CHECKPOINT_FILE).resolve())
+    assert run1['seed'] == 1 and len(run1['recorded']['sources']) == 2
+    assert rows[2]['model'] == str(work / 'models' / 'round1')
 
 
 def _export(run_dir: pathlib.Path, model: pathlib.Path) -> pathlib.Path:

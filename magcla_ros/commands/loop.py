@@ -28,6 +28,14 @@ exports its policy to ``models/init``; with a test set its score is the first ro
 ``loop.csv`` (``round`` = ``init``). The task, algorithm, replay, network sizes and
 normalizer clipping of the rounds' training are the source's (a warm start needs them equal).
 
+``--resume`` goes on with a loop that was stopped or killed, with the settings it was started
+with (``loop.json``; only ``--rounds``, ``--quiet`` and ``--domain-id`` may be given anew, so
+``--rounds`` can also extend a finished loop): rounds with a row in ``loop.csv`` are done; a
+round whose collection had finished (``loop.json`` names its bag) is not collected again and
+its training resumes from the run's last checkpoint; a bag in ``bags/`` that no finished
+collection wrote and that was not there when the loop started (a killed collection's) is moved
+to ``bags/incomplete/``, kept but not trained on, and the round is collected again.
+
 ``loop.csv`` gets one row per round: recorded episodes so far, the success rate of the round's
 (noisy) collected episodes, their mean final rotation error, the trained policy's validation
 success, its test success and mean final rotation error, the times, where training started
@@ -38,6 +46,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import json
 import pathlib
 import sys
 import time
@@ -50,6 +59,12 @@ LOOP_FIELDS = ('round', 'bag_episodes', 'collect_success', 'collect_rotation_err
                'collect_s', 'train_s', 'test_s', 'started_from', 'model')
 SCRATCH = 'scratch'
 """``started_from`` of a round trained from a fresh initialization."""
+LOOP_STATE = 'loop.json'
+"""The loop's settings, the bags it started with and each finished collection (``--resume``)."""
+ANEW_ON_RESUME = ('work_dir', 'resume', 'rounds', 'quiet', 'domain_id')
+"""The options a resumed loop takes from its command line; the rest come from loop.json."""
+INCOMPLETE = 'incomplete'
+"""Folder under ``bags/`` for the bags of killed collections."""
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -93,6 +108,9 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
                         help='any TrainConfig field (YAML value), repeatable')
     parser.add_argument('--train-seed', type=int, default=0,
                         help='seed of the training runs (--continue: round r uses this + r)')
+    parser.add_argument('--resume', action='store_true',
+                        help='go on with the loop in --work-dir with its own settings '
+                             '(loop.json); --rounds may extend it')
     parser.set_defaults(run=run)
     return parser
 
@@ -183,6 +201,52 @@ def _append_row(path: pathlib.Path, row: dict[str, Any]) -> None:
         writer.writerow(row)
 
 
+def loop_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """Return the options that define a loop (what ``--resume`` keeps), JSON values only."""
+    return {key: value for key, value in sorted(vars(args).items())
+            if key not in ANEW_ON_RESUME
+            and isinstance(value, (str, int, float, bool, list, type(None)))}
+
+
+def _loop_defaults() -> dict[str, Any]:
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers(), 'loop')
+    return loop_settings(parser.parse_args(['loop', '--work-dir', '.']))
+
+
+def resumed_args(args: argparse.Namespace, saved: dict[str, Any]) -> argparse.Namespace:
+    """``args`` with the saved loop's settings; ValueError if the command line changes one."""
+    defaults = _loop_defaults()
+    for key, value in loop_settings(args).items():
+        if key in saved and value != saved[key] and value != defaults.get(key):
+            raise ValueError(f'--{key.replace("_", "-")} {value!r}: a resumed loop keeps the '
+                             f'settings it was started with ({saved[key]!r}); leave it out')
+    resumed = argparse.Namespace(**vars(args))
+    for key, value in saved.items():
+        setattr(resumed, key, value)
+    return resumed
+
+
+def set_aside_incomplete_bags(bags: pathlib.Path, state: dict[str, Any]) -> list[pathlib.Path]:
+    """Move the bags of killed collections to ``bags/incomplete/``; return their new paths."""
+    known = set(state['bags_at_start']) | {r['bag'] for r in state['collected'].values()}
+    moved = []
+    for bag in sorted(bags.glob('*.mcap')):
+        if bag.name not in known:
+            target = bags / INCOMPLETE / bag.name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            bag.replace(target)
+            moved.append(target)
+    return moved
+
+
+def _read_rows(path: pathlib.Path) -> list[dict[str, str]]:
+    if not path.exists():
+        return []
+    with open(path, newline='') as stream:
+        return list(csv.DictReader(stream))
+
+
 def _say_test(name: str, row: dict[str, Any], trials: int) -> None:
     if row['test_success']:
         print(f'{name}: test success {row["test_success"]} on {trials} trials, mean final '
@@ -195,20 +259,35 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.bag.report import rotation_error_degrees
     from magcla_ros.commands.collect import collect, options_from_args
     from magcla_ros.commands.train import load_recorded
-    from magcla_ros.core.checkpoint import CheckpointError
+    from magcla_ros.core.checkpoint import atomic_write_json, CheckpointError
     from magcla_ros.core.config import ConfigError
     from magcla_ros.core.policy import PolicyError, read_manifest
     from magcla_ros.core.train_config import load_train_config
     from magcla_ros.core.trainer import (check_init_source, CHECKPOINT_FILE,
-                                         export_checkpoint_policy, train)
+                                         export_checkpoint_policy, read_init_source, train)
 
     work = pathlib.Path(args.work_dir)
     bags, runs, models = work / 'bags', work / 'runs', work / 'models'
-    table = work / 'loop.csv'
-    if table.exists() or any(runs.glob('round*')) or (runs / 'init').exists():
-        print(f'magcla loop: {work} already holds a loop; choose a new --work-dir',
-              file=sys.stderr)
+    table, state_path = work / 'loop.csv', work / LOOP_STATE
+    if args.resume:
+        if not state_path.exists():
+            print(f'magcla loop: nothing to resume in {work} (no {LOOP_STATE})',
+                  file=sys.stderr)
+            return 2
+        state = json.loads(state_path.read_text())
+        try:
+            args = resumed_args(args, state['settings'])
+        except ValueError as error:
+            print(f'magcla loop: {error}', file=sys.stderr)
+            return 2
+    elif (state_path.exists() or table.exists() or any(runs.glob('round*'))
+          or (runs / 'init').exists()):
+        print(f'magcla loop: {work} already holds a loop; go on with it with --resume or '
+              'choose a new --work-dir', file=sys.stderr)
         return 2
+    else:
+        state = {'settings': loop_settings(args),
+                 'bags_at_start': sorted(b.name for b in bags.glob('*.mcap')), 'collected': {}}
     if args.init_run and args.model:
         print('magcla loop: --init-run and --model exclude each other (round 0 collects with '
               "the init run's policy)", file=sys.stderr)
@@ -222,54 +301,89 @@ def run(args: argparse.Namespace) -> int:
     model = args.model
     try:
         init, init_dir = None, None
+        rows = _read_rows(table)
+        done = {int(r['round']): r for r in rows if r['round'] != 'init'}
         if args.init_run:
             init_dir = runs / 'init'
-            init = snapshot_run(args.init_run, init_dir)
+            # Resumed: the snapshot taken at the start (the source may have trained on since).
+            snapshot_taken = args.resume and (init_dir / CHECKPOINT_FILE).exists()
+            init = read_init_source(init_dir if snapshot_taken else args.init_run)
             if args.task and args.task != init.run.get('task'):
                 raise ConfigError(f'--task {args.task}: the init run is a '
                                   f'{init.run.get("task")} run')
-            model = str(export_checkpoint_policy(init, models / 'init'))
-            print(f'init: {args.init_run} at epoch {init.epoch} ({init.updates} updates, '
-                  f'sha256 {init.sha256[:12]}) -> {init_dir}, {model}', flush=True)
-        task = args.task or (read_manifest(model)['task'] if model else 'block')
+        task = args.task or (init.run.get('task') if init is not None else
+                             read_manifest(model)['task'] if model else 'block')
         loop_seed = args.seed if args.seed is not None else 0
         overrides = _train_overrides(args, task, init)
         config = load_train_config(args.preset, overrides)  # bad options fail before any round
         if init is not None:
             check_init_source(init, config)
+        # Every option is valid: from here on the work dir holds this loop (--resume).
+        if not args.resume:
+            atomic_write_json(state_path, state)
+        if init is not None:
+            if not snapshot_taken:
+                init = snapshot_run(args.init_run, init_dir)
+                check_init_source(init, config)
+            model = str(export_checkpoint_policy(init, models / 'init'))
+            print(f'init: {args.init_run} at epoch {init.epoch} ({init.updates} updates, '
+                  f'sha256 {init.sha256[:12]}) -> {init_dir}, {model}', flush=True)
+        if args.resume:
+            moved = set_aside_incomplete_bags(bags, state)
+            print(f'resuming {work}: {len(done)} round(s) done'
+                  + ''.join(f'; {b.name} (a killed collection\'s) moved to {b.parent}'
+                            for b in moved), flush=True)
+        if init is not None and not any(r['round'] == 'init' for r in rows):
             row = {'round': 'init', 'bag_episodes': 0, 'collect_s': '', 'train_s': '',
                    'started_from': init.manifest().get('copied_from') or str(init.checkpoint),
                    'model': model, **evaluate_on_test_set(model, args.test_trials)}
             _append_row(table, row)
             _say_test('init', row, args.test_trials)
         for round_index in range(args.rounds):
-            options = options_from_args(args)
-            options.model, options.task, options.bag_dir = model, task, str(bags)
-            options.seed = round_seed(loop_seed, round_index, args.episodes)
-            collected = collect(options, output=io.StringIO() if args.quiet else sys.stdout)
-            used = collected.report.used
-            errors = [rotation_error_degrees(r.obs[-1, 54:61], r.goal) for r in used]
-            print(f'round {round_index}: collected {len(collected.episodes)} episodes in '
-                  f'{collected.wall_time_s:.0f} s, success {collected.success_rate:.2f}, '
-                  f'{len(used)} whole in {collected.bag.name}', flush=True)
+            if round_index in done:
+                model = done[round_index]['model']
+                continue
+            collected = state['collected'].get(str(round_index))
+            if collected is None:
+                options = options_from_args(args)
+                options.model, options.task, options.bag_dir = model, task, str(bags)
+                options.seed = round_seed(loop_seed, round_index, args.episodes)
+                result = collect(options, output=io.StringIO() if args.quiet else sys.stdout)
+                used = result.report.used
+                errors = [rotation_error_degrees(r.obs[-1, 54:61], r.goal) for r in used]
+                collected = {'bag': result.bag.name, 'episodes': len(result.episodes),
+                             'used': len(used), 'success': result.success_rate,
+                             'rotation_error_deg': float(np.mean(errors)) if errors else None,
+                             'wall_time_s': result.wall_time_s}
+                # From here on a killed loop trains this round on this bag when resumed.
+                state['collected'][str(round_index)] = collected
+                atomic_write_json(state_path, state)
+                print(f'round {round_index}: collected {collected["episodes"]} episodes in '
+                      f'{collected["wall_time_s"]:.0f} s, success {collected["success"]:.2f}, '
+                      f'{collected["used"]} whole in {collected["bag"]}', flush=True)
+            else:
+                print(f'round {round_index}: collected before ({collected["bag"]}); '
+                      'training it', flush=True)
             recorded = load_recorded(sorted(bags.glob('*.mcap')), task)
             start = start_of_round(round_index, continue_rounds, init_dir, runs)
             seed = args.train_seed + round_index if continue_rounds else args.train_seed
             started = time.perf_counter()
             config = load_train_config(args.preset, {**overrides, 'seed': seed})
-            result = train(config, runs / f'round{round_index}',
+            run_dir = runs / f'round{round_index}'
+            result = train(config, run_dir, resume=run_dir.exists(),
                            export_dir=models / f'round{round_index}', preset=args.preset,
                            progress_bar=not args.quiet, recorded=recorded, collect=False,
                            init_from=start)
             train_s = time.perf_counter() - started
             model = str(result.export_dir)
+            error = collected['rotation_error_deg']
             row = {
                 'round': round_index, 'bag_episodes': recorded.episodes.n_episodes,
-                'collect_success': f'{collected.success_rate:.3f}',
-                'collect_rotation_error_deg': f'{np.mean(errors):.1f}' if errors else '',
+                'collect_success': f'{collected["success"]:.3f}',
+                'collect_rotation_error_deg': '' if error is None else f'{error:.1f}',
                 'validation_success': '' if result.validation_success is None
                 else f'{result.validation_success:.3f}',
-                'collect_s': f'{collected.wall_time_s:.0f}', 'train_s': f'{train_s:.0f}',
+                'collect_s': f'{collected["wall_time_s"]:.0f}', 'train_s': f'{train_s:.0f}',
                 'started_from': SCRATCH if start is None else str(start / CHECKPOINT_FILE),
                 'model': model,
             }
