@@ -168,6 +168,10 @@ def test_eval_and_plot_commands(tmp_path: pathlib.Path, capsys: pytest.CaptureFi
     result = json.loads(out_json.read_text())
     assert list(result['malfunctions']) == ['none', 'b']
     assert out_md.read_text() in capsys.readouterr().out
+    # With its progress bar (the default): the same table, and the bar counted every trial.
+    assert magcla(['eval', str(model), '--trials', '3', '--malfunction', 'b']) == 0
+    captured = capsys.readouterr()
+    assert out_md.read_text() in captured.out and '6trial' in captured.err.replace(' ', '')
 
     runs = []
     for label, seed, values in (('magcla+sher', 0, [0.1, 0.5]), ('magcla+sher', 1, [0.2, 0.7]),

@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
             bar = tqdm(desc=str(model), unit='trial', file=sys.stderr, dynamic_ncols=True)
         try:
             results.append(evaluate_model(model, args.trials, args.malfunction, args.workers,
-                                          progress=bar.update if bar else None))
+                                          progress=bar.update if bar is not None else None))
         except (PolicyError, ValueError) as error:
             print(f'magcla eval: {error}', file=sys.stderr)
             return 2
