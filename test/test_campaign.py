@@ -350,9 +350,10 @@ def test_realtime_magcla_launch_respawns_each_killed_agent_which_rejoins(
         bounds = BOUNDS.setdefault('realtime', [])
         started_at = time.monotonic()
         first_tick = max(executed(listener, 'thumb'))
-        # In turn: the next agent dies once the launcher has started the previous one again
-        # (1 s after its death). Realtime staleness is a command's age at a step, whatever
-        # the other agents do, so the start-ups overlapping the next kills change little.
+        # In turn: the next agent dies once the previous one, started again by the launcher
+        # (1 s after its death), has rejoined. Not sooner: with up to five agents starting
+        # (torch imports) on the two cores, the simulator itself was starved and one STALE
+        # came 2.05 s after its kill (CI, 2026-12-13).
         kills = []
         for finger in FINGERS:
             count = len(pids[finger])
@@ -360,8 +361,8 @@ def test_realtime_magcla_launch_respawns_each_killed_agent_which_rejoins(
             bounds.append(kills[-1].bound)
             wait(lambda: len(pids[finger]) > count, 30, f'{finger} respawned')
             kills[-1].restarted()
+            kills[-1].check_rejoined(wait, same_tick=False)
         for kill in kills:
-            kill.check_rejoined(wait, same_tick=False)
             assert f'{kill.finger} exited with signal SIGKILL' in ''.join(lines)
         assert max(bounds) <= AGENT_TIMEOUT + STALE_MARGIN, report_bounds('realtime')
         # Real time went on through six deaths and restarts: at least half of the 25 steps
