@@ -1,4 +1,5 @@
 """ament_python package setup for magcla_ros."""
+import os
 from glob import glob
 
 from setuptools import find_packages, setup
@@ -14,6 +15,10 @@ setup(
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', glob('config/*.yaml')),
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
+        # The shipped policies (models/<name>/*): installed, agent_node and the launchers find
+        # them in share/magcla_ros/models (magcla_ros/core/shipped.py).
+        *[('share/' + package_name + '/' + folder, glob(folder + '/*'))
+          for folder in sorted(glob('models/*')) if os.path.isdir(folder)],
     ],
     install_requires=['setuptools'],
     zip_safe=True,
@@ -27,6 +32,7 @@ setup(
             'agent_node = magcla_ros.nodes.agent_node:main',
             'fault_node = magcla_ros.nodes.fault_node:main',
             'recorder_node = magcla_ros.nodes.recorder_node:main',
+            'camera_node = magcla_ros.nodes.camera_node:main',
             'magcla = magcla_ros.cli:main',
         ],
     },

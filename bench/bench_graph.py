@@ -15,6 +15,11 @@ graph's, 1 ms sleeps) records when
 the machine itself stalled; a late step or command whose window overlaps such a stall is
 counted as the machine's (``--no-probe`` to leave it out). ``--fifo-priority 0 50`` runs
 realtime once per value, side by side (50: sim and agents under SCHED_FIFO; needs root).
+
+``--camera off on`` runs every benchmark without and with ``camera_node`` (pictures of the hand
+on ``/hand/image``, ``magcla launch --camera``; graph.yaml's rate and size), side by side: the
+camera must not slow the simulator or the agents. With ``--record`` its pictures go into the
+bag as they do in ``magcla launch --camera``.
 """
 from __future__ import annotations
 
@@ -25,6 +30,7 @@ import json
 import math
 import os
 import pathlib
+import re
 import shlex
 import signal
 import subprocess
@@ -94,7 +100,7 @@ def run_graph(options: GraphOptions, scratch: pathlib.Path, verbose: bool) -> di
     results = scratch / f'results-{time.monotonic_ns()}.jsonl'
     options.results_path = str(results)
     specs, _ = graph_specs(options)
-    output = sys.stdout if verbose else io.StringIO()
+    output = _Tee() if verbose else io.StringIO()
     launcher = Launcher(specs, graph_environment(free_domain_id()), output=output)
     launcher.start()
     marks = []
@@ -121,7 +127,23 @@ def run_graph(options: GraphOptions, scratch: pathlib.Path, verbose: bool) -> di
         if not verbose:
             print(output.getvalue())
         raise SystemExit(f'the simulator exited with {code}')
+    camera = CAMERA_LINE.search(output.getvalue())
+    if camera:
+        summary['camera_images'] = int(camera.group(1))
+        summary['camera_ms_per_image'] = float(camera.group(2))
     return summary
+
+
+CAMERA_LINE = re.compile(r'camera_node: published (\d+) images, ([\d.]+) ms each')
+"""What camera_node prints when it stops."""
+
+
+class _Tee(io.StringIO):
+    """Keeps what is written and shows it too (``--verbose``)."""
+
+    def write(self, text: str) -> int:
+        sys.stdout.write(text)
+        return super().write(text)
 
 
 PROBE = pathlib.Path(__file__).with_name('stall_probe.py')
@@ -179,6 +201,13 @@ def attribute(summary: dict, stalls: list[tuple[float, float]], period: float) -
             'machine_stall_list': stepping}
 
 
+def print_camera(summary: dict) -> None:
+    """Say how many pictures the camera published and what each cost it (if it ran)."""
+    if 'camera_images' in summary:
+        print(f'  camera: {summary["camera_images"]} images on /hand/image, '
+              f'{summary["camera_ms_per_image"]:.1f} ms each to draw and encode')
+
+
 def main() -> int:
     """Run the benchmarks the arguments ask for and print their results."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
@@ -196,6 +225,8 @@ def main() -> int:
                         help='realtime runs, one per value (0: ordinary scheduling)')
     parser.add_argument('--probe', action=argparse.BooleanOptionalAction, default=True,
                         help='run bench/stall_probe.py beside each realtime run')
+    parser.add_argument('--camera', nargs='+', default=['off'], choices=('off', 'on'),
+                        help='without and/or with camera_node: every run once per value')
     parser.add_argument('--skip-lockstep', action='store_true')
     parser.add_argument('--skip-realtime', action='store_true')
     parser.add_argument('--verbose', action='store_true', help='show the nodes\' output')
@@ -207,42 +238,50 @@ def main() -> int:
         common = dict(model=model, record=args.record, bag_dir=str(scratch / 'bags'),
                       sim_overrides={'markers_every': args.markers_every,
                                      'late_threshold': args.late_threshold})
-        processes = 9 if args.record else 8
         report = {}
-        for inputs in ([] if args.skip_lockstep else args.agent_inputs):
+        lockstep = [(inputs, camera) for inputs in args.agent_inputs for camera in args.camera]
+        for inputs, camera in ([] if args.skip_lockstep else lockstep):
+            processes = 8 + args.record + (camera == 'on')
             summary = run_graph(GraphOptions(episodes=args.lockstep_episodes, mode='lockstep',
-                                             agent_overrides={'inputs': inputs}, **common),
+                                             agent_overrides={'inputs': inputs},
+                                             camera=camera == 'on', **common),
                                 scratch, args.verbose)
-            report[f'lockstep_{inputs}'] = summary
-            print(f'lockstep ({processes} processes, agents inputs:={inputs}): '
+            report[f'lockstep_{inputs}' + ('_camera' if camera == 'on' else '')] = summary
+            print(f'lockstep ({processes} processes, agents inputs:={inputs}, camera {camera}): '
                   f'{summary["steps"]} steps, {summary["steps_per_s"]:.1f} steps/s '
                   '(target >= 150)')
+            print_camera(summary)
             if 'cpu_ms_per_step' in summary:
                 print('  CPU ms per step: ' + ', '.join(
                     f'{name} {ms:.2f}' for name, ms in summary['cpu_ms_per_step'].items())
                     + f'; total {summary["cpu_ms_per_step_total"]:.2f} over '
                     f'{summary["wall_ms_per_step_profiled"]:.2f} ms of wall time')
-        for fifo in ([] if args.skip_realtime else args.fifo_priority):
+        realtime = [(fifo, camera) for fifo in args.fifo_priority for camera in args.camera]
+        for fifo, camera in ([] if args.skip_realtime else realtime):
+            processes = 8 + args.record + (camera == 'on')
             episodes = max(1, math.ceil(args.realtime_steps / 100))
-            probe_out = scratch / f'probe-{fifo}.json'
+            probe_out = scratch / f'probe-{fifo}-{camera}.json'
             probe = start_probe(probe_out, 1e3 * args.late_threshold) if args.probe else None
             try:
                 summary = run_graph(GraphOptions(
                     episodes=episodes, mode='realtime', fifo_priority=fifo,
-                    agent_overrides={'inputs': args.agent_inputs[-1]}, **common),
-                    scratch, args.verbose)
+                    agent_overrides={'inputs': args.agent_inputs[-1]}, camera=camera == 'on',
+                    **common), scratch, args.verbose)
             finally:
                 stalls = stop_probe(probe, probe_out) if probe is not None else None
             if stalls is not None:
                 summary['attribution'] = attribute(summary, stalls, 0.04)
-            report[f'realtime_fifo{fifo}' if fifo else 'realtime'] = summary
+            report[(f'realtime_fifo{fifo}' if fifo else 'realtime')
+                   + ('_camera' if camera == 'on' else '')] = summary
             print(f'realtime ({processes} processes, agents inputs:={args.agent_inputs[-1]}, '
-                  f'fifo priority {fifo or "off"}): {summary["steps"]} steps, step period '
-                  f'p50 {summary["period_ms_p50"]:.3f} ms, p99 {summary["period_ms_p99"]:.3f} '
+                  f'fifo priority {fifo or "off"}, camera {camera}): {summary["steps"]} steps, '
+                  f'step period p50 {summary["period_ms_p50"]:.3f} ms, p99 '
+                  f'{summary["period_ms_p99"]:.3f} '
                   f'ms, max {summary["period_ms_max"]:.3f} ms; {summary["late_steps"]} late '
                   f'steps (> {summary["late_threshold_ms"]:.1f} ms after the deadline), '
                   f'{summary["late_commands"]} steps with a late command; '
                   f'agent timeouts {sum(summary["timeouts"].values())}')
+            print_camera(summary)
             if stalls is not None:
                 a = summary['attribution']
                 c = a['late_steps_by_cause']

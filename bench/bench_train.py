@@ -8,6 +8,14 @@ and the epoch profile (where the time went). Ratios are taken between rows of th
 
     .venv/bin/python bench/bench_train.py --epochs 2                      # default rows
     .venv/bin/python bench/bench_train.py --epochs 2 --rows 'magcla sher bf16 overlap'
+
+``--side-by-side ROW ...`` also runs each of those rows as ``--copies`` (2) processes at the
+same time, the way ``tools/reproduce.py --parallel 2`` runs the campaign, and prints the
+aggregate throughput (epochs per hour over all copies) against each row run alone:
+
+    .venv/bin/python bench/bench_train.py --epochs 2 \
+        --rows 'magcla sher bf16 sequential 2 threads' \
+        --side-by-side 'magcla sher bf16 sequential'
 """
 from __future__ import annotations
 
@@ -61,6 +69,30 @@ def run_one(preset: str, overrides: dict[str, object], epochs: int) -> dict[str,
             'peak_rss_mb': peak_rss_mb()}
 
 
+def run_children(name: str, epochs: int, copies: int) -> list[dict[str, object] | None]:
+    """Run ``copies`` children of row ``name`` at the same time; their figures (None: failed)."""
+    children = [subprocess.Popen([sys.executable, __file__, '--one', name, '--epochs',
+                                  str(epochs)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 text=True) for _ in range(copies)]
+    rows: list[dict[str, object] | None] = []
+    for child in children:
+        stdout, stderr = child.communicate()
+        if child.returncode != 0:
+            print(f'{name}: failed\n{stderr[-2000:]}')
+            rows.append(None)
+        else:
+            rows.append(json.loads(stdout.strip().splitlines()[-1]))
+    return rows
+
+
+def run_side_by_side(name: str, epochs: int, copies: int) -> list[float] | None:
+    """Seconds per epoch (without validation) of each of ``copies`` runs at once."""
+    rows = run_children(name, epochs, copies)
+    if any(row is None for row in rows):
+        return None
+    return [(row['wall_s'] - row['timings'].get('validation', 0.0)) / epochs for row in rows]
+
+
 def main() -> None:
     """Run every row in a child process and print the table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -70,6 +102,10 @@ def main() -> None:
                         help='rounds over the rows (interleaved); the best round is kept')
     parser.add_argument('--one', help=argparse.SUPPRESS)
     parser.add_argument('--json', help='write every row as JSON to this file')
+    parser.add_argument('--side-by-side', nargs='+', default=[], choices=list(ROWS),
+                        metavar='ROW', help='rows also run as --copies processes at once')
+    parser.add_argument('--copies', type=int, default=2,
+                        help='processes at once for --side-by-side (default 2)')
     args = parser.parse_args()
     if args.one:
         preset, overrides = ROWS[args.one]
@@ -83,12 +119,9 @@ def main() -> None:
           f'{os.cpu_count()} CPUs; {args.epochs} epochs per row\n')
     results: dict[str, dict[str, object]] = {}
     for name in [name for _ in range(args.repeats) for name in args.rows]:
-        out = subprocess.run([sys.executable, __file__, '--one', name, '--epochs',
-                              str(args.epochs)], capture_output=True, text=True, check=False)
-        if out.returncode != 0:
-            print(f'{name}: failed\n{out.stderr[-2000:]}')
+        row = run_children(name, args.epochs, 1)[0]
+        if row is None:
             continue
-        row = json.loads(out.stdout.strip().splitlines()[-1])
         timings = row['timings']
         validation = timings.get('validation', 0.0)
         per_epoch = (row['wall_s'] - validation) / args.epochs
@@ -106,6 +139,17 @@ def main() -> None:
     for name, row in results.items():
         print(f'  {name:40} {row["per_epoch_s"]:6.1f} s/epoch  400 epochs ~ '
               f'{row["full_schedule_h"]:.2f} h')
+    together = {name: run_side_by_side(name, args.epochs, args.copies)
+                for name in args.side_by_side}
+    for name, per_epoch in together.items():
+        if per_epoch is None:
+            continue
+        print(f'  {name + f" x{args.copies} side by side":40} '
+              + ' '.join(f'{s:6.1f}' for s in per_epoch) + ' s/epoch  '
+              f'{sum(3600 / s for s in per_epoch):6.1f} epochs/h together')
+        for alone, row in results.items():
+            print(f'      throughput / {alone} alone ({3600 / row["per_epoch_s"]:.1f} epochs/h):'
+                  f' {sum(row["per_epoch_s"] / s for s in per_epoch):.2f}x')
     load = os.getloadavg()
     print(f'\nload after: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}')
     if 'magcla sher fp32 sequential' in results:

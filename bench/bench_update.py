@@ -24,8 +24,9 @@ import torch
 
 from magcla_ros.core.hand import build_partition, load_yaml
 from magcla_ros.core.layout import ObservationLayout
-from magcla_ros.core.learner import cpu_has_amx, MultiAgentDDPG
+from magcla_ros.core.learner import MultiAgentDDPG
 from magcla_ros.core.replay import EpisodeBatch, EpisodeReplayBuffer, HindsightSampler
+from magcla_ros.core.torch_settings import cpu_has_amx
 from magcla_ros.core.train_config import TrainConfig
 
 HAND_ACTUATORS = ('A_WRJ1', 'A_WRJ0', 'A_FFJ3', 'A_FFJ2', 'A_FFJ1', 'A_MFJ3', 'A_MFJ2',

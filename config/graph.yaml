@@ -10,7 +10,8 @@ sim_node:
     seed: 2147483648        # episode i uses seed + i; 2**31 is the evaluator's test set
     episodes: 0             # 0: run until stopped
     agent_timeout: 0.5      # s: lockstep wait per step / realtime command age
-    startup_timeout: 60.0   # s: the first step waits this long for every agent
+    startup_timeout: 60.0   # s: the first step waits at most this long for every agent
+                            # (sim_node's own default, 0: until all came, for nodes by hand)
     wait_for_faults: true   # lockstep: start once fault_node's latched state is in
     period: 0.04            # s: realtime step period (the task's control step)
     late_threshold: 0.005   # s: realtime, a step starting later than this is late
@@ -38,10 +39,22 @@ recorder_node:
     flush_period: 1.0       # s: a killed recorder loses at most this much
     discover_period: 1.0    # s: how often new topics are looked for
 
+camera_node:                # only with `magcla launch --camera` (frames: render.yaml's camera)
+  ros__parameters:
+    rate: 5.0               # Hz: pictures on /hand/image (the newest step; each step once)
+    width: 320
+    height: 320
+    format: jpeg            # jpeg | png (sensor_msgs/CompressedImage)
+    jpeg_quality: 80
+    caption: true           # step, rotation error, success, disabled fingers
+    niceness: 10            # lower CPU priority than the step path (sim, agents)
+    render_threads: 1       # Mesa llvmpipe threads (LP_NUM_THREADS)
+
 # Settings of `magcla launch` itself (a section like the others, so the file stays a valid
 # parameter file; no node is called 'launch').
 launch:
   ros__parameters:
-    stop_timeout: 5.0       # s between SIGINT, SIGTERM and SIGKILL when stopping
+    stop_timeout: 5.0       # s between SIGTERM and SIGKILL when stopping
     fifo_priority: 0        # 1-99: sim and agents under SCHED_FIFO (needs root); 0: off
-    model: models/block-magcla-sher   # the shipped MAGCLA+SHER block policy
+    model: models/block-magcla-sher   # the shipped MAGCLA+SHER block policy, also agent_node's
+                                      # default (from here, else the checkout or share/)

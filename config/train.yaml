@@ -27,11 +27,14 @@ defaults:
   action_l2: 1.0
   replay_k: 4
   random_eps: 0.3
+  random_scope: joint   # joint: one draw replaces the whole action (baselines); agent: per agent
   noise_eps: 0.2
   clip_obs: 200.0
   norm_clip: 5.0
   norm_eps: 0.01
   grad_clip: null
+  train_faults: 0.0     # fault-aware training: P(an episode has one agent held open), 0 = off
+  train_fault_agents: fingers # fingers (all but the wrist) | all | a list such as thumb,index
   overlap_collection: false # true: collect the next cycle on a second thread during updates
   precision: auto       # fp32 | bf16 | auto (bf16 with AMX or a bf16 GPU)
   device: cpu

@@ -1,9 +1,13 @@
-"""ros2 launch magcla_ros magcla.launch.py model:=/path/to/models/x [episodes:=20] ...
+"""ros2 launch magcla_ros magcla.launch.py [model:=/path/to/models/x] [episodes:=20] ...
 
 The same graph as ``magcla launch`` on a ROS 2 Jazzy install: sim_node, one agent_node per
-agent of the model (named agent_<finger>), fault_node and (record:=true) recorder_node, with
-the parameters of ``share/magcla_ros/config/graph.yaml`` and the launch arguments on top.
-The simulator's exit (after ``episodes``) shuts the whole launch down.
+agent of the model (named agent_<finger>), fault_node, (record:=true) recorder_node and
+(camera:=true) camera_node, with the parameters of ``share/magcla_ros/config/graph.yaml`` and
+the launch arguments on top.
+The simulator's exit (after ``episodes``) shuts the whole launch down. Without ``model:=`` it
+runs the shipped policy (graph.yaml ``launch.model``), found as ``agent_node`` and ``magcla``
+find it: from the current folder, else in the package (the checkout or
+``share/magcla_ros/models``; ``magcla_ros.core.shipped``).
 """
 import json
 import os
@@ -17,10 +21,12 @@ from launch.event_handlers import OnProcessExit
 from launch.events import Shutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
+from magcla_ros.core.shipped import default_model, find_model
 
 PACKAGE = 'magcla_ros'
 ARGUMENTS = {
-    'model': ('', 'exported model folder (required; its manifest names the agents and task)'),
+    'model': ('', 'exported model folder (its manifest names the agents and task); default: '
+              'the shipped policy'),
     'episodes': ('0', 'episodes to run, then shut down (0: run until stopped)'),
     'mode': ('lockstep', 'lockstep or realtime'),
     'record': ('true', 'record every topic to an MCAP bag'),
@@ -28,6 +34,7 @@ ARGUMENTS = {
     'faults': ('none', 'fingers disabled from the start'),
     'fault_schedule': ('', "e.g. '30:thumb' (from step 30 of every episode)"),
     'noise': ('0.0', 'exploration noise of the agents'),
+    'camera': ('false', 'also run camera_node: pictures of the hand on /hand/image'),
     'fifo_priority': ('', 'sim and agents under SCHED_FIFO at this priority, via chrt (needs '
                       'CAP_SYS_NICE); default graph.yaml launch.fifo_priority, 0 = off'),
 }
@@ -39,9 +46,8 @@ def _section(config: dict, node: str) -> dict:
 
 def _nodes(context, *args, **kwargs):
     value = {name: LaunchConfiguration(name).perform(context) for name in ARGUMENTS}
-    if not value['model']:
-        raise RuntimeError('model:=<exported model folder> is required')
-    with open(os.path.join(value['model'], 'manifest.json')) as stream:
+    model = str(find_model(value['model']) if value['model'] else default_model())
+    with open(os.path.join(model, 'manifest.json')) as stream:
         manifest = json.load(stream)
     config_path = os.path.join(get_package_share_directory(PACKAGE), 'config', 'graph.yaml')
     with open(config_path) as stream:
@@ -55,7 +61,7 @@ def _nodes(context, *args, **kwargs):
            'episodes': int(value['episodes']), 'mode': value['mode']}
     fault = {**_section(config, 'fault_node'), 'task': task, 'faults': value['faults'],
              'schedule': value['fault_schedule']}
-    agent = {**_section(config, 'agent_node'), 'model': value['model'],
+    agent = {**_section(config, 'agent_node'), 'model': model,
              'noise': float(value['noise'])}
     recorder = {**_section(config, 'recorder_node'), 'task': task, 'agents': ','.join(agents),
                 'bag_dir': value['bag_dir']}
@@ -75,6 +81,10 @@ def _nodes(context, *args, **kwargs):
                             parameters=[{**agent, 'finger': finger, 'task': task,
                                          'seed': base_seed + index}],
                             output='screen', prefix=prefix))
+    if value['camera'].lower() in ('true', '1', 'yes'):
+        actions.append(Node(package=PACKAGE, executable='camera_node', name='camera_node',
+                            parameters=[{**_section(config, 'camera_node'), 'task': task}],
+                            output='screen'))
     if value['record'].lower() in ('true', '1', 'yes'):
         actions.append(Node(package=PACKAGE, executable='recorder_node', name='recorder_node',
                             parameters=[recorder], output='screen'))

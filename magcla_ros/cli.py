@@ -23,6 +23,7 @@ COMMANDS: dict[str, str] = {
     'collect': 'collect',
     'loop': 'loop',
     'bag': 'bag',
+    'render': 'render',
 }
 
 

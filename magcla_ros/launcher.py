@@ -2,13 +2,23 @@
 
 This is what ``ros2 launch`` does for us on a ROS install, for this machine where there is no
 ``launch`` package: each node runs as its own process (``python -m magcla_ros.nodes.<node>``)
-in its own session, so a Ctrl-C in the terminal reaches only the launcher, which then stops
-the children in order: SIGINT, and after ``stop_timeout`` SIGTERM, then SIGKILL. Every output
-line of a child is printed with its name (``[sim] ...``, ``[thumb] ...``); exit codes are
-reported at the end. No rclpy here: the launcher is not a node.
+in the supervisor's process group (a Ctrl-C in the terminal reaches every node, as with
+``ros2 launch``), and the supervisor stops them all: SIGTERM, and after ``stop_timeout``
+SIGKILL. Every output line of a child is printed with its name (``[sim] ...``,
+``[thumb] ...``); exit codes are reported at the end. No rclpy here: the launcher is not a
+node.
+
+Children die with their supervisor, however it dies (``kill -9`` included): each one starts
+through :data:`CHILD_PRELUDE`, which arms ``PR_SET_PDEATHSIG`` (``ProcessSpec.death_signal``:
+SIGKILL, or SIGTERM for the recorder, whose clean stop still writes its bag's footer) before it
+execs the node. A node started by hand
+(``ros2 run``, ``sim_node`` from a shell) has none of this. The supervisor itself takes
+SIGINT, SIGTERM and SIGHUP with its own handlers (:func:`stop_signals`), whatever it inherited:
+a background job of a non-interactive shell starts with SIGINT ignored.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import signal
@@ -17,7 +27,7 @@ import subprocess
 import sys
 import threading
 import time
-from typing import IO, Mapping, Sequence
+from typing import IO, Iterator, Mapping, Sequence
 
 # Fast DDS ports (RTPS spec defaults): participant p of domain d listens on unicast UDP port
 # 7400 + 250 d + 10 + 2 p for discovery.
@@ -27,6 +37,34 @@ DDS_UNICAST_OFFSET = 10
 MAX_DOMAIN_ID = 101  # the largest id that Fast DDS' default port mapping allows on Linux
 PROBED_PARTICIPANTS = 32
 """Participant indices probed: a graph that lost its first participant still holds others."""
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""What stops a supervisor (and, through it, its graph)."""
+CHILD_PRELUDE = """
+import ctypes, os, signal, sys
+PR_SET_PDEATHSIG = 1
+libc = ctypes.CDLL(None, use_errno=True)
+if libc.prctl(PR_SET_PDEATHSIG, int(sys.argv[2]), 0, 0, 0) != 0:
+    sys.exit('prctl(PR_SET_PDEATHSIG): ' + os.strerror(ctypes.get_errno()))
+if os.getppid() != int(sys.argv[1]):
+    sys.exit(0)  # the supervisor died before the signal was armed
+signal.signal(signal.SIGINT, signal.SIG_IGN)  # rclpy's handler still stops the node
+signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not what the supervisor inherited
+signal.signal(signal.SIGHUP, signal.SIG_IGN)  # a hang-up is the supervisor's to handle
+os.execv(sys.argv[3], sys.argv[3:])
+"""
+"""What a child runs first: ``python -S -c CHILD_PRELUDE <supervisor pid> <signal> argv``.
+
+The kernel sends the signal to the child when the thread that started it ends (the supervisor's
+main thread: every child is started from there), so a child must be started from a thread that
+lives as long as the supervisor. The parent check closes the race of a supervisor dying
+between fork and prctl. SIGHUP is ignored: a closed terminal hangs up the whole process group,
+and the nodes, which do not handle it, would die on the spot (the recorder without its bag's
+footer); the supervisor takes it and stops them cleanly. SIGINT is ignored by Python: rclpy's
+own handler still takes it as a stop (a Ctrl-C, which reaches the whole group, stops every
+node at once), but no KeyboardInterrupt then lands in the middle of a node's shutdown (it had
+cut the recorder's footer short after a Ctrl-C). ``-S``: no site packages to import for these
+few lines.
+"""
 
 
 def domain_is_free(domain_id: int) -> bool:
@@ -95,12 +133,16 @@ class ProcessSpec:
     ``fifo_priority`` > 0 runs the child under SCHED_FIFO at that priority (what
     ``chrt -f <priority> ros2 run ...`` does on a ROS install): a process with work on the
     step's path then runs before every ordinary one that wants the same CPU.
+    ``death_signal`` is what the kernel sends the child when the supervisor dies: SIGKILL for
+    nodes with nothing to save (a clean rclpy shutdown took up to 3 s on loaded cores), SIGTERM
+    for one that must finish a file (the recorder's bag footer).
     """
 
     name: str
     argv: list[str]
     respawn: bool = False
     fifo_priority: int = 0
+    death_signal: int = signal.SIGKILL
 
 
 class SchedulingError(RuntimeError):
@@ -163,8 +205,8 @@ class Launcher:
 
     def _spawn(self, spec: ProcessSpec, restarts: int = 0) -> Child:
         process = subprocess.Popen(
-            spec.argv, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL, text=True, bufsize=1, start_new_session=True)
+            supervised_argv(spec.argv, spec.death_signal), env=self.env, stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True, bufsize=1)
         if spec.fifo_priority > 0:
             try:
                 set_fifo_priority(process.pid, spec.fifo_priority)
@@ -220,15 +262,26 @@ class Launcher:
         return self.exit_codes[name]
 
     def stop(self) -> dict[str, int | None]:
-        """Stop every running child: SIGINT, then SIGTERM, then SIGKILL; all exit codes."""
+        """Stop every running child: SIGTERM, then SIGKILL; all exit codes.
+
+        SIGTERM, not SIGINT: the children ignore SIGINT until rclpy takes it over
+        (:data:`CHILD_PRELUDE`), so a node still starting would not stop on it.
+        """
+        _STOPS_RUNNING.append(self)
+        try:
+            return self._stop()
+        finally:
+            _STOPS_RUNNING.remove(self)
+
+    def _stop(self) -> dict[str, int | None]:
         self._stopping = True
         running = [c for c in self.children.values() if c.process.poll() is None]
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        for sig in (signal.SIGTERM, signal.SIGKILL):
             running = [c for c in running if c.process.poll() is None]
             if not running:
                 break
             for child in running:
-                if sig != signal.SIGINT:
+                if sig != signal.SIGTERM:
                     self.say('launch', f'{child.spec.name} did not stop; sending {sig.name}')
                 try:
                     child.process.send_signal(sig)
@@ -242,6 +295,60 @@ class Launcher:
         for name, child in self.children.items():
             self.exit_codes.setdefault(name, child.process.poll())
         return dict(self.exit_codes)
+
+
+def supervised_argv(argv: Sequence[str], death_signal: int = signal.SIGTERM) -> list[str]:
+    """``argv`` run through :data:`CHILD_PRELUDE`: it gets ``death_signal`` when this dies.
+
+    ``argv[0]`` must be a path (it is exec'd as is, without a PATH search).
+    """
+    return [sys.executable, '-S', '-c', CHILD_PRELUDE, str(os.getpid()), str(int(death_signal)),
+            *argv]
+
+
+_STOPS_RUNNING: list[object] = []
+"""Launchers inside stop() (main thread only): a stop signal then must not cut it short."""
+
+
+class StopRequested(KeyboardInterrupt):
+    """A stop signal arrived (SIGINT, SIGTERM or SIGHUP): ``signum`` says which."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+    @property
+    def exit_code(self) -> int:
+        """The shell's code for death by this signal: 128 + its number (130 for SIGINT)."""
+        return 128 + self.signum
+
+
+@contextlib.contextmanager
+def stop_signals() -> Iterator[list[int]]:
+    """Take SIGINT, SIGTERM and SIGHUP with our own handler for the block, whatever we inherited.
+
+    The first raises :class:`StopRequested` (a KeyboardInterrupt) in the main thread, so the
+    block's ``finally`` stops the graph; later ones, and any that comes while a
+    :meth:`Launcher.stop` runs, are only noted in the yielded list (the stop goes on to its
+    end). Previous handlers come back at the end. Outside the main thread (where Python cannot
+    set handlers) nothing changes.
+    """
+    received: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        received.append(signum)
+        if len(received) == 1 and not _STOPS_RUNNING:
+            raise StopRequested(signum)
+
+    previous = {number: signal.signal(number, handler) for number in STOP_SIGNALS}
+    try:
+        yield received
+    finally:
+        for number, action in previous.items():
+            signal.signal(number, action)
 
 
 def describe_exit(code: int | None) -> str:

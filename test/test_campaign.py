@@ -174,139 +174,6 @@ def report_bounds(mode: str) -> str:
     return text
 
 
-# ---------------------------------------------------------------- lockstep graph
-
-@pytest.fixture(scope='module')
-def lockstep(tmp_path_factory: pytest.TempPathFactory, model: pathlib.Path
-             ) -> Iterator[tuple[Graph, TimedListener]]:
-    """One lockstep graph (no recorder) for the agent and fault node campaigns."""
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-
-    from magcla_ros.nodes import topics
-
-    running = Graph(GraphOptions(model=str(model), episodes=0, record=False,
-                                 agent_timeout=AGENT_TIMEOUT), tmp_path_factory.mktemp('lock'))
-    running.launcher.start()
-    listener = start_listening(running.domain)
-    listener.listen(DiagnosticArray, topics.EPISODE_STATUS, topics.STEP_QOS)
-    listener.listen(DiagnosticStatus, topics.FAULT_STATE, topics.LATCHED_QOS)
-    try:
-        yield running, listener
-    finally:
-        listener.close()
-        running.launcher.stop()
-        assert all(c.process.poll() is not None for c in running.launcher.children.values())
-
-
-@pytest.mark.slow
-def test_lockstep_each_agent_killed_in_turn_is_held_open_reported_and_rejoins(
-        lockstep: tuple[Graph, TimedListener]) -> None:
-    running, listener = lockstep
-    running.wait_until(lambda: len(executed(listener, 'thumb')) > 50, 120, 'stepping')
-    sim = running.pid('sim')
-    bounds = BOUNDS.setdefault('lockstep', [])
-    # In turn: each agent is killed once the previous one is STALE (no process starting
-    # meanwhile, so the bounds are not stretched by start-ups), until the hand has no agent
-    # left; then all six are started again together (a start takes seconds here).
-    kills = []
-    for finger in FINGERS:
-        kills.append(Kill(listener, finger, running.pid(finger), running.wait_until))
-        bounds.append(kills[-1].bound)
-    for kill in kills:
-        child = running.launcher.children[kill.finger]
-        running.wait_until(lambda: child.process.poll() is not None, 10, 'the kill')
-        running.launcher.restart(kill.finger)
-        kill.restarted()
-    for kill in kills:
-        kill.check_rejoined(running.wait_until, same_tick=True)
-    assert max(bounds) <= AGENT_TIMEOUT + STALE_MARGIN, report_bounds('lockstep')
-    assert running.pid('sim') == sim and running.launcher.children['sim'].process.poll() is None
-    assert running.text().count(' is back') >= len(FINGERS)
-    report_bounds('lockstep')
-
-
-def status_faults(listener: TimedListener, after: float) -> list[tuple[int, str]]:
-    """(tick, faults applied) of every ``/episode/status`` arrived after ``after``."""
-    from magcla_ros.nodes import conversions, topics
-
-    out = []
-    for arrived, message in listener.got(topics.EPISODE_STATUS):
-        if arrived > after:
-            values = conversions.episode_status_values(message)
-            out.append((int(values['tick']), str(values['faults'])))
-    return out
-
-
-@pytest.mark.slow
-def test_killed_fault_node_keeps_the_last_set_and_bad_requests_change_nothing(
-        lockstep: tuple[Graph, TimedListener]) -> None:
-    from diagnostic_msgs.msg import DiagnosticStatus
-    from std_msgs.msg import String
-
-    from magcla_ros.nodes import topics
-
-    running, listener = lockstep
-    requests = listener.node.create_publisher(String, topics.FAULT_INPUT,
-                                              topics.FAULT_INPUT_QOS)
-    running.wait_until(lambda: requests.get_subscription_count() > 0, 30, 'fault_node')
-
-    def applied(faults: str, after: float, steps: int = 1) -> Callable[[], bool]:
-        return lambda: sum(f == faults for _, f in status_faults(listener, after)) >= steps
-
-    asked = time.monotonic()
-    requests.publish(String(data='ring'))
-    running.wait_until(applied('ring', asked), 30, 'ring disabled')
-
-    # kill -9: the simulator goes on with the last set; a request meanwhile reaches nobody.
-    killed_at = time.monotonic()
-    os.kill(running.pid('fault'), signal.SIGKILL)
-    running.wait_until(lambda: running.launcher.children['fault'].process.poll() is not None,
-                       10, 'the fault node to die')
-    requests.publish(String(data='thumb'))
-    running.wait_until(lambda: len(status_faults(listener, killed_at)) >= 100, 60,
-                       'steps without a fault node')
-    assert {f for _, f in status_faults(listener, killed_at)} == {'ring'}
-
-    # Restarted, it publishes its latched state again: its parameters' set ('none'; the
-    # runtime request was not persisted), which the simulator applies, and which a
-    # subscriber that joins later gets at once (transient local).
-    restarted_at = time.monotonic()
-    running.launcher.restart('fault')
-    running.wait_until(applied('none', restarted_at, 10), 60, 'the restarted fault node')
-    late: list[Any] = []
-    listener.node.create_subscription(DiagnosticStatus, topics.FAULT_STATE, late.append,
-                                      topics.LATCHED_QOS)
-    running.wait_until(lambda: bool(late), 10, 'the latched state for a late subscriber')
-    assert late[-1].message == 'none'
-    assert {kv.key: kv.value for kv in late[-1].values}['requested'] == 'none'
-
-    # Bad requests: refused with one short line each, nothing changes.
-    sent_bad = time.monotonic()
-    for text in ('', ' , ,', 'pinky', 'thumb,pinky', 'x' * 1_000_000):
-        requests.publish(String(data=text))
-    running.wait_until(lambda: '1000000 characters' in running.text(), 30, 'the refusals')
-    for text in ("ignored /fault ''", "ignored /fault ' , ,'", "ignored /fault 'pinky'",
-                 "ignored /fault 'thumb,pinky'", 'empty request'):
-        assert text in running.text()
-    assert max(len(line) for line in running.text().splitlines()) < 1000
-    assert {f for _, f in status_faults(listener, sent_bad)} == {'none'}
-
-    # Rapid toggling (200 requests as fast as they go out) ends on the last one; a duplicate
-    # names one finger once.
-    toggled = time.monotonic()
-    for i in range(200):
-        requests.publish(String(data='index' if i % 2 else 'none'))
-    requests.publish(String(data='middle,middle'))
-    running.wait_until(applied('middle', toggled, 20), 30, 'the last request')
-    states = [m for arrived, m in listener.got(topics.FAULT_STATE) if arrived > toggled]
-    assert states[-1].message == 'middle'
-    requests.publish(String(data='none'))
-    cleared = time.monotonic()
-    running.wait_until(applied('none', cleared, 5), 30, 'faults cleared')
-    assert all(running.launcher.children[n].process.poll() is None
-               for n in ('sim', 'fault', *FINGERS))
-
-
 # ---------------------------------------------------------------- realtime, magcla launch
 
 STARTED = re.compile(r'^\[launch\]\s+started (\w+) \(pid (\d+)\)')
@@ -581,3 +448,139 @@ def test_a_stopped_recorder_holds_the_lockstep_graph_and_its_bag_loses_no_step(
     assert len(bags) == 1
     report = read_bag(bags[0])
     assert len(report.episodes) == episodes and report.skipped == [], report.text()
+
+
+# ---------------------------------------------------------------- lockstep graph
+# Last in the module: its graph runs until the module's end (a module fixture), and before
+# the realtime test it competed with that test's simulator for the cores (one STALE came
+# 2.37 s after its kill with it running, 2026-12-15; 0.52 s at most without).
+
+@pytest.fixture(scope='module')
+def lockstep(tmp_path_factory: pytest.TempPathFactory, model: pathlib.Path
+             ) -> Iterator[tuple[Graph, TimedListener]]:
+    """One lockstep graph (no recorder) for the agent and fault node campaigns."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+
+    from magcla_ros.nodes import topics
+
+    running = Graph(GraphOptions(model=str(model), episodes=0, record=False,
+                                 agent_timeout=AGENT_TIMEOUT), tmp_path_factory.mktemp('lock'))
+    running.launcher.start()
+    listener = start_listening(running.domain)
+    listener.listen(DiagnosticArray, topics.EPISODE_STATUS, topics.STEP_QOS)
+    listener.listen(DiagnosticStatus, topics.FAULT_STATE, topics.LATCHED_QOS)
+    try:
+        yield running, listener
+    finally:
+        listener.close()
+        running.launcher.stop()
+        assert all(c.process.poll() is not None for c in running.launcher.children.values())
+
+
+@pytest.mark.slow
+def test_lockstep_each_agent_killed_in_turn_is_held_open_reported_and_rejoins(
+        lockstep: tuple[Graph, TimedListener]) -> None:
+    running, listener = lockstep
+    running.wait_until(lambda: len(executed(listener, 'thumb')) > 50, 120, 'stepping')
+    sim = running.pid('sim')
+    bounds = BOUNDS.setdefault('lockstep', [])
+    # In turn: each agent is killed once the previous one is STALE (no process starting
+    # meanwhile, so the bounds are not stretched by start-ups), until the hand has no agent
+    # left; then all six are started again together (a start takes seconds here).
+    kills = []
+    for finger in FINGERS:
+        kills.append(Kill(listener, finger, running.pid(finger), running.wait_until))
+        bounds.append(kills[-1].bound)
+    for kill in kills:
+        child = running.launcher.children[kill.finger]
+        running.wait_until(lambda: child.process.poll() is not None, 10, 'the kill')
+        running.launcher.restart(kill.finger)
+        kill.restarted()
+    for kill in kills:
+        kill.check_rejoined(running.wait_until, same_tick=True)
+    assert max(bounds) <= AGENT_TIMEOUT + STALE_MARGIN, report_bounds('lockstep')
+    assert running.pid('sim') == sim and running.launcher.children['sim'].process.poll() is None
+    assert running.text().count(' is back') >= len(FINGERS)
+    report_bounds('lockstep')
+
+
+def status_faults(listener: TimedListener, after: float) -> list[tuple[int, str]]:
+    """(tick, faults applied) of every ``/episode/status`` arrived after ``after``."""
+    from magcla_ros.nodes import conversions, topics
+
+    out = []
+    for arrived, message in listener.got(topics.EPISODE_STATUS):
+        if arrived > after:
+            values = conversions.episode_status_values(message)
+            out.append((int(values['tick']), str(values['faults'])))
+    return out
+
+
+@pytest.mark.slow
+def test_killed_fault_node_keeps_the_last_set_and_bad_requests_change_nothing(
+        lockstep: tuple[Graph, TimedListener]) -> None:
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from std_msgs.msg import String
+
+    from magcla_ros.nodes import topics
+
+    running, listener = lockstep
+    requests = listener.node.create_publisher(String, topics.FAULT_INPUT,
+                                              topics.FAULT_INPUT_QOS)
+    running.wait_until(lambda: requests.get_subscription_count() > 0, 30, 'fault_node')
+
+    def applied(faults: str, after: float, steps: int = 1) -> Callable[[], bool]:
+        return lambda: sum(f == faults for _, f in status_faults(listener, after)) >= steps
+
+    asked = time.monotonic()
+    requests.publish(String(data='ring'))
+    running.wait_until(applied('ring', asked), 30, 'ring disabled')
+
+    # kill -9: the simulator goes on with the last set; a request meanwhile reaches nobody.
+    killed_at = time.monotonic()
+    os.kill(running.pid('fault'), signal.SIGKILL)
+    running.wait_until(lambda: running.launcher.children['fault'].process.poll() is not None,
+                       10, 'the fault node to die')
+    requests.publish(String(data='thumb'))
+    running.wait_until(lambda: len(status_faults(listener, killed_at)) >= 100, 60,
+                       'steps without a fault node')
+    assert {f for _, f in status_faults(listener, killed_at)} == {'ring'}
+
+    # Restarted, it publishes its latched state again: its parameters' set ('none'; the
+    # runtime request was not persisted), which the simulator applies, and which a
+    # subscriber that joins later gets at once (transient local).
+    restarted_at = time.monotonic()
+    running.launcher.restart('fault')
+    running.wait_until(applied('none', restarted_at, 10), 60, 'the restarted fault node')
+    late: list[Any] = []
+    listener.node.create_subscription(DiagnosticStatus, topics.FAULT_STATE, late.append,
+                                      topics.LATCHED_QOS)
+    running.wait_until(lambda: bool(late), 10, 'the latched state for a late subscriber')
+    assert late[-1].message == 'none'
+    assert {kv.key: kv.value for kv in late[-1].values}['requested'] == 'none'
+
+    # Bad requests: refused with one short line each, nothing changes.
+    sent_bad = time.monotonic()
+    for text in ('', ' , ,', 'pinky', 'thumb,pinky', 'x' * 1_000_000):
+        requests.publish(String(data=text))
+    running.wait_until(lambda: '1000000 characters' in running.text(), 30, 'the refusals')
+    for text in ("ignored /fault ''", "ignored /fault ' , ,'", "ignored /fault 'pinky'",
+                 "ignored /fault 'thumb,pinky'", 'empty request'):
+        assert text in running.text()
+    assert max(len(line) for line in running.text().splitlines()) < 1000
+    assert {f for _, f in status_faults(listener, sent_bad)} == {'none'}
+
+    # Rapid toggling (200 requests as fast as they go out) ends on the last one; a duplicate
+    # names one finger once.
+    toggled = time.monotonic()
+    for i in range(200):
+        requests.publish(String(data='index' if i % 2 else 'none'))
+    requests.publish(String(data='middle,middle'))
+    running.wait_until(applied('middle', toggled, 20), 30, 'the last request')
+    states = [m for arrived, m in listener.got(topics.FAULT_STATE) if arrived > toggled]
+    assert states[-1].message == 'middle'
+    requests.publish(String(data='none'))
+    cleared = time.monotonic()
+    running.wait_until(applied('none', cleared, 5), 30, 'faults cleared')
+    assert all(running.launcher.children[n].process.poll() is None
+               for n in ('sim', 'fault', *FINGERS))

@@ -10,9 +10,10 @@ ROS_MODULES = ('rclpy', 'std_msgs', 'sensor_msgs', 'geometry_msgs', 'nav_msgs',
 
 
 def test_core_modules_import_without_any_ros_module() -> None:
-    modules = sorted(f'magcla_ros.core.{p.stem}' for p in CORE.glob('*.py')
-                     if p.stem != '__init__')
-    assert 'magcla_ros.core.hand' in modules
+    # Subpackages too (core/training/).
+    modules = sorted('.'.join(('magcla_ros', 'core', *p.relative_to(CORE).with_suffix('').parts))
+                     for p in CORE.rglob('*.py') if p.stem != '__init__')
+    assert {'magcla_ros.core.hand', 'magcla_ros.core.training.loop'} <= set(modules)
     # A fresh interpreter, so modules other tests imported cannot hide an import.
     code = (
         'import importlib, sys\n'
@@ -27,6 +28,6 @@ def test_core_modules_import_without_any_ros_module() -> None:
 
 
 def test_no_core_source_mentions_rclpy() -> None:
-    offenders = [p.name for p in CORE.glob('*.py')
+    offenders = [p.name for p in CORE.rglob('*.py')
                  if 'import rclpy' in p.read_text() or 'from rclpy' in p.read_text()]
     assert offenders == []

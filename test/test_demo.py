@@ -42,6 +42,15 @@ def test_demo_runs_healthy_then_thumb_disabled_through_fault_topic(
         assert list(report.parent.glob('*.png')), 'the bag report has no plot'
     assert 'thumb' in (bags / f'{recorded[1].stem}_report'
                        / f'{recorded[1].stem}_report.md').read_text()
+    # One short video per phase beside its bag: its first episode, drawn from the bag.
+    from magcla_ros.core.render import load_render_config, read_video
+
+    config = load_render_config()
+    for bag in recorded:
+        video = bag.with_suffix('.mp4')
+        assert f'video: {video}' in summary
+        size, frames = read_video(video)
+        assert size == (config.width, config.height) and len(frames) == 101
     # The bags show the latched fault state of each phase.
     assert active_fault_sets(recorded[0]) == {'none'}
     assert 'thumb' in active_fault_sets(recorded[1])

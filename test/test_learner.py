@@ -9,9 +9,10 @@ import torch
 from magcla_ros.core.config import ConfigError
 from magcla_ros.core.hand import build_partition, HandPartition, load_yaml
 from magcla_ros.core.layout import ObservationLayout
-from magcla_ros.core.learner import cpu_has_amx, MultiAgentDDPG, resolve_precision
+from magcla_ros.core.learner import MultiAgentDDPG
 from magcla_ros.core.networks import actor_from_tensors
 from magcla_ros.core.replay import EpisodeBatch, TransitionBatch
+from magcla_ros.core.torch_settings import cpu_has_amx, resolve_precision
 from magcla_ros.core.train_config import load_train_config, TrainConfig
 
 # The model's actuator order (docs/architecture.md); no MuJoCo needed for the partition.
@@ -335,8 +336,10 @@ def test_normalizer_statistics_clip_and_eps(hand: HandPartition) -> None:
 # Acting
 
 
-def test_act_exploration_is_reproducible_and_per_agent(hand: HandPartition) -> None:
-    learner = make_learner(hand, 'magcla', noise_eps=0.0, random_eps=0.5)
+@pytest.mark.parametrize('scope', ['agent', 'joint'])
+def test_act_exploration_is_reproducible_and_drawn_per_scope(hand: HandPartition,
+                                                             scope: str) -> None:
+    learner = make_learner(hand, 'magcla', noise_eps=0.0, random_eps=0.5, random_scope=scope)
     rng = np.random.default_rng(2)
     obs, goal = rng.normal(size=(64, OBS_DIM)), rng.normal(size=(64, GOAL_DIM))
     prev = np.zeros((64, N_ACT))
@@ -351,7 +354,10 @@ def test_act_exploration_is_reproducible_and_per_agent(hand: HandPartition) -> N
                           for agent in learner.layout.agents], 1)     # (env, agent)
     assert 0.35 < is_random.mean() < 0.65
     mixed = is_random.any(1) & ~is_random.all(1)
-    assert mixed.mean() > 0.8       # drawn per agent, not per env
+    if scope == 'agent':
+        assert mixed.mean() > 0.8       # drawn per agent, not per env
+    else:
+        assert not mixed.any()          # one draw replaces the whole action vector
     single = learner.act(obs[0], goal[0], prev[0], explore=False)
     np.testing.assert_allclose(single, greedy[0], rtol=1e-5, atol=1e-6)
     noisy = make_learner(hand, 'magcla', noise_eps=0.2, random_eps=0.0)

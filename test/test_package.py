@@ -2,13 +2,15 @@
 import os
 import pathlib
 import shutil
+import signal
 import subprocess
 import sys
 
 import pytest
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-NODE_EXECUTABLES = ('sim_node', 'agent_node', 'fault_node', 'recorder_node', 'magcla')
+NODE_EXECUTABLES = ('sim_node', 'agent_node', 'fault_node', 'recorder_node', 'camera_node',
+                    'magcla')
 
 
 @pytest.mark.slow
@@ -49,6 +51,33 @@ def test_colcon_build_installs_node_executables_and_ament_index(tmp_path: pathli
     assert pathlib.Path((tmp_path / 'prefix.txt').read_text().strip()) == prefix
     assert 'usage: magcla' in run.stdout
 
+    # The shipped policy is installed, and an agent started from the install space with only
+    # its finger (the design's command) loads it from there.
+    shipped = prefix / 'share' / 'magcla_ros' / 'models' / 'block-magcla-sher'
+    assert (shipped / 'manifest.json').is_file() and (shipped / 'thumb.safetensors').is_file()
+    from magcla_ros.launcher import free_domain_id
+
+    env.update(ROS_DOMAIN_ID=str(free_domain_id(start=60)), PYTHONUNBUFFERED='1',
+               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    agent = subprocess.Popen(
+        ['bash', '-c', f'. {tmp_path}/install/setup.sh && exec '
+                       f'{prefix}/lib/magcla_ros/agent_node --ros-args -p finger:=thumb'],
+        cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    try:
+        for line in agent.stdout:  # until it runs (or exits)
+            lines.append(line)
+            if 'actor of' in line:
+                break
+        agent.send_signal(signal.SIGINT)
+        lines += agent.communicate(timeout=60)[0].splitlines(keepends=True)
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+            agent.wait()
+    assert f'thumb: magcla actor of {shipped} (the shipped default)' in ''.join(lines), lines
+    assert agent.returncode == 0, lines
+
 
 def test_package_xml_declares_ament_python_and_message_dependencies() -> None:
     text = (REPO / 'package.xml').read_text()
@@ -60,3 +89,20 @@ def test_package_xml_declares_ament_python_and_message_dependencies() -> None:
     setup_cfg = (REPO / 'setup.cfg').read_text()
     assert 'install_scripts=$base/lib/magcla_ros' in setup_cfg
     assert (REPO / 'resource' / 'magcla_ros').is_file()
+
+
+def test_models_are_found_from_any_folder_and_a_missing_one_names_where_it_looked(
+        tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from magcla_ros.core.policy import PolicyError
+    from magcla_ros.core.shipped import default_model, find_model
+
+    monkeypatch.chdir(tmp_path)  # no models/ here: found in the checkout
+    shipped = REPO / 'models' / 'block-magcla-sher'
+    assert find_model('models/block-magcla-sher') == shipped
+    assert default_model() == default_model('block') == shipped
+    with pytest.raises(PolicyError) as missing:
+        find_model('models/nope')
+    for looked_in in (tmp_path / 'models' / 'nope', REPO / 'models' / 'nope'):
+        assert str(looked_in) in str(missing.value)
+    with pytest.raises(PolicyError, match='no shipped policy for task egg'):
+        default_model('egg')

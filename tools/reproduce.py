@@ -1,7 +1,9 @@
-"""Start or resume the paper's eight training runs, one after the other; export and evaluate.
+"""Start or resume the paper's eight training runs; export and evaluate each when it ends.
 
 Runs, in this order (the most important first): MAGCLA+SHER, DDPG+HER, MAGCLA+HER, MADDPG+SHER
-on ``block``, then the same four on ``egg``; seeds from ``--seeds``. For each one this calls
+on ``block``, then the same four on ``egg``, then the ablation ``block-magcla-sher-agent``
+(MAGCLA+SHER with per-agent random exploration, ``--random-scope agent``, how runs were trained
+before the joint default); seeds from ``--seeds``. For each one this calls
 
     magcla train --task T --algo A --replay R --seed S --preset P --run-dir runs/T-A-R-sS \
         --resume --export models/T-A-R[-sS]
@@ -9,33 +11,88 @@ on ``block``, then the same four on ``egg``; seeds from ``--seeds``. For each on
         --json results/T-A-R-sS/eval.json --markdown results/T-A-R-sS/table1.md
 
 skipping a run whose export already holds the preset's epochs and an evaluation. The log of
-each run (``progress.csv``, TensorBoard events) is copied to ``results/T-A-R-sS/``. Killed at
-any point, it picks up where it stopped the next time (``--resume``); a run folder only
-lives on the machine that wrote it, because replay buffers are not committed.
+each run (``progress.csv``, run.json, TensorBoard events) is copied to ``results/T-A-R-sS/``.
+Killed at any point, it picks up where it stopped the next time (``--resume``); a run folder
+only lives on the machine that wrote it, because replay buffers are not committed.
+
+``--parallel N`` keeps N runs going side by side, each on one torch thread and one env thread
+(``--threads 1 --env-threads 1``), starting the next run of the list when one ends. On the
+2-core machine two side by side gave 1.7x the throughput of one at a time on both cores
+(docs/training.md). Each run's output then goes to ``runs/T-A-R-sS.log``.
 
     .venv/bin/python tools/reproduce.py                 # everything, seed 0, paper schedule
     .venv/bin/python tools/reproduce.py --only block-magcla-sher --epochs 200
-    nohup .venv/bin/python tools/reproduce.py > runs/reproduce.log 2>&1 &
+    nohup .venv/bin/python tools/reproduce.py --parallel 2 > runs/reproduce.log 2>&1 &
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pathlib
+import queue
 import shutil
 import subprocess
 import sys
+import threading
+import time
+from typing import IO
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 CONFIGS = (('magcla', 'sher'), ('ddpg', 'her'), ('magcla', 'her'), ('maddpg', 'sher'))
 TASKS = ('block', 'egg')
+# (task, algo, replay, random_scope): runs beyond the paper's eight, after them.
+ABLATIONS = (('block', 'magcla', 'sher', 'agent'),)
+PRINT_LOCK = threading.Lock()
 
 
-def magcla(*args: str) -> None:
-    """Run ``magcla`` from the venv; stop on failure."""
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One training run of the campaign and where its outputs go."""
+
+    task: str
+    algo: str
+    replay: str
+    seed: int
+    random_scope: str | None = None
+    """None: the config's default (joint); else an ablation's scope, named in the run."""
+
+    @property
+    def name(self) -> str:
+        """Configuration name, ``task-algo-replay[-scope]``."""
+        scope = f'-{self.random_scope}' if self.random_scope else ''
+        return f'{self.task}-{self.algo}-{self.replay}{scope}'
+
+    @property
+    def run_id(self) -> str:
+        """Run folder name under ``runs/``, ``task-algo-replay-sS``."""
+        return f'{self.name}-s{self.seed}'
+
+    @property
+    def model(self) -> pathlib.Path:
+        """Export folder: ``models/task-algo-replay`` for seed 0, else with the seed."""
+        return REPO / 'models' / (self.name if self.seed == 0 else self.run_id)
+
+    @property
+    def results(self) -> pathlib.Path:
+        """Results folder: ``results/task-algo-replay-sS``."""
+        return REPO / 'results' / self.run_id
+
+
+def say(*words: object) -> None:
+    """Print one whole line (the run slots print from their own threads)."""
+    with PRINT_LOCK:
+        print(*words, flush=True)
+
+
+def magcla(args: list[str], log: IO[str] | None = None) -> None:
+    """Run ``magcla`` from the venv (output to ``log`` if given); raise on failure."""
     command = [str(REPO / '.venv' / 'bin' / 'magcla'), *args]
-    print('$', ' '.join(command), flush=True)
-    subprocess.run(command, check=True, cwd=REPO)
+    if log is None:
+        say('$', ' '.join(command))
+    else:
+        print('$', ' '.join(command), file=log, flush=True)
+    subprocess.run(command, check=True, cwd=REPO, stdout=log, stderr=log)
 
 
 def exported_epochs(model: pathlib.Path) -> int | None:
@@ -46,45 +103,98 @@ def exported_epochs(model: pathlib.Path) -> int | None:
     return int(json.loads(manifest.read_text()).get('training', {}).get('epochs', 0))
 
 
+def selected_runs(only: list[str] | None, seeds: list[int]) -> list[Run]:
+    """Every run of the campaign in order, restricted to ``only`` (configuration names)."""
+    configs = [(task, algo, replay, None) for task in TASKS for algo, replay in CONFIGS]
+    configs += list(ABLATIONS)
+    runs = [Run(*config[:3], seed, config[3]) for config in configs for seed in seeds]
+    names = [run.name for run in runs]
+    unknown = sorted(set(only or ()) - set(names))
+    if unknown:
+        raise SystemExit(f'reproduce: unknown run(s) {unknown}; known: {sorted(set(names))}')
+    return [run for run in runs if not only or run.name in only]
+
+
+def do_run(run: Run, preset: str, epochs: int, epochs_override: bool, parallel: int,
+           log: IO[str] | None) -> None:
+    """Train (or resume) ``run``, copy its log to results/, export and evaluate it."""
+    extra = ['--epochs', str(epochs)] if epochs_override else []
+    if run.random_scope:
+        extra += ['--random-scope', run.random_scope]
+    if parallel > 1:
+        # Side by side, each run gets one core: two OpenMP threads per run on two shared cores
+        # stall at barriers (train_config.TrainConfig.threads).
+        extra += ['--threads', '1', '--env-threads', '1']
+    magcla(['train', '--task', run.task, '--algo', run.algo, '--replay', run.replay,
+            '--seed', str(run.seed), '--preset', preset, '--run-dir', f'runs/{run.run_id}',
+            '--resume', '--export', str(run.model.relative_to(REPO)), '--no-progress',
+            *extra], log)
+    run.results.mkdir(parents=True, exist_ok=True)
+    for item in ('progress.csv', 'run.json'):
+        shutil.copy(REPO / 'runs' / run.run_id / item, run.results / item)
+    shutil.copytree(REPO / 'runs' / run.run_id / 'tb', run.results / 'tb', dirs_exist_ok=True)
+    magcla(['eval', str(run.model.relative_to(REPO)), '--trials', '100',
+            '--malfunction', 'all', '--workers', '1' if parallel > 1 else '2', '--no-progress',
+            '--json', str(run.results / 'eval.json'),
+            '--markdown', str(run.results / 'table1.md')], log)
+
+
 def main() -> int:
-    """Start or resume every selected run."""
+    """Start or resume every selected run, ``--parallel`` at a time."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--preset', default='paper', help='config/train.yaml preset')
     parser.add_argument('--epochs', type=int, default=None, help="override the preset's epochs")
     parser.add_argument('--seeds', type=int, nargs='+', default=[0])
     parser.add_argument('--only', nargs='+', default=None,
                         help='runs to do, as task-algo-replay (block-magcla-sher ...)')
+    parser.add_argument('--parallel', type=int, default=1,
+                        help='runs side by side, one torch and one env thread each (default 1)')
     args = parser.parse_args()
+    if args.parallel < 1:
+        parser.error('--parallel must be at least 1')
     sys.path.insert(0, str(REPO))
     from magcla_ros.core.train_config import load_train_config
 
     epochs = args.epochs or load_train_config(args.preset).epochs
-    for task in TASKS:
-        for algo, replay in CONFIGS:
-            name = f'{task}-{algo}-{replay}'
-            if args.only and name not in args.only:
+    todo: queue.Queue[Run] = queue.Queue()
+    for run in selected_runs(args.only, args.seeds):
+        if exported_epochs(run.model) == epochs and (run.results / 'eval.json').exists():
+            say(f'{run.run_id}: done ({epochs} epochs, evaluated)')
+        else:
+            todo.put(run)
+    failed: list[str] = []
+
+    def slot() -> None:
+        while True:
+            try:
+                run = todo.get_nowait()
+            except queue.Empty:
+                return
+            start = time.monotonic()
+            say(f'{time.strftime("%H:%M:%S")} {run.run_id}: started')
+            try:
+                if args.parallel == 1:
+                    do_run(run, args.preset, epochs, args.epochs is not None, 1, None)
+                else:
+                    (REPO / 'runs').mkdir(exist_ok=True)
+                    with open(REPO / 'runs' / f'{run.run_id}.log', 'a') as log:
+                        do_run(run, args.preset, epochs, args.epochs is not None,
+                               args.parallel, log)
+            except subprocess.CalledProcessError as error:
+                failed.append(run.run_id)
+                say(f'{run.run_id}: failed ({error}); see runs/{run.run_id}.log')
                 continue
-            for seed in args.seeds:
-                run = f'{name}-s{seed}'
-                model = REPO / 'models' / (name if seed == 0 else run)
-                results = REPO / 'results' / run
-                if exported_epochs(model) == epochs and (results / 'eval.json').exists():
-                    print(f'{run}: done ({epochs} epochs, evaluated)', flush=True)
-                    continue
-                extra = ['--epochs', str(epochs)] if args.epochs else []
-                magcla('train', '--task', task, '--algo', algo, '--replay', replay, '--seed',
-                       str(seed), '--preset', args.preset, '--run-dir', f'runs/{run}',
-                       '--resume', '--export', str(model.relative_to(REPO)), '--no-progress',
-                       *extra)
-                results.mkdir(parents=True, exist_ok=True)
-                for item in ('progress.csv', 'run.json'):
-                    shutil.copy(REPO / 'runs' / run / item, results / item)
-                shutil.copytree(REPO / 'runs' / run / 'tb', results / 'tb', dirs_exist_ok=True)
-                magcla('eval', str(model.relative_to(REPO)), '--trials', '100',
-                       '--malfunction', 'all', '--workers', '2', '--no-progress',
-                       '--json', str(results / 'eval.json'),
-                       '--markdown', str(results / 'table1.md'))
-    return 0
+            hours = (time.monotonic() - start) / 3600
+            say(f'{time.strftime("%H:%M:%S")} {run.run_id}: done in {hours:.2f} h')
+
+    slots = [threading.Thread(target=slot) for _ in range(args.parallel)]
+    for thread in slots:
+        thread.start()
+    for thread in slots:
+        thread.join()
+    if failed:
+        say(f'reproduce: failed: {", ".join(failed)}')
+    return 1 if failed else 0
 
 
 if __name__ == '__main__':

@@ -10,7 +10,14 @@ these this module rebuilds, per episode, exactly what the in-process trainer sto
   :mod:`magcla_ros.nodes.conversions` (the simulator's own mapping; quaternion w, x, y, z);
 - ``achieved_goal`` (101, 7): the object pose, ``obs[:, 54:61]``;
 - ``desired_goal`` (100, 7): the goal pose of steps 0..99 (it must not change in an episode);
-- ``actions`` (100, 20): the *effective* actions (after timeouts and faults) in model order.
+- ``actions`` (100, 20): the *effective* actions (after timeouts and faults) in model order;
+- ``disabled`` (100, 6): which fingers were disabled (``/fault``, a fault schedule or the
+  launch's faults) at each step, from the ``faults`` of ``/episode/status``: their actors'
+  outputs were not executed, so fault-aware training gives them no gradient there. A bag
+  without any fault gives no mask at all (None), as before masks existed. The executed
+  actions of a disabled finger must be the open pose, or the episode is skipped. Agents held
+  open for not answering in time (``stale_agents``) are not in the mask: the status says which
+  are stale before a step's commands are gathered, not whose command that step executed.
 
 Reading never executes anything from the file: messages are decoded with
 ``rclpy.serialization.deserialize_message`` into a fixed set of message classes chosen by topic
@@ -35,6 +42,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from magcla_ros.bag import reader
+from magcla_ros.bag.records import BagReport, EpisodeRecord, EpisodesReport
 from magcla_ros.core.hand import AGENT_NAMES, HandPartition, NO_FAULT
 from magcla_ros.core.replay import EpisodeBatch
 
@@ -86,155 +94,6 @@ class _Step:
     effective: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     commands: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     problems: list[str] = dataclasses.field(default_factory=list)
-
-
-@dataclasses.dataclass
-class EpisodeRecord:
-    """One episode found in a bag: where, what, and whether it became training data.
-
-    Attributes:
-        bag: the file.
-        segment: simulator run inside the bag (0; +1 each time the ticks went back).
-        episode: the episode number of the simulator (``tick // 101``).
-        seed: its env seed (from ``/episode/status``), None if no status was recorded.
-        success: ``success`` of the last recorded status (at step 100 for a whole episode).
-        steps_recorded: how many of the 101 states were recorded.
-        faults: per recorded state step, the fault set applied at that step (``'none'``,
-            ``'thumb'``, ``'index,middle'``), from ``/episode/status``.
-        stale_agents: per recorded state step, the agents held open for not answering.
-        skipped: why the episode is not training data; None if it is.
-    """
-
-    bag: str
-    segment: int
-    episode: int
-    seed: int | None
-    success: bool | None
-    steps_recorded: int
-    faults: dict[int, str]
-    stale_agents: dict[int, str]
-    successes: dict[int, bool] = dataclasses.field(default_factory=dict)
-    """Per recorded state step, ``success`` of ``/episode/status`` (goal reached now)."""
-    skipped: str | None = None
-    obs: np.ndarray | None = dataclasses.field(default=None, repr=False)
-    """(101, 61) float64 for a used episode."""
-    goal: np.ndarray | None = dataclasses.field(default=None, repr=False)
-    """(7,) float64 desired goal."""
-    actions: np.ndarray | None = dataclasses.field(default=None, repr=False)
-    """(100, 20) float64 executed actions (float32 values)."""
-    commands: dict[str, tuple[tuple[str, ...], np.ndarray]] = dataclasses.field(
-        default_factory=dict, repr=False)
-    """Agent -> (actuator names, (100, n) commands; NaN where none was recorded), if asked."""
-
-    @property
-    def used(self) -> bool:
-        """Whether the episode is training data."""
-        return self.skipped is None
-
-    @property
-    def label(self) -> str:
-        """``'episode 3'`` (``'segment 1 episode 3'`` after a simulator restart)."""
-        return (f'segment {self.segment} episode {self.episode}' if self.segment
-                else f'episode {self.episode}')
-
-    def fault_intervals(self) -> list[tuple[int, int, str]]:
-        """(first step, last step, fault set) runs of the fault timeline, faults only."""
-        out: list[tuple[int, int, str]] = []
-        for step in sorted(self.faults):
-            faults = self.faults[step]
-            if out and out[-1][2] == faults and out[-1][1] == step - 1:
-                out[-1] = (out[-1][0], step, faults)
-            else:
-                out.append((step, step, faults))
-        return [run for run in out if run[2] != NO_FAULT]
-
-
-@dataclasses.dataclass
-class BagReport:
-    """What reading one bag found, used and skipped."""
-
-    path: str
-    finalized: bool = False
-    profile: str = ''
-    messages: int = 0
-    topic_counts: dict[str, int] = dataclasses.field(default_factory=dict)
-    topic_types: dict[str, str] = dataclasses.field(default_factory=dict)
-    foreign_topics: dict[str, str] = dataclasses.field(default_factory=dict)
-    """Topic -> why it is not read (not a graph topic, or a graph topic of another type)."""
-    rejected: dict[str, int] = dataclasses.field(default_factory=dict)
-    """Topic -> messages that failed to decode or validate (their episodes are skipped)."""
-    first_errors: list[str] = dataclasses.field(default_factory=list)
-    read_error: str | None = None
-    """Why the file could not be read at all (then nothing of it is used)."""
-    segments: int = 0
-    run_info: dict[str, str] = dataclasses.field(default_factory=dict)
-    """The recorder's ``magcla`` metadata record: model, noise, seeds, mode, faults."""
-    first_log_ns: int | None = None
-    last_log_ns: int | None = None
-    episodes: list[EpisodeRecord] = dataclasses.field(default_factory=list)
-
-    @property
-    def used(self) -> list[EpisodeRecord]:
-        """Episodes that became training data."""
-        return [e for e in self.episodes if e.used]
-
-    @property
-    def skipped(self) -> list[EpisodeRecord]:
-        """Episodes left out, each with its reason."""
-        return [e for e in self.episodes if not e.used]
-
-    @property
-    def duration_s(self) -> float:
-        """Seconds between the first and last message (receive time)."""
-        if self.first_log_ns is None or self.last_log_ns is None:
-            return 0.0
-        return (self.last_log_ns - self.first_log_ns) / 1e9
-
-    def lines(self) -> list[str]:
-        """Describe the bag in a few human-readable lines."""
-        name = pathlib.Path(self.path).name
-        if self.read_error:
-            return [f'{name}: unreadable ({self.read_error}); nothing used']
-        state = 'finalized' if self.finalized else 'not finalized (cut off; read up to the ' \
-            'last complete chunk)'
-        out = [f'{name}: {self.messages} messages, {state}; {len(self.used)} episodes used, '
-               f'{len(self.skipped)} skipped']
-        if self.segments > 1:
-            out.append(f'  the simulator restarted inside the bag: {self.segments} segments')
-        for topic, why in sorted(self.foreign_topics.items()):
-            out.append(f'  skipped topic {topic} ({self.topic_counts.get(topic, 0)} messages): '
-                       f'{why}')
-        for topic, count in sorted(self.rejected.items()):
-            out.append(f'  rejected {count} messages of {topic}')
-        out.extend(f'  {error}' for error in self.first_errors)
-        for record in self.skipped:
-            out.append(f'  skipped {record.label} (seed {record.seed}): {record.skipped}')
-        return out
-
-
-@dataclasses.dataclass
-class EpisodesReport:
-    """What reading several bags gave: one :class:`BagReport` each."""
-
-    bags: list[BagReport] = dataclasses.field(default_factory=list)
-
-    @property
-    def used(self) -> list[EpisodeRecord]:
-        """Episodes that became training data, in the batch's order."""
-        return [e for bag in self.bags for e in bag.used]
-
-    @property
-    def skipped(self) -> list[EpisodeRecord]:
-        """Episodes left out."""
-        return [e for bag in self.bags for e in bag.skipped]
-
-    def text(self) -> str:
-        """Return a human-readable report: totals, then every bag."""
-        lines = [f'{len(self.bags)} bags: {len(self.used)} episodes used, '
-                 f'{len(self.skipped)} skipped']
-        for bag in self.bags:
-            lines.extend(bag.lines())
-        return '\n'.join(lines)
 
 
 # ------------------------------------------------------------------------------ decoding
@@ -500,8 +359,32 @@ def _episode(path: str, key: tuple[int, int], steps: dict[int, _Step],
     if not (np.isfinite(obs).all() and np.isfinite(actions).all()):
         record.skipped = 'NaN or inf in the state or actions'
         return record
-    record.obs, record.goal, record.actions = obs, goals[0], actions
+    disabled, problem = _disabled_mask(record.faults, actions, partition)
+    if problem:
+        record.skipped = problem
+        return record
+    record.obs, record.goal, record.actions, record.disabled = obs, goals[0], actions, disabled
     return record
+
+
+def _disabled_mask(faults: dict[int, str], actions: np.ndarray, partition: HandPartition
+                   ) -> tuple[np.ndarray, str | None]:
+    """Return the (100, n_agents) mask of the fault sets of steps 0..99, or why it is bad."""
+    from magcla_ros.core.faults import disabled_from_fault_sets
+
+    try:
+        sets = [partition.parse_faults(faults[i]) for i in range(ACTION_STEPS)]
+    except ValueError as error:
+        return np.zeros(0), f'episode status: {error}'
+    disabled = disabled_from_fault_sets(sets, partition.agents)
+    # What sim_node executes for a disabled finger: the open pose, cast to float32.
+    open_action = partition.open_action.astype(np.float32).astype(np.float64)
+    for step, agent in zip(*np.nonzero(disabled)):
+        held = partition.actuators_of(partition.agents[agent])
+        if not np.array_equal(actions[step, held], open_action[held]):
+            return disabled, (f'step {step}: {partition.agents[agent]} is disabled but its '
+                              'executed action is not the open pose')
+    return disabled, None
 
 
 def _commands(steps: dict[int, _Step]) -> dict[str, tuple[tuple[str, ...], np.ndarray]]:
@@ -560,8 +443,12 @@ def episode_batch(records: Sequence[EpisodeRecord], n_actuators: int = 20) -> Ep
                             np.zeros((0, ACTION_STEPS, n_actuators)))
     obs = np.stack([r.obs for r in used])
     desired = np.stack([np.broadcast_to(r.goal, (ACTION_STEPS, GOAL_DIM)) for r in used])
+    # Only faulted data carries a mask: healthy bags train exactly as before masks existed.
+    masks = [r.disabled for r in used]
+    disabled = (np.stack(masks) if all(m is not None for m in masks)
+                and any(m.any() for m in masks) else None)
     return EpisodeBatch(obs, obs[:, :, OBS_DIM - GOAL_DIM:], desired,
-                        np.stack([r.actions for r in used]))
+                        np.stack([r.actions for r in used]), disabled)
 
 
 def read_episodes(paths: Iterable[str | os.PathLike[str]], task: str = 'block'

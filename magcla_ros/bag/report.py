@@ -16,7 +16,8 @@ from typing import Sequence
 
 import numpy as np
 
-from magcla_ros.bag.episodes import BagReport, EpisodeRecord, read_bag, STATE_STEPS
+from magcla_ros.bag.episodes import read_bag, STATE_STEPS
+from magcla_ros.bag.records import BagReport, EpisodeRecord
 from magcla_ros.core.hand import NO_FAULT
 from magcla_ros.core.tasks import CONTROL_DT
 

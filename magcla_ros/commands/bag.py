@@ -7,6 +7,8 @@
   summary (:mod:`magcla_ros.bag.report`).
 - ``replay BAG [--rate 2.0] [--domain-id N] [--topic T ...]``: publish the recorded messages
   at their recorded timing (:mod:`magcla_ros.bag.replay`).
+- ``render BAG [--episode N ...] [--out x.mp4|x.gif] [--keyframes K --out x.png]``: a video
+  of the recorded states, no re-simulation (:func:`magcla_ros.commands.render.render_bag`).
 """
 from __future__ import annotations
 
@@ -47,6 +49,17 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     replay.add_argument('--wait-for-subscribers', action='store_true',
                         help='start as soon as every topic has a subscriber (at most --wait)')
     replay.set_defaults(run=run_replay)
+    render = actions.add_parser(
+        'render', help='video or keyframes of the recorded episodes (no re-simulation)')
+    render.add_argument('bag')
+    render.add_argument('--episode', type=int, action='append',
+                        help='draw only this episode number (repeatable; default: all whole '
+                             'episodes, one after the other)')
+    render.add_argument('--task', default='block', help='hand task (the model drawn)')
+    from magcla_ros.commands.render import add_output_arguments
+
+    add_output_arguments(render, out_required=False)
+    render.set_defaults(run=run_render)
     return parser
 
 
@@ -113,4 +126,37 @@ def run_replay(args: argparse.Namespace) -> int:
     print(f'published {total} messages on {len(result.published)} topics in '
           f'{result.wall_time_s:.1f} s' + (f'; skipped {sorted(result.skipped_topics)}'
                                            if result.skipped_topics else ''))
+    return 0
+
+
+def run_render(args: argparse.Namespace) -> int:
+    """Draw the bag's recorded episodes into a video or a keyframe strip."""
+    from magcla_ros.commands.render import BagRenderError, check_output, load_config, render_bag
+    from magcla_ros.core.config import ConfigError
+    from magcla_ros.core.render import RenderUnavailable
+
+    code = _missing(args.bag)
+    if code is not None:
+        return code
+    bag = pathlib.Path(args.bag)
+    if args.out:
+        out = pathlib.Path(args.out)
+    else:
+        episodes = '_episode' + '-'.join(map(str, args.episode)) if args.episode else ''
+        suffix = '_keyframes.png' if args.keyframes is not None else '.mp4'
+        out = bag.parent / f'{bag.stem}{episodes}{suffix}'
+    problem = check_output(out, args.keyframes, 'magcla bag render')
+    if problem:
+        print(problem, file=sys.stderr)
+        return 2
+    try:
+        config = load_config(args)
+        path, what, _ = render_bag(bag, args.episode, out, config, args.keyframes, args.task)
+    except (ConfigError, BagRenderError) as error:
+        print(f'magcla bag render: {error}', file=sys.stderr)
+        return 2
+    except RenderUnavailable as error:
+        print(f'magcla bag render: {error}', file=sys.stderr)
+        return 1
+    print(f'magcla bag render: wrote {path} ({what}; {path.stat().st_size / 1e6:.2f} MB)')
     return 0

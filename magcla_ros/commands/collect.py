@@ -99,7 +99,7 @@ class CollectResult:
     episodes: list[dict[str, Any]]
     """The simulator's per-episode results (seed, success, faults, stale agents)."""
     report: Any
-    """The bag's :class:`~magcla_ros.bag.episodes.BagReport`."""
+    """The bag's :class:`~magcla_ros.bag.records.BagReport`."""
     wall_time_s: float
 
     @property
@@ -149,11 +149,11 @@ def collect(options: CollectOptions, output: IO[str] | None = None) -> CollectRe
     Raises ``ConfigError`` / ``PolicyError`` for a bad model or options.
     """
     from magcla_ros.bag.episodes import read_bag
-    from magcla_ros.commands.launch import graph_specs, GraphOptions, read_results
+    from magcla_ros.commands.launch import check_domain, graph_specs, GraphOptions, read_results
     from magcla_ros.core.config import ConfigError, load_yaml
     from magcla_ros.core.evaluate import TRAINING_SEED_SPACE
     from magcla_ros.core.policy import read_manifest
-    from magcla_ros.launcher import free_domain_id, graph_environment, Launcher
+    from magcla_ros.launcher import free_domain_id, graph_environment, Launcher, stop_signals
 
     if options.episodes < 1:
         raise ConfigError(f'--episodes must be at least 1, got {options.episodes}')
@@ -188,15 +188,20 @@ def collect(options: CollectOptions, output: IO[str] | None = None) -> CollectRe
             domain = int(os.environ['ROS_DOMAIN_ID'])
         else:
             domain = free_domain_id()
+        busy = check_domain(domain)
+        if busy:
+            raise ConfigError(busy)
         launcher = Launcher(specs, graph_environment(domain),
                             stop_timeout=float(about['stop_timeout']),
                             output=output if output is not None else io.StringIO())
         sim_code = None
-        try:
-            launcher.start()
-            sim_code = launcher.wait_for('sim')
-        finally:
-            launcher.stop()
+        # SIGINT, SIGTERM and SIGHUP raise KeyboardInterrupt, whatever this process inherited.
+        with stop_signals():
+            try:
+                launcher.start()
+                sim_code = launcher.wait_for('sim')
+            finally:
+                launcher.stop()
         episodes, _ = read_results(results)
     report = read_bag(bag, task=task) if bag.is_file() else None
     if report is None:
@@ -245,9 +250,9 @@ def run(args: argparse.Namespace) -> int:
     except (ConfigError, PolicyError) as error:
         print(f'magcla collect: {error}', file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print('magcla collect: interrupted', file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as stop:
+        print(f'magcla collect: interrupted ({stop or "SIGINT"})', file=sys.stderr)
+        return getattr(stop, 'exit_code', 130)
     print('\n'.join(result.report.lines()))
     print(f'magcla collect: {len(result.episodes)} episodes (seeds {result.seed}..'
           f'{result.seed + options.episodes - 1}, noise {options.noise}), success rate '

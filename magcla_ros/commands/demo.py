@@ -9,15 +9,17 @@ shipped MAGCLA+SHER ``block`` policy and runs the same test-set episodes twice:
    the agents and the simulator start, so every episode of this phase runs without the thumb.
 
 Each phase is recorded to its own MCAP bag under ``bags/`` and gets a bag report (plots in
-the spirit of the paper's Fig. 7 and a markdown summary, ``magcla bag report``); the success
-rates, the performance reduction rd = 1 - sr_fault / sr and the paths are printed at the end.
+the spirit of the paper's Fig. 7 and a markdown summary, ``magcla bag report``) and a short
+video of its first episode beside the bag (``magcla bag render``: drawn from the recorded
+states; skipped with a note where no offscreen OpenGL opens); the success rates, the
+performance reduction rd = 1 - sr_fault / sr and the paths are printed at the end.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import pathlib
-import signal
 import sys
 import tempfile
 import time
@@ -46,6 +48,26 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
 
 def _new_bags(bag_dir: pathlib.Path, before: set[pathlib.Path]) -> list[pathlib.Path]:
     return sorted(p for p in bag_dir.glob('*.mcap') if p not in before)
+
+
+def _videos(bags: Sequence[pathlib.Path], task: str) -> tuple[list[pathlib.Path], list[str]]:
+    """One short video per bag (its first whole episode) beside it, and the bags without one.
+
+    ``RenderUnavailable`` (no offscreen OpenGL) and ``ConfigError`` (render.yaml) are raised.
+    """
+    from magcla_ros.commands.render import BagRenderError, render_bag
+    from magcla_ros.core.render import load_render_config
+
+    videos, problems = [], []
+    for bag in bags:
+        try:
+            path, _, _ = render_bag(bag, None, bag.with_suffix('.mp4'), load_render_config(),
+                                    task=task, most=1)
+        except BagRenderError as error:
+            problems.append(str(error))
+            continue
+        videos.append(path)
+    return videos, problems
 
 
 def _run_phase(label: str, specs: Sequence[Any], env: dict[str, str], stop_timeout: float,
@@ -83,15 +105,25 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.bag.report import write_report
     from magcla_ros.core.config import ConfigError, load_yaml
     from magcla_ros.core.policy import PolicyError
-    from magcla_ros.launcher import free_domain_id, graph_environment
+    from magcla_ros.core.render import RenderUnavailable
+    from magcla_ros.commands.launch import check_domain
+    from magcla_ros.core.shipped import find_model
+    from magcla_ros.launcher import free_domain_id, graph_environment, stop_signals
 
     if args.episodes < 1:
         print('magcla demo: --episodes must be at least 1', file=sys.stderr)
         return 2
     config = load_yaml('graph.yaml')
     model = args.model or node_parameters(config, 'launch').get('model')
-    if not model or not (pathlib.Path(model) / 'manifest.json').is_file():
-        print(f'magcla demo: no exported model at {model!r}. Train and export one, e.g.\n'
+    try:
+        # From here, else in the checkout or the install's share/ (as agent_node finds it).
+        model = find_model(model) if model else None
+        missing = None if model and (model / 'manifest.json').is_file() else \
+            f'no exported model at {str(model)!r}'
+    except PolicyError as error:
+        missing = str(error)
+    if missing:
+        print(f'magcla demo: {missing}. Train and export one, e.g.\n'
               '  magcla train --task block --algo magcla --replay sher --run-dir runs/b0 '
               '--export models/block-magcla-sher', file=sys.stderr)
         return 2
@@ -100,10 +132,18 @@ def run(args: argparse.Namespace) -> int:
     bag_dir.mkdir(parents=True, exist_ok=True)
     domain = int(os.environ['ROS_DOMAIN_ID']) if os.environ.get('ROS_DOMAIN_ID') \
         else free_domain_id()
+    busy = check_domain(domain)
+    if busy:
+        print(f'magcla demo: {busy}', file=sys.stderr)
+        return 2
     env = graph_environment(domain)
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    # SIGINT, SIGTERM and SIGHUP raise KeyboardInterrupt, whatever this process inherited.
+    signals = contextlib.ExitStack()
+    signals.enter_context(stop_signals())
     phases = (('healthy', None), (f'{args.fault} disabled through /fault', args.fault))
-    results: list[tuple[str, list[dict[str, Any]], list[pathlib.Path], list[pathlib.Path]]] = []
+    results: list[tuple[str, list[dict[str, Any]], list[pathlib.Path], list[pathlib.Path],
+                        list[pathlib.Path]]] = []
+    no_video = ''
     started = time.monotonic()
     try:
         with tempfile.TemporaryDirectory(prefix='magcla-demo-') as scratch:
@@ -131,28 +171,36 @@ def run(args: argparse.Namespace) -> int:
                 bags = _new_bags(bag_dir, before)
                 reports = [write_report(bag, bag.parent / f'{bag.stem}_report', None,
                                         about['task'])[0] for bag in bags]
-                results.append((label, episodes, bags, reports))
-    except KeyboardInterrupt:
-        print('magcla demo: interrupted', file=sys.stderr)
-        return 130
+                videos: list[pathlib.Path] = []
+                problems: list[str] = []
+                if not no_video:
+                    try:
+                        videos, problems = _videos(bags, about['task'])
+                    except (ConfigError, RenderUnavailable) as error:
+                        no_video = str(error)  # the demo goes on without videos
+                    for problem in problems:
+                        print(f'magcla demo: no video: {problem}', file=sys.stderr)
+                results.append((label, episodes, bags, reports, videos))
+    except KeyboardInterrupt as stop:
+        print(f'magcla demo: interrupted ({stop or "SIGINT"})', file=sys.stderr)
+        return getattr(stop, 'exit_code', 130)
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        signals.close()
 
     print(f'\n=== magcla demo: summary ({time.monotonic() - started:.0f} s) ===')
     rates = []
-    for label, episodes, bags, reports in results:
+    for label, episodes, bags, reports, videos in results:
         successes = sum(bool(e['success']) for e in episodes)
         rate = successes / len(episodes) if episodes else 0.0
         rates.append(rate)
         print(f'{label:<32} success {successes}/{len(episodes)} ({100 * rate:.0f}%)')
         print(f'{"":<32} bag: {", ".join(str(b) for b in bags) or "none"}')
         print(f'{"":<32} report: {", ".join(str(r) for r in reports) or "none"}')
+        print(f'{"":<32} video: {", ".join(str(v) for v in videos) or "none"}')
+    if no_video:
+        print(f'no videos: {no_video}')
     if rates[0] > 0:
         print(f'performance reduction rd = 1 - sr_fault / sr = {1 - rates[1] / rates[0]:.2f}')
     else:
         print('performance reduction rd: undefined (no healthy episode succeeded)')
     return 0
-
-
-def _raise_interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt

@@ -18,6 +18,9 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     parser.add_argument('--trials', type=int, default=100, help='test trials (default 100)')
     parser.add_argument('--malfunction', default='all',
                         help="'all' (each agent in turn), 'none', or a comma list: thumb,index")
+    parser.add_argument('--malfunction-at', type=int, default=0, metavar='STEP',
+                        help='each malfunction starts at this step, the finger breaking while '
+                             'the object moves (default 0: the whole episode, as the paper)')
     parser.add_argument('--workers', type=int, default=1,
                         help='processes running trials in parallel (results do not depend on it)')
     parser.add_argument('--json', metavar='FILE', help='write the results as JSON')
@@ -42,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
             bar = tqdm(desc=str(model), unit='trial', file=sys.stderr, dynamic_ncols=True)
         try:
             results.append(evaluate_model(model, args.trials, args.malfunction, args.workers,
-                                          progress=bar.update if bar is not None else None))
+                                          progress=bar.update if bar is not None else None,
+                                          malfunction_at=args.malfunction_at))
         except (PolicyError, ValueError) as error:
             print(f'magcla eval: {error}', file=sys.stderr)
             return 2

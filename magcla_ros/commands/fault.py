@@ -1,8 +1,9 @@
 """``magcla fault thumb`` / ``magcla fault index,middle`` / ``magcla fault none``.
 
 Publishes the request on ``/fault`` (std_msgs/String) of a running graph, as
-``ros2 topic pub --once /fault std_msgs/msg/String "{data: thumb}"`` would (reliable,
-transient-local profile), and waits until fault_node's latched ``/faults/active`` confirms it.
+``ros2 topic pub --once /fault std_msgs/msg/String "{data: thumb}"`` does (which, with its
+default QoS, reliable and volatile, works as well: fault_node's subscription is volatile), and
+waits until fault_node's latched ``/faults/active`` confirms it, publishing again until then.
 """
 from __future__ import annotations
 

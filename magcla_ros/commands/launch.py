@@ -1,10 +1,16 @@
 """``magcla launch``: run the whole ROS 2 graph as separate processes, on one domain.
 
 Processes: ``recorder`` (unless ``--no-record``), ``fault``, one agent per agent of the model
-(``wrist``, ``thumb``, ... or ``all``), and ``sim``. Parameters come from
-``config/graph.yaml``; the options here override them. The simulator runs ``--episodes``
-episodes and exits; then the launcher stops the rest (SIGINT, SIGTERM, SIGKILL) and prints
-the exit codes and a summary. Ctrl-C stops everything the same way.
+(``wrist``, ``thumb``, ... or ``all``), ``camera`` (with ``--camera``) and ``sim``.
+Parameters come from ``config/graph.yaml``; the options here override them. The simulator
+runs ``--episodes`` episodes and exits; then the launcher stops the rest (SIGTERM, then
+SIGKILL) and prints the exit codes and a summary. Ctrl-C, SIGINT, SIGTERM and SIGHUP stop
+everything the same way (exit code 128 + the signal's number: 130 for Ctrl-C); if the
+launcher itself is killed, its nodes die with it (:mod:`magcla_ros.launcher`).
+
+One graph per domain: on a domain given by ``--domain-id`` or ``$ROS_DOMAIN_ID`` the launcher
+first looks for another graph's nodes (:func:`check_domain`) and, finding some, starts nothing
+and says which domain is busy (exit code 2).
 """
 from __future__ import annotations
 
@@ -21,8 +27,8 @@ from typing import Any, Mapping
 import magcla_ros
 
 from magcla_ros.launcher import (
-    describe_exit, free_domain_id, graph_environment, Launcher, node_command, ProcessSpec,
-    SchedulingError)
+    describe_exit, domain_is_free, free_domain_id, graph_environment, Launcher, node_command,
+    ProcessSpec, SchedulingError, stop_signals, StopRequested)
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -58,6 +64,9 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     parser.add_argument('--domain-id', type=int,
                         help='ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else a free one)')
     parser.add_argument('--results', help='also keep the per-episode JSON lines here')
+    parser.add_argument('--camera', action='store_true',
+                        help='also run camera_node: pictures of the hand on /hand/image '
+                             '(CompressedImage, graph.yaml camera_node.rate; into the bag)')
     parser.set_defaults(run=run)
     return parser
 
@@ -84,6 +93,10 @@ class GraphOptions:
     """Any other sim_node parameter (tests and the benchmark use this)."""
     agent_overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
     """Any other agent_node parameter, for every agent (e.g. ``inputs``)."""
+    camera: bool = False
+    """Run camera_node (pictures on /hand/image)."""
+    camera_overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Any other camera_node parameter (tests and the benchmark use this)."""
 
 
 def node_parameters(config: Mapping[str, Any], node: str) -> dict[str, Any]:
@@ -97,12 +110,14 @@ def graph_specs(options: GraphOptions, config: Mapping[str, Any] | None = None
     """Build the graph's processes and a description (model, task, agents) for messages."""
     from magcla_ros.core.config import ConfigError, load_yaml
     from magcla_ros.core.policy import read_manifest
+    from magcla_ros.core.shipped import find_model
 
     config = config if config is not None else load_yaml('graph.yaml')
     launch = node_parameters(config, 'launch')
-    model = options.model or launch.get('model')
-    if not model:
+    if not (options.model or launch.get('model')):
         raise ConfigError('no model: give --model or set launch.model in graph.yaml')
+    # As agent_node finds it: from here, else in the checkout or the install's share/.
+    model = find_model(options.model or launch['model'])
     manifest = read_manifest(model)
     task = options.task or manifest['task']
     if task != manifest['task']:
@@ -148,7 +163,9 @@ def graph_specs(options: GraphOptions, config: Mapping[str, Any] | None = None
         raise ConfigError(f'fifo_priority must be 0 (off) or 1 to 99, got {fifo}')
     specs = []
     if options.record:
-        specs.append(ProcessSpec('recorder', node_command('recorder_node', recorder)))
+        # SIGTERM when the launcher dies: the recorder finishes its bag's footer.
+        specs.append(ProcessSpec('recorder', node_command('recorder_node', recorder),
+                                 death_signal=signal.SIGTERM))
     specs.append(ProcessSpec('fault', node_command('fault_node', fault)))
     base_seed = int(agent.get('seed', 0))
     for index, name in enumerate(agents):
@@ -156,6 +173,11 @@ def graph_specs(options: GraphOptions, config: Mapping[str, Any] | None = None
                       'seed': base_seed + index}
         specs.append(ProcessSpec(name, node_command('agent_node', parameters, f'agent_{name}'),
                                  respawn=options.respawn_agents, fifo_priority=fifo))
+    if options.camera:
+        # Ordinary scheduling (and its own lower priority): pictures are not on a step's path.
+        camera = {**node_parameters(config, 'camera_node'), 'task': task,
+                  **options.camera_overrides}
+        specs.append(ProcessSpec('camera', node_command('camera_node', camera)))
     # The recorder and fault_node stay ordinary: neither is on a step's path.
     specs.append(ProcessSpec('sim', node_command('sim_node', sim), fifo_priority=fifo))
     return specs, {'model': str(model), 'task': task, 'agents': agents,
@@ -178,6 +200,29 @@ def check_faults(task: str, fault: Mapping[str, Any]) -> None:
         parse_fault_schedule(str(fault.get('schedule', '')), partition)
     except ValueError as error:
         raise ConfigError(str(error)) from None
+
+
+def check_domain(domain: int) -> str | None:
+    """Return why ``domain`` cannot take a graph (another one's nodes run on it), or None.
+
+    Without a participant on the domain on this machine (the launcher's port probe) and with
+    localhost-only discovery (what the graph uses unless told otherwise), free at once; else
+    the answer of a look at the domain's nodes (``spinning.graph_nodes_on_domain``, a few
+    seconds: see ``DISCOVERY_WAIT_S`` there).
+    """
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')  # as graph_environment
+    local_only = (os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+                  and not os.environ.get('ROS_STATIC_PEERS'))
+    if local_only and domain_is_free(domain):
+        return None
+    from magcla_ros.nodes.spinning import graph_nodes_on_domain
+
+    nodes = graph_nodes_on_domain(domain)
+    if not nodes:
+        return None
+    return (f'ROS_DOMAIN_ID={domain} is busy: another graph runs on it ({", ".join(nodes)}); '
+            'one graph per domain. Stop that graph, or choose another --domain-id (without '
+            '--domain-id and $ROS_DOMAIN_ID a free one is picked)')
 
 
 def read_results(path: pathlib.Path) -> tuple[list[dict[str, Any]], dict[str, Any] | None]:
@@ -228,46 +273,54 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed, record=args.record, bag_dir=args.bag_dir, faults=args.faults,
             fault_schedule=args.fault_schedule, noise=args.noise,
             agent_timeout=args.agent_timeout, respawn_agents=args.respawn_agents,
-            results_path=str(results), fifo_priority=args.fifo_priority)
+            results_path=str(results), fifo_priority=args.fifo_priority, camera=args.camera)
         try:
             specs, about = graph_specs(options)
         except (ConfigError, PolicyError) as error:
             print(f'magcla launch: {error}', file=sys.stderr)
             return 2
+        if args.camera:
+            from magcla_ros.core.render import check_rendering, RenderUnavailable
+
+            try:
+                check_rendering()
+            except RenderUnavailable as error:  # before anything starts, as a bad option
+                print(f'magcla launch: --camera: {error}', file=sys.stderr)
+                return 2
         if args.domain_id is not None:
             domain = args.domain_id
         elif os.environ.get('ROS_DOMAIN_ID'):
             domain = int(os.environ['ROS_DOMAIN_ID'])
         else:
             domain = free_domain_id()
+        busy = check_domain(domain)
+        if busy:
+            print(f'magcla launch: {busy}', file=sys.stderr)
+            return 2
         print(f'magcla launch: model {about["model"]} ({about["algo"]}, task {about["task"]}), '
               f'ROS_DOMAIN_ID={domain}, processes: {", ".join(s.name for s in specs)}')
         launcher = Launcher(specs, graph_environment(domain),
                             stop_timeout=float(about['stop_timeout']))
-        # SIGTERM (a service manager, a CI timeout) stops the graph like Ctrl-C does.
-        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
-        interrupted = refused = False
+        interrupted: int | None = None
+        refused = False
         sim_code: int | None = None
-        try:
-            launcher.start()
-            sim_code = launcher.wait_for('sim')
-        except KeyboardInterrupt:
-            interrupted = True
-            print('magcla launch: stopping the graph')
-        except SchedulingError as error:  # nothing stepped yet: a refused option, like a bad one
-            print(f'magcla launch: {error}', file=sys.stderr)
-            refused = True
-        finally:
-            codes = launcher.stop()
-            signal.signal(signal.SIGTERM, previous)
+        # SIGINT, SIGTERM (a service manager, a CI timeout), SIGHUP (a closed terminal).
+        with stop_signals():
+            try:
+                launcher.start()
+                sim_code = launcher.wait_for('sim')
+            except KeyboardInterrupt as stop:
+                interrupted = stop.exit_code if isinstance(stop, StopRequested) else 130
+                print(f'magcla launch: {stop or "SIGINT"}: stopping the graph', flush=True)
+            except SchedulingError as error:  # nothing stepped yet: a refused option
+                print(f'magcla launch: {error}', file=sys.stderr)
+                refused = True
+            finally:
+                codes = launcher.stop()
         print('exit codes: ' + ', '.join(f'{n} {describe_exit(c)}' for n, c in codes.items()))
         print_summary(*read_results(results))
-        if interrupted:
-            return 130
+        if interrupted is not None:
+            return interrupted
         if refused:
             return 2
         return 0 if sim_code == 0 else 1
-
-
-def _raise_interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt

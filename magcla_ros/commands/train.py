@@ -13,6 +13,10 @@ Warm start (``docs/training.md``): ``--init-from RUN`` starts a new run whose le
 targets, Adam states, normalizers) is RUN's last checkpoint instead of a fresh initialization;
 counters, replay buffer and seed are the new run's. A source of another task, algorithm,
 observation layout or network size is refused.
+
+Fault-aware training (``docs/training.md``): ``--train-faults 0.5`` disables, in half of the
+exploration episodes, one finger (``--train-fault-agents``) from a random step on, as the
+malfunction tests do; faulted bags (``/fault`` recorded) train the same way.
 """
 from __future__ import annotations
 
@@ -31,6 +35,8 @@ OVERRIDE_FLAGS: dict[str, str] = {
     'validate_every': 'validate_every', 'validation_trials': 'validation_trials',
     'checkpoint_every': 'checkpoint_every', 'buffer_transitions': 'buffer_transitions',
     'device': 'device', 'precision': 'precision', 'threads': 'threads',
+    'random_scope': 'random_scope',
+    'train_faults': 'train_faults', 'train_fault_agents': 'train_fault_agents',
 }
 
 
@@ -71,6 +77,16 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     group.add_argument('--device', help="'cpu', 'cuda' or 'cuda:N'")
     group.add_argument('--precision', choices=('fp32', 'bf16', 'auto'))
     group.add_argument('--threads', type=int, help='torch intra-op threads')
+    group.add_argument('--random-scope', choices=('joint', 'agent'),
+                       help='what a random_eps draw replaces: the whole action (joint, default) '
+                       'or one agent\'s; --resume keeps the run\'s own')
+    group.add_argument('--train-faults', type=float, metavar='P',
+                       help='fault-aware training: each exploration episode has, with '
+                            'probability P, one agent held open from a random step to its end '
+                            '(default 0: healthy training)')
+    group.add_argument('--train-fault-agents', metavar='AGENTS',
+                       help="agents a training fault disables: 'fingers' (default, all but the "
+                            "wrist), 'all', or a list such as thumb,index")
     group.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                        help='any TrainConfig field (YAML value), repeatable')
     data = parser.add_argument_group('recorded data (ROS 2 bags)')
@@ -97,6 +113,24 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
         if value is not None:
             overrides[field] = value
     overrides.update(set_overrides(args.set, 'train'))
+    return overrides
+
+
+def resume_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """Return the overrides, plus, on ``--resume``, the run's own ``random_scope``.
+
+    The default scope changed from agent to joint; a run keeps the scope it was started with
+    (run.json without the key: agent) unless ``--random-scope`` says otherwise, in which case the
+    trainer refuses the change.
+    """
+    from magcla_ros.core.train_config import LEGACY_DEFAULTS
+
+    overrides = overrides_from_args(args)
+    run_file = pathlib.Path(args.run_dir) / 'run.json'
+    if args.resume and run_file.is_file():
+        saved = {**LEGACY_DEFAULTS, **(json.loads(run_file.read_text()).get('config') or {})}
+        for key in LEGACY_DEFAULTS:
+            overrides.setdefault(key, saved[key])
     return overrides
 
 
@@ -160,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.core.trainer import format_profile, train
 
     try:
-        config = load_train_config(args.preset, overrides_from_args(args))
+        config = load_train_config(args.preset, resume_overrides(args))
         bags = recorded_bags(args.bags, args.run_dir, args.resume)
         if bags is None and args.online is not None:
             raise ConfigError('--online/--offline go with --bags')

@@ -184,29 +184,50 @@ class TrialResult:
     """The desired goal of the episode."""
 
 
-def run_trial(policy: PolicyFunction, env: SingleEnv, seed: int, faults: Iterable[str],
-              steps: int, is_success: Callable[[np.ndarray, np.ndarray], np.ndarray],
-              record: bool = False) -> TrialResult:
-    """Run one seeded episode with batch size 1; success is ``is_success`` at the last step."""
-    faults = frozenset(faults)
+FaultsAt = Callable[[int], Iterable[str]]
+"""The fault set applied at an episode step (a finger that fails midway)."""
+StateObserver = Callable[[int, dict[str, np.ndarray], frozenset[str]], None]
+"""``observe(step, obs, faults)``: one state of an episode and the faults applied at its step."""
+
+
+def run_trial(policy: PolicyFunction, env: SingleEnv, seed: int,
+              faults: Iterable[str] | FaultsAt, steps: int,
+              is_success: Callable[[np.ndarray, np.ndarray], np.ndarray],
+              record: bool = False, observe: StateObserver | None = None) -> TrialResult:
+    """Run one seeded episode with batch size 1; success is ``is_success`` at the last step.
+
+    ``faults`` is one fault set for the whole episode or a function of the step. ``observe``
+    sees every state, steps 0 (the reset) to ``steps``, with the fault set of its step, as
+    sim_node's ``/episode/status`` reports it (the renderer draws the episode from these).
+    """
+    faults_at = faults if callable(faults) else _fixed_faults(frozenset(faults))
     partition = env.partition
     obs = env.reset(seed)
     previous = np.zeros(partition.n_actuators, dtype=np.float32)
     executed_log, policy_log = [], []
-    for _ in range(steps):
+    for step in range(steps):
+        active = frozenset(faults_at(step))
+        if observe is not None:
+            observe(step, obs, active)
         action = np.asarray(policy(obs['observation'], obs['desired_goal'], previous))
         # The override is what the hand executes and what every actor sees next step.
-        executed = partition.apply_faults(action, faults).astype(np.float32)
+        executed = partition.apply_faults(action, active).astype(np.float32)
         obs, _, _, _, _ = env.step(executed)
         previous = executed
         if record:
             executed_log.append(executed)
             policy_log.append(action.astype(np.float32))
+    if observe is not None:
+        observe(steps, obs, frozenset(faults_at(steps)))
     success = bool(is_success(obs['achieved_goal'], obs['desired_goal']) > 0.5)
     return TrialResult(seed, success,
                        np.stack(executed_log) if record else None,
                        np.stack(policy_log) if record else None,
                        np.array(obs['achieved_goal']), np.array(obs['desired_goal']))
+
+
+def _fixed_faults(faults: frozenset[str]) -> FaultsAt:
+    return lambda step: faults
 
 
 def run_test_set(model_dir: str | os.PathLike[str], trials: int = DEFAULT_TEST_TRIALS
@@ -235,21 +256,31 @@ def _init_worker(model_dir: str, task: str) -> None:
                    steps=episode_steps(task), is_success=success_function(task))
 
 
-def _run_in_worker(job: tuple[str, int]) -> bool:
-    malfunction, seed = job
+def faults_from(faults: Iterable[str], first_step: int) -> FaultsAt:
+    """Return the fault timeline 'healthy before ``first_step``, ``faults`` from it on'."""
+    faults = frozenset(faults)
+    return lambda step: faults if step >= first_step else frozenset()
+
+
+def _run_in_worker(job: tuple[str, int, int]) -> bool:
+    malfunction, seed, malfunction_at = job
     faults = () if malfunction == NO_FAULT else (malfunction,)
-    return run_trial(_WORKER['policy'], _WORKER['env'], seed, faults, _WORKER['steps'],
+    return run_trial(_WORKER['policy'], _WORKER['env'], seed,
+                     faults_from(faults, malfunction_at), _WORKER['steps'],
                      _WORKER['is_success']).success
 
 
 def run_trials(model_dir: str | os.PathLike[str], task: str, malfunctions: Sequence[str],
                seeds: Sequence[int], workers: int = 1,
-               progress: Callable[[int], None] | None = None) -> dict[str, list[bool]]:
+               progress: Callable[[int], None] | None = None,
+               malfunction_at: int = 0) -> dict[str, list[bool]]:
     """Run every (malfunction, seed) trial; ``workers`` > 1 uses a process pool.
 
     Trials are independent seeded episodes, so the results do not depend on ``workers``.
+    A malfunction starts at step ``malfunction_at`` (0: the whole episode, as in the paper);
+    before it the hand is healthy.
     """
-    jobs = [(m, s) for m in malfunctions for s in seeds]
+    jobs = [(m, s, malfunction_at) for m in malfunctions for s in seeds]
     if workers <= 1:
         _init_worker(str(model_dir), task)
         outcomes = []
@@ -269,7 +300,7 @@ def run_trials(model_dir: str | os.PathLike[str], task: str, malfunctions: Seque
                 if progress:
                     progress(1)
     results: dict[str, list[bool]] = {m: [] for m in malfunctions}
-    for (malfunction, _), outcome in zip(jobs, outcomes):
+    for (malfunction, _, _), outcome in zip(jobs, outcomes):
         results[malfunction].append(bool(outcome))
     return results
 
@@ -314,18 +345,27 @@ def summarize(outcomes: Mapping[str, Sequence[bool]]) -> dict[str, Any]:
 
 def evaluate_model(model_dir: str | os.PathLike[str], trials: int = DEFAULT_TEST_TRIALS,
                    malfunctions: str = 'all', workers: int = 1,
-                   progress: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Evaluate an exported model on the test set; returns the JSON-able result."""
+                   progress: Callable[[int], None] | None = None,
+                   malfunction_at: int = 0) -> dict[str, Any]:
+    """Evaluate an exported model on the test set; returns the JSON-able result.
+
+    ``malfunction_at``: the step each malfunction starts at (the finger breaks while the
+    object moves, as ``/fault`` does in the graph); 0, the paper's test, disables it from the
+    start. ``ValueError`` unless it is a step of the episode.
+    """
     from magcla_ros.core.plots import configuration_label
     from magcla_ros.core.policy import read_manifest
 
     model_dir = pathlib.Path(model_dir)
     manifest = read_manifest(model_dir)
     task = manifest['task']
+    if not 0 <= malfunction_at < episode_steps(task):
+        raise ValueError(f'malfunction step must lie in 0..{episode_steps(task) - 1} (the '
+                         f'steps of a {task} episode), got {malfunction_at}')
     env = make_single_env(task)
     chosen = parse_malfunctions(malfunctions, env.partition)
     seeds = test_seeds(trials)
-    outcomes = run_trials(model_dir, task, chosen, seeds, workers, progress)
+    outcomes = run_trials(model_dir, task, chosen, seeds, workers, progress, malfunction_at)
     result = {
         'format': EVAL_FORMAT,
         'model': str(model_dir),
@@ -337,6 +377,7 @@ def evaluate_model(model_dir: str | os.PathLike[str], trials: int = DEFAULT_TEST
         'validation_success': manifest.get('validation_success'),
         'trials': trials,
         'seeds': f'test set: env seed {TEST_SEED_BASE} + i for i < {trials}',
+        'malfunction_at': malfunction_at,
         **summarize(outcomes),
     }
     return result
@@ -375,8 +416,10 @@ def table_markdown(results: Sequence[Mapping[str, Any]]) -> str:
         best_rd = min(averages) if averages else None
         for row in rows:
             table = row['malfunctions']
-            cells = [row['label'], _number(table[NO_FAULT]['sr'],
-                                           len(rows) > 1 and table[NO_FAULT]['sr'] == best_sr)]
+            at = row.get('malfunction_at', 0)
+            label = row['label'] + (f' (faults from step {at})' if at else '')
+            cells = [label, _number(table[NO_FAULT]['sr'],
+                                    len(rows) > 1 and table[NO_FAULT]['sr'] == best_sr)]
             for m in malfunctions:
                 entry = table.get(m)
                 cells += ([_number(entry['sr']), _number(entry['rd'])] if entry else ['', ''])
@@ -389,4 +432,7 @@ def table_markdown(results: Sequence[Mapping[str, Any]]) -> str:
     lines.append(f'sr: success rate on the fixed test set ({", ".join(map(str, trials))} '
                  'trials); rd: 1 - sr_fault / sr; Ave rd: mean rd of the finger malfunctions '
                  '(wrist left out, rd < 0 counted as 0). Bold: best of a task.')
+    if any(r.get('malfunction_at', 0) for r in results):
+        lines.append('Malfunctions last the whole episode unless the row says from which step '
+                     'on (the finger breaks mid-episode; healthy before it).')
     return '\n'.join(lines) + '\n'

@@ -47,11 +47,20 @@ class ObservationLayout:
         action_valid: (n_agents, max_action_size) bool, False in padding slots.
         owner_agent, owner_slot: (n_actuators,) int64, for each action index the agent that
             commands it and that agent's output slot.
+        fault_agents: the agents a fault disables and a replay ``disabled`` mask lists: the
+            agents of the partition given (the fingers, also under DDPG's single agent).
+        fault_owner: (n_actuators,) int64, for each action index its agent in ``fault_agents``.
+        open_action: (n_actuators,) the open pose a disabled agent's actuators hold.
     """
 
     def __init__(self, partition: HandPartition, algo: str, obs_dim: int, goal_dim: int):
         if algo not in ('magcla', 'maddpg', 'ddpg'):
             raise ValueError(f"algo: {algo!r} is not one of ['magcla', 'maddpg', 'ddpg']")
+        self.fault_agents: tuple[str, ...] = tuple(partition.agents)
+        self.fault_owner = np.zeros(partition.n_actuators, dtype=np.int64)
+        for k, agent in enumerate(self.fault_agents):
+            self.fault_owner[partition.actuators_of(agent)] = k
+        self.open_action = np.asarray(partition.open_action)
         if algo == 'ddpg' and partition.n_agents > 1:
             partition = partition.single_agent()
         self.partition = partition
@@ -83,7 +92,7 @@ class ObservationLayout:
             self.owner_agent[own] = i
             self.owner_slot[own] = np.arange(len(own))
         for array in (self.prev_action_mask, self.own_action_mask, self.action_index,
-                      self.action_valid, self.owner_agent, self.owner_slot):
+                      self.action_valid, self.owner_agent, self.owner_slot, self.fault_owner):
             array.setflags(write=False)
 
     def agent_index(self, agent: str) -> int:

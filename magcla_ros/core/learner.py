@@ -23,6 +23,16 @@ G = n_agents under HER, where agent *i* learns from group *i* only):
 Losses are summed over agents: agent *i*'s parameters only receive the gradient of its own
 loss, unscaled.
 
+Disabled agents (fault-aware training, faulted bags: the batch's ``disabled`` mask): the
+transitions hold the executed actions, so the critics learn from them unchanged, and in the
+critic target an agent disabled at ``t + 1`` (``next_disabled``) holds the open pose instead of
+its target actor's output, as it would on the hand. Agent *i*'s actor gets no gradient from a
+transition where an actuator of it was disabled (its output was not executed): such a slot of
+the actor loss keeps the executed action and leaves the action penalty, while every other
+sample and agent is computed as without a mask (the mean stays over the whole batch, so each
+kept sample weighs what it weighed before). Under DDPG's single agent the mask acts per
+actuator. A batch without a mask runs exactly the update described above.
+
 Precision: with ``precision`` bf16 (or 'auto' on an AMX CPU / bf16 GPU) the update's hidden
 layers run in bf16: each network's hidden weights are cast once per update (the targets' once
 after each change of theirs), not once per op as autocast does, while the fp32 master weights,
@@ -34,8 +44,6 @@ critic losses within 0.1 %, actor losses within 1e-3 (test_learner). Measured on
 from __future__ import annotations
 
 import copy
-import functools
-import pathlib
 from typing import Literal
 
 import numpy as np
@@ -47,43 +55,8 @@ from magcla_ros.core.networks import AgentMLP, BoundMLP, load_layer_tensors_, ma
 from magcla_ros.core.normalizer import AllReduce, Normalizer
 from magcla_ros.core.replay import (EpisodeBatch, future_probability, sample_hindsight_indices,
                                     TransitionBatch)
+from magcla_ros.core.torch_settings import resolve_precision
 from magcla_ros.core.train_config import TrainConfig
-
-
-@functools.lru_cache(maxsize=1)
-def cpu_has_amx() -> bool:
-    """Whether this CPU has AMX bf16 tiles (torch's capability or ``/proc/cpuinfo`` flags)."""
-    if 'AMX' in str(torch.backends.cpu.get_cpu_capability()).upper():
-        return True
-    try:
-        flags = pathlib.Path('/proc/cpuinfo').read_text()
-    except OSError:
-        return False
-    return 'amx_bf16' in flags
-
-
-def resolve_precision(precision: str, device: torch.device | str) -> torch.dtype | None:
-    """Autocast dtype for ``precision`` on ``device``: bf16, or None for plain fp32.
-
-    'auto' picks bf16 on CPUs with AMX (measured 7-10x fp32 for the batched matmuls here) and
-    on GPUs that support bf16, fp32 elsewhere.
-    """
-    device = torch.device(device)
-    if precision == 'fp32':
-        return None
-    if precision == 'bf16':
-        return torch.bfloat16
-    if precision != 'auto':
-        raise ConfigError(f"precision: {precision!r} is not one of ['fp32', 'bf16', 'auto']")
-    if device.type == 'cuda':
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
-    return torch.bfloat16 if cpu_has_amx() else None
-
-
-def configure_torch(config: TrainConfig) -> None:
-    """Apply process-wide torch settings of ``config`` (intra-op threads)."""
-    if config.threads is not None:
-        torch.set_num_threads(config.threads)
 
 
 class MultiAgentDDPG:
@@ -148,6 +121,9 @@ class MultiAgentDDPG:
         self._owner_agent = as_tensor(layout.owner_agent, torch.int64)        # (A,)
         self._owner_slot = as_tensor(layout.owner_slot, torch.int64)          # (A,)
         self._owner_agent_np = np.asarray(layout.owner_agent)
+        self._fault_owner = as_tensor(layout.fault_owner, torch.int64)        # (A,)
+        self._open_action = as_tensor(layout.open_action)                     # (A,)
+        self._slot_index = as_tensor(layout.action_index, torch.int64)[:, None, :]  # (n, 1, a)
         # (weight versions, bound target networks): see _bound_targets.
         self._target_cache: tuple[tuple[int, ...], tuple[BoundMLP, BoundMLP]] | None = None
 
@@ -195,9 +171,10 @@ class MultiAgentDDPG:
         ``prev_actions`` are the actions each env executed at the previous step (zeros at
         t = 0). With ``explore``, as baselines: Gaussian noise ``noise_eps`` on the actor
         output, clipped to [-1, 1], then with probability ``random_eps`` a uniform random
-        action instead; that choice is drawn per env *and per agent* (each agent explores on
-        its own). ``rng`` draws all exploration noise (reproducible with a seeded generator).
-        Acting runs in fp32 whatever ``config.precision`` (only updates use bf16).
+        action instead; that choice is drawn per env for the whole action vector
+        (``random_scope`` joint, as baselines) or per env *and per agent* (agent: each agent
+        explores on its own). ``rng`` draws all exploration noise (reproducible with a seeded
+        generator). Acting runs in fp32 whatever ``config.precision`` (only updates use bf16).
         """
         single = np.ndim(obs) == 1
         obs, goal, prev_actions = (np.atleast_2d(np.asarray(v, dtype=np.float32))
@@ -213,8 +190,11 @@ class MultiAgentDDPG:
             n = actions.shape[0]
             noise = rng.normal(0.0, self.config.noise_eps, size=actions.shape)
             random_actions = rng.uniform(-1.0, 1.0, size=actions.shape)
-            take_random = rng.random(size=(n, self.layout.n_agents)) < self.config.random_eps
-            take_random = take_random[:, self._owner_agent_np]    # agent choice -> actuators
+            # joint draws one choice per env (as baselines); agent one per env and agent.
+            n_choices = self.layout.n_agents if self.config.random_scope == 'agent' else 1
+            take_random = rng.random(size=(n, n_choices)) < self.config.random_eps
+            if n_choices > 1:
+                take_random = take_random[:, self._owner_agent_np]    # agent -> actuators
             actions = np.clip(actions + noise, -1.0, 1.0)
             actions = np.where(take_random, random_actions, actions)
         actions = actions.astype(np.float32)
@@ -267,7 +247,22 @@ class MultiAgentDDPG:
         n, groups = self.layout.n_agents, rewards.shape[0]
         if groups not in (1, n):
             raise ValueError(f'batch has {groups} groups; expected 1 (SHER) or {n} (HER)')
-        return self._loss_graph(obs, goal, actions, prev_actions, next_obs, rewards)
+        disabled = None
+        if batch.disabled is not None:
+            disabled = tuple(self._disabled_actuators(mask, rewards.shape)
+                             for mask in (batch.disabled, batch.next_disabled))
+        return self._loss_graph(obs, goal, actions, prev_actions, next_obs, rewards, disabled)
+
+    def _disabled_actuators(self, mask: np.ndarray | None, shape: torch.Size) -> torch.Tensor:
+        """Per-agent ``(G, B, n_fault_agents)`` mask -> ``(G, B, A)`` float, 1: held open."""
+        if mask is None:
+            raise ValueError('a batch with a disabled mask needs next_disabled too')
+        mask = torch.as_tensor(np.asarray(mask, dtype=bool), device=self.device)
+        expected = (*shape, len(self.layout.fault_agents))
+        if tuple(mask.shape) != expected:
+            raise ValueError(f'disabled mask of shape {tuple(mask.shape)}, expected {expected} '
+                             f'(agents {", ".join(self.layout.fault_agents)})')
+        return mask[..., self._fault_owner].float()
 
     def _bound_targets(self) -> tuple[BoundMLP, BoundMLP]:
         """Target actor and critic in the compute dtype, cast again only once they changed.
@@ -285,9 +280,13 @@ class MultiAgentDDPG:
         return self._target_cache[1]
 
     def _loss_graph(self, obs: torch.Tensor, goal: torch.Tensor, actions: torch.Tensor,
-                    prev_actions: torch.Tensor, next_obs: torch.Tensor, rewards: torch.Tensor
+                    prev_actions: torch.Tensor, next_obs: torch.Tensor, rewards: torch.Tensor,
+                    disabled: tuple[torch.Tensor, torch.Tensor] | None = None
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """:meth:`_losses` on tensors ``(G, B, ...)``."""
+        """:meth:`_losses` on tensors ``(G, B, ...)``.
+
+        ``disabled``: the actuators held open at t and at t + 1, ``(G, B, A)`` float each.
+        """
         groups, batch_size = rewards.shape
         obs_goal = self._obs_goal(obs, goal)                      # (G, B, o + g)
         next_obs_goal = self._obs_goal(next_obs, goal)
@@ -303,6 +302,9 @@ class MultiAgentDDPG:
                                                          actions.reshape(*flat, -1)))
             next_actions = self._full_actions(next_padded)
             next_actions = next_actions.reshape(groups, batch_size, -1)
+            if disabled is not None:
+                # What the hand would execute next: a disabled agent stays open.
+                next_actions = torch.where(disabled[1] > 0, self._open_action, next_actions)
             next_q = target_critic(self._critic_input(next_obs_goal, next_actions))
             target = rewards + self.gamma * next_q.squeeze(-1)   # (n, B)
             target = target.clamp(-self.clip_return, 0.0)
@@ -310,13 +312,24 @@ class MultiAgentDDPG:
         q = critic(self._critic_input(obs_goal, actions)).squeeze(-1)
         critic_losses = (target - q).pow(2).mean(1)
         policy = actor(self._actor_input(obs_goal, prev_actions))
-        # eq. 4: agent i's slots get its actor's output, the others the executed actions.
-        own = policy[:, :, self._owner_slot] * self._own_mask
-        actor_actions = actions * (1.0 - self._own_mask) + own
+        live_slots = self._valid
+        if disabled is None:
+            # eq. 4: agent i's slots get its actor's output, the others the executed actions.
+            own = policy[:, :, self._owner_slot] * self._own_mask
+            actor_actions = actions * (1.0 - self._own_mask) + own
+        else:
+            # ... except where agent i was disabled: there its slots keep the executed (open)
+            # action and its output enters neither Q nor the penalty, so it gets no gradient.
+            acting = self._own_mask * (1.0 - disabled[0])            # (n, B, A)
+            actor_actions = actions * (1.0 - acting) + policy[:, :, self._owner_slot] * acting
+            n = self.layout.n_agents
+            held = disabled[0].expand(n, batch_size, -1).gather(
+                2, self._slot_index.expand(n, batch_size, -1))       # (n, B, max_a)
+            live_slots = self._valid * (1.0 - held)
         # The critics as constants: the actor loss moves the actors only, so one backward
         # pass of the summed losses gives both gradients.
         q_policy = critic.detached()(self._critic_input(obs_goal, actor_actions))
-        action_penalty = ((policy * self._valid).pow(2).sum((1, 2))
+        action_penalty = ((policy * live_slots).pow(2).sum((1, 2))
                           / (batch_size * self._action_sizes))
         actor_losses = -q_policy.squeeze(-1).mean(1) + self.action_l2 * action_penalty
         return critic_losses, actor_losses, q.mean()

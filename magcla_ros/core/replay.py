@@ -18,11 +18,17 @@ vectorized ``reward_fn(achieved_goal[t + 1], goal)`` call.
 
 Previous actions (the MAGCLA actor input) are not stored: they are ``actions[t - 1]``, zeros at
 ``t = 0``.
+
+Fault-aware training (:mod:`magcla_ros.core.faults`) and faulted bags add a per-step, per-agent
+``disabled`` mask (the agent's actuators were held open, its actor's output not executed). The
+buffer keeps one from the first episode that has one (earlier and later episodes without a mask
+count as healthy), and then a sampled batch carries the mask at ``t`` and at ``t + 1``; a buffer
+that never saw a mask stores, saves and samples exactly what it did before masks existed.
 """
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
@@ -39,12 +45,15 @@ class EpisodeBatch:
         achieved_goal: (n, T + 1, goal_dim), the achieved goal alongside each observation.
         desired_goal: (n, T, goal_dim), the goal the actors were given at each step.
         actions: (n, T, n_actuators), the executed actions (after any fault override).
+        disabled: (n, T, n_agents) bool or None, whether each agent of the env's partition was
+            disabled (held open) at each step; None: no agent ever was.
     """
 
     obs: np.ndarray
     achieved_goal: np.ndarray
     desired_goal: np.ndarray
     actions: np.ndarray
+    disabled: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.obs = np.asarray(self.obs, dtype=np.float32)
@@ -59,6 +68,17 @@ class EpisodeBatch:
             if value.ndim != 3 or value.shape[:2] != leading:
                 raise ValueError(f'EpisodeBatch.{name}: expected shape {leading} + (dim,) '
                                  f'for actions of shape {self.actions.shape}, got {value.shape}')
+        if self.disabled is not None:
+            self.disabled = np.asarray(self.disabled, dtype=bool)
+            if self.disabled.ndim != 3 or self.disabled.shape[:2] != (n, steps):
+                raise ValueError(f'EpisodeBatch.disabled: expected shape {(n, steps)} + '
+                                 f'(n_agents,), got {self.disabled.shape}')
+
+    def select(self, index: Any) -> EpisodeBatch:
+        """Return the episodes ``index`` picks (a slice, a mask or indices), mask included."""
+        return EpisodeBatch(self.obs[index], self.achieved_goal[index], self.desired_goal[index],
+                            self.actions[index],
+                            None if self.disabled is None else self.disabled[index])
 
     @property
     def n_episodes(self) -> int:
@@ -87,6 +107,8 @@ class TransitionBatch(NamedTuple):
     t: np.ndarray              # (G, B) int64 step in [0, T)
     future_t: np.ndarray       # (G, B) int64 in [t + 1, T], where the goal came from if relabelled
     relabelled: np.ndarray     # (G, B) bool, goal replaced by achieved_goal[future_t]
+    disabled: np.ndarray | None = None       # (G, B, n_agents) bool at t; None: no mask kept
+    next_disabled: np.ndarray | None = None  # (G, B, n_agents) bool at t + 1 (at t if t = T - 1)
 
 
 class HindsightIndices(NamedTuple):
@@ -127,6 +149,8 @@ class EpisodeReplayBuffer:
         self.achieved_goal = np.zeros((self.capacity, horizon + 1, goal_dim), dtype=np.float32)
         self.desired_goal = np.zeros((self.capacity, horizon, goal_dim), dtype=np.float32)
         self.actions = np.zeros((self.capacity, horizon, action_dim), dtype=np.float32)
+        self.disabled: np.ndarray | None = None
+        """(capacity, T, n_agents) bool once an episode with a mask was stored, else None."""
         self.n_episodes = 0
         """Whole episodes held (slots [0, n_episodes) are valid)."""
         self.next_slot = 0
@@ -155,26 +179,50 @@ class EpisodeReplayBuffer:
         self.achieved_goal[slots] = episodes.achieved_goal[keep]
         self.desired_goal[slots] = episodes.desired_goal[keep]
         self.actions[slots] = episodes.actions[keep]
+        if episodes.disabled is not None:
+            self.keep_disabled_mask(episodes.disabled.shape[-1])
+        if self.disabled is not None:
+            self.disabled[slots] = (False if episodes.disabled is None
+                                    else episodes.disabled[keep])
         self.next_slot = int((self.next_slot + n) % self.capacity)
         self.n_episodes = min(self.capacity, self.n_episodes + n)
         self.episodes_stored += n
 
+    def keep_disabled_mask(self, n_agents: int) -> None:
+        """Start keeping a disabled mask (all healthy so far); its width cannot change."""
+        if self.disabled is None:
+            self.disabled = np.zeros((self.capacity, self.horizon, n_agents), dtype=bool)
+        elif self.disabled.shape[-1] != n_agents:
+            raise ValueError(f'disabled mask of {n_agents} agents, the buffer keeps '
+                             f'{self.disabled.shape[-1]}')
+
     def state_dict(self) -> dict[str, np.ndarray]:
-        """Return the stored episodes and ring position (arrays only: safetensors / npz)."""
+        """Return the stored episodes and ring position (arrays only: safetensors / npz).
+
+        ``disabled`` is there only if the buffer keeps a mask.
+        """
         n = self.n_episodes
-        return {
+        state = {
             'obs': self.obs[:n].copy(), 'achieved_goal': self.achieved_goal[:n].copy(),
             'desired_goal': self.desired_goal[:n].copy(), 'actions': self.actions[:n].copy(),
             'position': np.array([self.n_episodes, self.next_slot, self.episodes_stored],
                                  dtype=np.int64),
         }
+        if self.disabled is not None:
+            state['disabled'] = self.disabled[:n].copy()
+        return state
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         """Restore what :meth:`state_dict` returned (same capacity and shapes)."""
         n, next_slot, stored = (int(v) for v in np.asarray(state['position']))
         if n > self.capacity:
             raise ValueError(f'replay state holds {n} episodes, capacity is {self.capacity}')
-        for name in ('obs', 'achieved_goal', 'desired_goal', 'actions'):
+        self.disabled = None
+        if 'disabled' in state:
+            self.keep_disabled_mask(np.shape(state['disabled'])[-1])
+        for name in ('obs', 'achieved_goal', 'desired_goal', 'actions', 'disabled'):
+            if name == 'disabled' and self.disabled is None:
+                continue
             value = np.asarray(state[name])
             if value.shape[1:] != getattr(self, name).shape[1:] or len(value) != n:
                 raise ValueError(f'replay state {name}: shape {value.shape} does not fit '
@@ -214,8 +262,14 @@ class HindsightSampler:
         rewards = np.asarray(rewards, dtype=np.float32).reshape(episode.shape)
         prev_actions = buffer.actions[episode, np.maximum(t - 1, 0)]
         prev_actions *= (t > 0)[..., None]
+        disabled = next_disabled = None
+        if buffer.disabled is not None:
+            # No draw: the mask follows the sampled (episode, t), relabelled or not.
+            disabled = buffer.disabled[episode, t]
+            next_disabled = buffer.disabled[episode, np.minimum(t + 1, buffer.horizon - 1)]
         return TransitionBatch(
             obs=buffer.obs[episode, t], goal=goal.astype(np.float32, copy=False),
             actions=buffer.actions[episode, t], prev_actions=prev_actions,
             next_obs=buffer.obs[episode, t + 1], rewards=rewards, episode=episode, t=t,
-            future_t=index.future_t, relabelled=index.relabelled)
+            future_t=index.future_t, relabelled=index.relabelled, disabled=disabled,
+            next_disabled=next_disabled)

@@ -10,6 +10,12 @@ test). ``task='toy'`` in the trainer selects it.
 
 Observation (4): point position (2) and the last displacement (2). Achieved goal: the point
 position; desired goal: the target position (2). Actions: 6 values in [-1, 1].
+
+A disabled agent (malfunction tests, fault-aware training) holds its open pose
+(:data:`OPEN_PUSH`): it goes on pushing at a fifth of its strength, as a finger held open still
+presses on the object, so the other two must counteract it. An open pose of 0 would merely
+remove the agent, which a policy trained on a healthy team already absorbs by feedback (any
+two axes span the plane).
 """
 from __future__ import annotations
 
@@ -28,10 +34,12 @@ ARENA = 1.0
 SPAWN = 0.8
 """Start points and goals are uniform in [-SPAWN, SPAWN]^2."""
 
+OPEN_PUSH = 0.2
+"""Normalized action every actuator of a disabled agent holds (its 'open pose')."""
 TOY_HAND_CONFIG: dict[str, Any] = {
     'agents': {'a': ['A0'], 'b': ['B0', 'B1'], 'c': ['C0', 'C1', 'C2']},
     'neighbours': {'a': ['b'], 'b': ['a', 'c'], 'c': ['b']},
-    'open_pose': {'default': 0.0},
+    'open_pose': {'default': OPEN_PUSH},
 }
 ACTUATOR_NAMES = ('A0', 'B0', 'B1', 'C0', 'C1', 'C2')
 AGENT_ANGLES_DEG = {'a': 0.0, 'b': 120.0, 'c': 240.0}

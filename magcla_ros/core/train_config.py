@@ -13,10 +13,15 @@ import dataclasses
 from typing import Any, Literal, Mapping
 
 from magcla_ros.core.config import ConfigError, from_mapping, load_yaml
+from magcla_ros.core.faults import check_fault_agents_spec, FINGERS
 
 ALGOS: tuple[str, ...] = ('magcla', 'maddpg', 'ddpg')
 REPLAYS: tuple[str, ...] = ('sher', 'her')
 PRECISIONS: tuple[str, ...] = ('fp32', 'bf16', 'auto')
+RANDOM_SCOPES: tuple[str, ...] = ('joint', 'agent')
+LEGACY_DEFAULTS: dict[str, Any] = {'random_scope': 'agent', 'train_faults': 0.0,
+                                   'train_fault_agents': FINGERS}
+"""Values of fields that run.json files written before the field existed were trained with."""
 DEFAULT_PRESET = 'paper'
 TRAIN_YAML = 'train.yaml'
 
@@ -74,7 +79,12 @@ class TrainConfig:
     replay_k: int = 4
     """'future' relabelling ratio: a goal is replaced with p = 1 - 1/(1 + k) (0.8)."""
     random_eps: float = 0.3
-    """Exploration: probability of a uniform random action, drawn per env and per agent."""
+    """Exploration: probability of a uniform random action (per env; see ``random_scope``)."""
+    random_scope: Literal['joint', 'agent'] = 'joint'
+    """What one ``random_eps`` draw replaces. joint (as baselines): the whole action vector,
+    every agent at once, so every algorithm explores alike (30 % fully random steps). agent:
+    each agent draws on its own, so with six agents 88 % of steps (1 - 0.7 ** 6) have at least
+    one random finger; runs started before this field existed were trained that way."""
     noise_eps: float = 0.2
     """Exploration: std of the Gaussian noise added to the actor output."""
     clip_obs: float = 200.0
@@ -85,6 +95,13 @@ class TrainConfig:
     """Lower bound of the normalizers' std."""
     grad_clip: float | None = None
     """If set, each agent's actor and critic gradient norm (its own slice) is clipped to it."""
+    train_faults: float = 0.0
+    """Fault-aware training (:mod:`magcla_ros.core.faults`): the probability that an
+    exploration episode has one agent disabled (held open, as the malfunction tests do) from a
+    random step to its end. 0, the default, is the paper's healthy training, bit for bit."""
+    train_fault_agents: str = FINGERS
+    """Which agents a training fault disables: 'fingers' (every agent but the wrist), 'all',
+    or a comma list such as 'thumb,index'."""
 
     overlap_collection: bool = False
     """Collect the next cycle's episodes on a second thread while this cycle's updates run,
@@ -127,7 +144,8 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` naming the first invalid field."""
-        choices = {'algo': ALGOS, 'replay': REPLAYS, 'precision': PRECISIONS}
+        choices = {'algo': ALGOS, 'replay': REPLAYS, 'precision': PRECISIONS,
+                   'random_scope': RANDOM_SCOPES}
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
                 raise ConfigError(f'{key}: {getattr(self, key)!r} is not one of {list(allowed)}')
@@ -148,6 +166,12 @@ class TrainConfig:
             raise ConfigError(f'polyak: must lie in [0, 1], got {self.polyak}')
         if not 0.0 <= self.random_eps <= 1.0:
             raise ConfigError(f'random_eps: must lie in [0, 1], got {self.random_eps}')
+        if not 0.0 <= self.train_faults <= 1.0:
+            raise ConfigError(f'train_faults: must lie in [0, 1], got {self.train_faults}')
+        try:
+            check_fault_agents_spec(self.train_fault_agents)
+        except ValueError as error:
+            raise ConfigError(f'train_fault_agents: {error}') from None
         if self.gamma is not None and not 0.0 <= self.gamma < 1.0:
             raise ConfigError(f'gamma: must lie in [0, 1), got {self.gamma}')
         if self.grad_clip is not None and self.grad_clip <= 0:

@@ -1,7 +1,9 @@
 """agent_node: one finger's actor (one process per agent), answering every simulator step.
 
-``agent_node --ros-args -p finger:=thumb -p model:=models/<name>`` loads only the thumb's
-actor (``load_agent_policy``). For each step it takes the state, the goal and, for MAGCLA, the
+``agent_node --ros-args -p finger:=thumb`` loads only the thumb's actor (``load_agent_policy``)
+of the shipped default policy (``config/graph.yaml`` ``launch.model``, found in the checkout or
+in ``share/magcla_ros/models`` of an install: :mod:`magcla_ros.core.shipped`); ``-p model:=``
+names another exported model. For each step it takes the state, the goal and, for MAGCLA, the
 effective actions of itself and its neighbours at the previous step (zeros at step 0), runs
 the actor and publishes ``/agents/<finger>/command``: its actuators' normalized actions,
 stamped with the step it answers. ``finger:=all`` runs a single-policy model (DDPG) in one node.
@@ -17,9 +19,11 @@ Where the inputs come from (parameter ``inputs``):
 
 Both give the same actions bit for bit (the same float64 values travel either way).
 
-Parameters: ``finger``, ``model``, ``task`` (refuse a model of another task; empty: no
-check; ``magcla launch`` sets it), ``inputs``, ``noise`` (std of Gaussian exploration noise
-added to the actions, clipped to [-1, 1]; 0 for evaluation), ``seed`` (of that noise).
+Parameters: ``finger`` (required), ``model`` (default: the shipped policy), ``task`` (refuse a
+model of another task; empty: no check; ``magcla launch`` sets it), ``inputs``, ``noise`` (std
+of Gaussian exploration noise added to the actions, clipped to [-1, 1]; 0 for evaluation),
+``seed`` (of that noise), ``discovery_wait`` (s: at start-up, look this long for another agent
+of the same finger on the domain and refuse to run beside it; 0: do not look).
 
 A message that fails validation is dropped with a throttled warning (if the step's real one
 never comes, the simulator holds the finger open). A simulator that restarts (its ticks go
@@ -28,7 +32,8 @@ back) is followed: buffers are reset.
 from __future__ import annotations
 
 import collections
-import sys
+import time
+from typing import NoReturn
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped
@@ -40,7 +45,6 @@ from std_msgs.msg import Float64MultiArray
 
 from magcla_ros.core.hand import partition_from_model
 from magcla_ros.core.hand_env import EPISODE_STEPS
-from magcla_ros.core.policy import load_agent_policy, PolicyError
 from magcla_ros.nodes import conversions, spinning, topics
 
 BUFFERED_TICKS = 64
@@ -62,22 +66,35 @@ class AgentNode(Node):
 
     def __init__(self) -> None:
         super().__init__('agent_node')
+        started = time.monotonic()  # discovery of the domain's other nodes runs from here on
         self.finger = self.declare_parameter('finger', '').value
-        model_dir = self.declare_parameter('model', '').value
+        model_name = self.declare_parameter('model', '').value
         noise = float(self.declare_parameter('noise', 0.0).value)
         seed = int(self.declare_parameter('seed', 0).value)
         inputs = self.declare_parameter('inputs', 'observation').value
         expected_task = self.declare_parameter('task', '').value
-        if not self.finger or not model_dir:
-            raise ValueError('parameters finger and model are required, e.g. '
-                             '--ros-args -p finger:=thumb -p model:=models/magcla_block')
+        discovery_wait = float(self.declare_parameter(
+            'discovery_wait', spinning.DISCOVERY_WAIT_S).value)
+        if not self.finger:
+            raise ValueError('parameter finger is required, e.g. --ros-args -p finger:=thumb '
+                             '(wrist, thumb, index, middle, ring or little; all for a '
+                             'single-policy model)')
         if inputs not in INPUTS:
             raise ValueError(f'inputs must be one of {INPUTS}, got {inputs!r}')
         if noise < 0:
             raise ValueError(f'noise must not be negative, got {noise}')
+        # Imported here, not at the top: torch loads while the discovery runs.
+        from magcla_ros.core.policy import load_agent_policy
+        from magcla_ros.core.shipped import default_model, find_model
+
+        model_dir = (find_model(model_name) if model_name
+                     else default_model(expected_task or None)).resolve()
         # A model of another task of the same hand would run (same shapes) and fail silently.
         self.policy = load_agent_policy(model_dir, self.finger,
                                         expect={'task': expected_task} if expected_task else None)
+        # Two agents of one finger would both answer every step: refuse to be the second.
+        spinning.refuse_if_taken(self, f'another agent for {self.finger}',
+                                 topics.command_topic(self.finger), started, discovery_wait)
         self.noise = noise
         self.rng = np.random.default_rng(seed)
         task = self.policy.manifest['task']
@@ -113,7 +130,8 @@ class AgentNode(Node):
         self.command_pub = self.create_publisher(
             JointState, topics.command_topic(self.finger), topics.COMMAND_QOS)
         self.get_logger().info(
-            f'{self.finger}: {self.policy.manifest["algo"]} actor of {model_dir} '
+            f'{self.finger}: {self.policy.manifest["algo"]} actor of {model_dir}'
+            f'{"" if model_name else " (the shipped default)"} '
             f'({len(self.policy.actuators)} actuators; previous actions of '
             f'{", ".join(self.observed_fingers) or "nobody"}; inputs {inputs}; noise {noise})')
 
@@ -211,10 +229,11 @@ class AgentNode(Node):
             conversions.action_message(self.policy.actuator_names, actions, tick))
 
 
-def main(args: list[str] | None = None) -> int:
-    """Run one agent until SIGINT/SIGTERM."""
-    return spinning.run_node('agent_node', AgentNode, (ValueError, PolicyError), args)
+def main(args: list[str] | None = None) -> NoReturn:
+    """Run one agent until SIGINT/SIGTERM, then end the process (``spinning.exit_after``)."""
+    # ValueError covers PolicyError (a bad model).
+    spinning.exit_after(lambda: spinning.run_node('agent_node', AgentNode, (ValueError,), args))
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    main()

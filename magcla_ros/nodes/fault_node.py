@@ -20,7 +20,7 @@ Parameters: ``task`` (for the hand's agent names), ``faults`` (initial set, ``no
 """
 from __future__ import annotations
 
-import sys
+from typing import NoReturn
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
@@ -131,10 +131,10 @@ class FaultNode(Node):
         self.publish_state()
 
 
-def main(args: list[str] | None = None) -> int:
-    """Run the fault node until SIGINT/SIGTERM."""
-    return spinning.run_node('fault_node', FaultNode, (ValueError,), args)
+def main(args: list[str] | None = None) -> NoReturn:
+    """Run the fault node until SIGINT/SIGTERM, then end the process (spinning.exit_after)."""
+    spinning.exit_after(lambda: spinning.run_node('fault_node', FaultNode, (ValueError,), args))
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    main()

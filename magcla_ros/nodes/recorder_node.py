@@ -258,6 +258,10 @@ def main(args: list[str] | None = None) -> int:
     except RecordingError as error:
         print(f'recorder_node: {error}', file=sys.stderr, flush=True)
         code = 1
+    except Exception:  # noqa: B902 - rclpy's RCLError, among others
+        # A signal shut the context down while spin built its wait set: a stop, not an error.
+        if node is None or node.context.ok():
+            raise
     finally:
         if node is not None:
             if not node.close():

@@ -11,10 +11,17 @@ Modes (parameter ``mode``):
 
 - ``lockstep``: a step waits for every live agent's command for that tick, at most
   ``agent_timeout`` s; an agent that misses it is a malfunction (its finger held open) and is
-  marked stale (``/diagnostics``) and not waited for until a command of it arrives again. The
-  first step waits up to ``startup_timeout`` s for all agents. Bit for bit the evaluator.
+  marked stale (``/diagnostics``) and not waited for until a command of it arrives again.
+  Bit for bit the evaluator.
 - ``realtime``: steps every ``period`` s with the latest command of each agent; one older than
   ``agent_timeout`` counts as missing (finger open).
+
+Start-up: the simulator first looks ``discovery_wait`` s for another simulator on its ROS
+domain and refuses to run beside one (exit code 2; 0: do not look). Then, in both modes, the
+first step waits for every agent, logging ``waiting for agents: thumb, ring`` every
+``WAITING_LOG_PERIOD_S`` s, so nodes started by hand come together in any order and with any
+delay; ``startup_timeout`` > 0 bounds that wait (the launchers set it: an agent that never
+came is then held open like a dead one). From the first step on the rules above apply.
 
 The executed action is ``apply_faults(commands, requested | schedule(step))`` cast to float32,
 exactly what :func:`magcla_ros.core.evaluate.run_trial` executes; the fault set comes latched
@@ -36,12 +43,13 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import pathlib
 import sys
 import threading
 import time
 import traceback
-from typing import Any
+from typing import Any, Callable, NoReturn
 
 import numpy as np
 import rclpy
@@ -63,6 +71,8 @@ from magcla_ros.core.hand_env import EPISODE_STEPS, HandEnv, is_success
 from magcla_ros.nodes import conversions, spinning, topics
 
 MODES = ('lockstep', 'realtime')
+WAITING_LOG_PERIOD_S = 5.0
+"""How often the first step says which agents it is still waiting for."""
 DEADLINE_SPIN_S = 0.002
 """Realtime: the last part of the wait for a step's deadline is spent spinning, not asleep."""
 
@@ -97,13 +107,16 @@ class SimNode(Node):
 
     def __init__(self) -> None:
         super().__init__('sim_node')
+        started = time.monotonic()  # discovery of the domain's other nodes runs from here on
         self.task = self.declare_parameter('task', 'block').value
         self.seed_base = int(self.declare_parameter('seed', TEST_SEED_BASE).value)
         self.episodes = int(self.declare_parameter('episodes', 0).value)
         self.mode = self.declare_parameter('mode', 'lockstep').value
         agents_text = self.declare_parameter('agents', '').value
         self.agent_timeout = float(self.declare_parameter('agent_timeout', 0.5).value)
-        self.startup_timeout = float(self.declare_parameter('startup_timeout', 60.0).value)
+        self.startup_timeout = float(self.declare_parameter('startup_timeout', 0.0).value)
+        discovery_wait = float(self.declare_parameter(
+            'discovery_wait', spinning.DISCOVERY_WAIT_S).value)
         self.wait_for_faults = bool(self.declare_parameter('wait_for_faults', False).value)
         self.period = float(self.declare_parameter('period', conversions.CONTROL_DT).value)
         self.late_threshold = float(self.declare_parameter('late_threshold', 0.005).value)
@@ -120,6 +133,9 @@ class SimNode(Node):
         self.max_lag_steps = max(1, int(np.ceil(self.agent_timeout / self.period)))
         if self.seed_base < 0 or self.episodes < 0:
             raise ValueError('seed and episodes must not be negative')
+        if self.startup_timeout < 0:
+            raise ValueError(f'startup_timeout must be 0 (wait for every agent) or positive, '
+                             f'got {self.startup_timeout}')
 
         self.env = HandEnv(self.task)
         self.partition = self.env.partition
@@ -137,6 +153,9 @@ class SimNode(Node):
         self.links = {a: AgentLink(a, command_partition.actuators_of(a),
                                    command_partition.actuator_names_of(a)) for a in agents}
         self.results_path = pathlib.Path(results_path) if results_path else None
+        # Two simulators on one domain would interleave their steps in every agent.
+        spinning.refuse_if_taken(self, 'another simulator', topics.OBSERVATION, started,
+                                 discovery_wait, unique_name=True)
 
         # Shared between the executor thread (callbacks) and the stepping thread.
         self.cond = threading.Condition()
@@ -347,7 +366,8 @@ class SimNode(Node):
         try:
             self.run_episodes()
         except Exception:  # noqa: B902 - the thread must report, not die silently
-            if not self.stopping.is_set():
+            # A signal that shut the context down fails the step's publishing: a stop.
+            if not self.stopping.is_set() and self.context.ok():
                 self.get_logger().error(f'simulation stopped: {traceback.format_exc()}')
                 self.exit_code = 1
         finally:
@@ -463,11 +483,15 @@ class SimNode(Node):
 
     def gather_lockstep(self, tick: int) -> tuple[dict[str, np.ndarray], list[str]]:
         """Wait for every live agent's command for ``tick``, at most the timeout."""
-        timeout = self.startup_timeout if self.first_step else self.agent_timeout
-        deadline = time.monotonic() + timeout
-        self.first_step = False
+        timeout, deadline = self.agent_timeout, time.monotonic() + self.agent_timeout
         changed = False
         with self.cond:
+            if self.first_step:
+                self.first_step = False
+                self.wait_for_first_step(lambda: [a for a, link in self.links.items()
+                                                  if link.alive and a not in self.pending])
+                # Whoever is still missing had its startup_timeout: held open from now on.
+                timeout, deadline = self.startup_timeout, time.monotonic()
             while not self.stopping.is_set():
                 waiting = [a for a, link in self.links.items()
                            if link.alive and a not in self.pending]
@@ -532,14 +556,29 @@ class SimNode(Node):
         while time.monotonic() < deadline and not self.stopping.is_set():
             time.sleep(0)  # let the other threads (the executor's callbacks) run
 
+    def wait_for_first_step(self, missing: Callable[[], list[str]]) -> None:
+        """(Lock held.) Wait until nobody is ``missing()``, at most ``startup_timeout`` if > 0.
+
+        Says who is missing at once and every ``WAITING_LOG_PERIOD_S`` s after.
+        """
+        now = time.monotonic()
+        deadline = now + self.startup_timeout if self.startup_timeout > 0 else math.inf
+        next_log = now
+        while not self.stopping.is_set():
+            waiting = missing()
+            now = time.monotonic()
+            if not waiting or now >= deadline:
+                return
+            if now >= next_log:
+                self.get_logger().info(f'waiting for agents: {", ".join(waiting)}')
+                next_log = now + WAITING_LOG_PERIOD_S
+            # Short waits: in realtime a command does not notify.
+            self.cond.wait(min(deadline - now, next_log - now, 0.05))
+
     def wait_for_first_commands(self) -> None:
-        """Realtime start: wait (up to startup_timeout) until every agent has answered."""
-        deadline = time.monotonic() + self.startup_timeout
+        """Realtime start: wait (see wait_for_first_step) until every agent has answered."""
         with self.cond:
-            while not self.stopping.is_set() and time.monotonic() < deadline:
-                if all(a in self.latest for a in self.links):
-                    break
-                self.cond.wait(0.05)
+            self.wait_for_first_step(lambda: [a for a in self.links if a not in self.latest])
             # The first to answer waited for the last one to start: an answer to the state
             # being executed is fresh however long ago it came (the age is for dead agents).
             now = time.monotonic()
@@ -667,8 +706,13 @@ class SimNode(Node):
             stream.write(json.dumps(record) + '\n')
 
 
-def main(args: list[str] | None = None) -> int:
-    """Run the simulator until its episodes are done or SIGINT/SIGTERM."""
+def main(args: list[str] | None = None) -> NoReturn:
+    """Run the simulator (:func:`run`), then end the process (``spinning.exit_after``)."""
+    spinning.exit_after(lambda: run(args))
+
+
+def run(args: list[str] | None = None) -> int:
+    """Run the simulator until its episodes are done or SIGINT/SIGTERM; the exit code."""
     rclpy.init(args=args)
     node = None
     try:
@@ -680,7 +724,8 @@ def main(args: list[str] | None = None) -> int:
         return node.exit_code
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
-    except (ValueError, ParameterException) as error:  # a bad parameter: say which, no traceback
+    except (ValueError, ParameterException, spinning.DomainTaken) as error:
+        # A bad parameter (or a busy domain): say which in one line, no traceback.
         print(f'sim_node: {error}', file=sys.stderr)
         return 2
     finally:
@@ -695,4 +740,4 @@ def main(args: list[str] | None = None) -> int:
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    main()

@@ -1,10 +1,21 @@
-"""How the graph's nodes spin: rclpy's C++ events executor, stopped by SIGINT/SIGTERM."""
+"""How the graph's nodes start and spin: one graph per domain, the events executor, signals.
+
+At start-up the simulator and each agent look for a node that already plays their part on
+their ROS domain (:func:`refuse_if_taken`): two simulators, or two agents for one finger, would
+mix two graphs' steps. Then they spin rclpy's C++ events executor until SIGINT/SIGTERM.
+"""
 from __future__ import annotations
 
+import atexit
+import os
+import signal
 import sys
-from typing import Callable, Sequence
+import time
+import traceback
+from typing import Callable, Iterable, NoReturn, Sequence
 
 import rclpy
+from rclpy.context import Context
 from rclpy.exceptions import ParameterException
 from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.experimental import EventsExecutor
@@ -12,6 +23,115 @@ from rclpy.node import Node
 
 SHUTDOWN_POLL_S = 0.1
 """How often the loop looks whether the context was shut down (by a signal)."""
+DISCOVERY_WAIT_S = 4.0
+"""How long a starting node looks for others on its domain (the ``discovery_wait`` parameter).
+
+Fast DDS does not always answer a new participant at once: then it is found at the others'
+next periodic announcement, every 3 s (measured here: 0.1 to 3.5 s). A killed process is no
+obstacle: a new participant only ever discovers live ones.
+"""
+DISCOVERY_POLL_S = 0.1
+DISCOVERY_SETTLE_S = 0.5
+UNKNOWN_NAME = '_NODE_NAME_UNKNOWN_'
+"""What rmw reports for an endpoint whose node's name has not been discovered yet."""
+UNKNOWN_LABEL = 'a node of unknown name'
+GRAPH_NODE_NAMES = ('sim_node', 'fault_node', 'recorder_node', 'camera_node', 'agent_node')
+"""Node names of a graph (the launchers name the agents ``agent_<finger>``)."""
+
+
+class DomainTaken(RuntimeError):
+    """Another node already plays this node's part on its ROS domain."""
+
+
+def qualified_name(name: str, namespace: str) -> str:
+    """``/namespace/name`` of a node (``UNKNOWN_LABEL`` while rmw does not know it)."""
+    if name == UNKNOWN_NAME:
+        return UNKNOWN_LABEL
+    return f'{namespace.rstrip("/")}/{name}'
+
+
+def wait_for_discovery(found: Callable[[], list[str]], started: float, wait: float
+                       ) -> list[str]:
+    """Poll ``found`` until it names something or ``wait`` s have passed since ``started``.
+
+    Something found before its node's name is known is waited for (within ``wait``) until
+    it has one.
+    """
+    while True:
+        holders = found()
+        if time.monotonic() >= started + wait or (
+                holders and not any(UNKNOWN_LABEL in h for h in holders)):
+            return holders
+        time.sleep(DISCOVERY_POLL_S)
+
+
+def refuse_if_taken(node: Node, part: str, topic: str, started: float, wait: float,
+                    unique_name: bool = False) -> None:
+    """Raise DomainTaken if another node publishes ``topic`` (or, ``unique_name``, has ours).
+
+    Call before creating the node's own publishers; ``started`` is when the node (and with it
+    the discovery) was created, so the wait overlaps whatever the node loaded meanwhile. A
+    ``wait`` of 0 skips the check. ``part`` says what the node is, for the message.
+    """
+    if wait <= 0:
+        return
+    own = (node.get_name(), node.get_namespace())
+
+    def holders() -> list[str]:
+        found = sorted({f'{qualified_name(i.node_name, i.node_namespace)} publishes {topic}'
+                        for i in node.get_publishers_info_by_topic(topic)})
+        if unique_name and node.get_node_names_and_namespaces().count(own) > 1:
+            found.append(f'another node is named {node.get_fully_qualified_name()}')
+        return found
+
+    taken = wait_for_discovery(holders, started, wait)
+    if taken:
+        raise DomainTaken(
+            f'{part} is already running on ROS_DOMAIN_ID={node.context.get_domain_id()} '
+            f'({"; ".join(taken)}): one graph per domain. Stop it, or start this one with '
+            'another ROS_DOMAIN_ID')
+
+
+def graph_nodes(node: Node, topics_published: Iterable[str] = ()) -> list[str]:
+    """Names of the graph nodes on ``node``'s domain: by name, or publishing one of the topics.
+
+    ``node`` itself is left out.
+    """
+    own = node.get_fully_qualified_name()
+    found = {qualified_name(name, namespace)
+             for name, namespace in node.get_node_names_and_namespaces()
+             if name in GRAPH_NODE_NAMES or name.startswith('agent_')}
+    for topic in topics_published:
+        found.update(qualified_name(i.node_name, i.node_namespace)
+                     for i in node.get_publishers_info_by_topic(topic))
+    found.discard(own)
+    return sorted(found)
+
+
+def graph_nodes_on_domain(domain_id: int, wait: float = DISCOVERY_WAIT_S) -> list[str]:
+    """Look at ``domain_id`` for up to ``wait`` s (less once found): its graph nodes' names.
+
+    For a supervisor (``magcla launch``) before it starts anything; a short-lived node of
+    its own, in its own context. Once one is found, the others get ``DISCOVERY_SETTLE_S``
+    to show up too (they usually come together), for a complete message.
+    """
+    from magcla_ros.nodes import topics
+
+    context = Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    try:
+        node = rclpy.create_node('magcla_domain_check', context=context)
+        started = time.monotonic()
+
+        def found() -> list[str]:
+            return graph_nodes(node, (topics.OBSERVATION,))
+
+        if not wait_for_discovery(found, started, wait):
+            return []
+        time.sleep(DISCOVERY_SETTLE_S)
+        return found()
+    finally:
+        rclpy.try_shutdown(context=context)
 
 
 def events_executor(node: Node) -> Executor:
@@ -30,7 +150,13 @@ def spin_until_shutdown(node: Node) -> None:
     executor = events_executor(node)
     try:
         while node.context.ok():
-            executor.spin_once(timeout_sec=SHUTDOWN_POLL_S)
+            try:
+                executor.spin_once(timeout_sec=SHUTDOWN_POLL_S)
+            except Exception:  # noqa: B902 - rclpy raises RCLError, among others
+                if node.context.ok():
+                    raise
+                # A callback that ran as a signal shut the context down (its publish failed:
+                # "publisher's context is invalid"): that is the stop, not an error.
     finally:
         executor.shutdown()
 
@@ -41,10 +167,10 @@ def run_node(name: str, make_node: Callable[[], Node],
     """Run a node's whole life: init, build, spin until SIGINT/SIGTERM, shut down.
 
     Returns the process exit code: 0 after a normal stop, 2 when building the node raised one
-    of ``setup_errors`` (a bad parameter or model) or a parameter of the wrong type
-    (``-p faults:=3``), printed as one line without a traceback.
+    of ``setup_errors`` (a bad parameter or model), a parameter of the wrong type
+    (``-p faults:=3``) or DomainTaken, printed as one line without a traceback.
     """
-    setup_errors = (*setup_errors, ParameterException)
+    setup_errors = (*setup_errors, ParameterException, DomainTaken)
     rclpy.init(args=args)
     node = None
     try:
@@ -60,3 +186,39 @@ def run_node(name: str, make_node: Callable[[], Node],
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def exit_after(run: Callable[[], int]) -> NoReturn:
+    """Run ``run`` (a node's life), then end the process with its exit code (exit_now).
+
+    An exception that escaped it is printed, exit code 1 (130 for KeyboardInterrupt): the
+    process ends at once however the node ended.
+    """
+    try:
+        code = run()
+    except KeyboardInterrupt:
+        code = 130
+    except BaseException:  # noqa: B902 - say what happened, then end the process anyway
+        traceback.print_exc()
+        code = 1
+    exit_now(code)
+
+
+def exit_now(code: int) -> NoReturn:
+    """End the process with ``code`` at once, without the interpreter's teardown.
+
+    For a node whose work is done (rclpy shut down, output flushed here, atexit functions
+    run): what is left is freeing its modules, which for an agent (torch) took 1.5 to 2 s of
+    CPU; six agents stopping together on a loaded machine then missed the launcher's
+    ``stop_timeout``.
+    """
+    # A late stop signal (the supervisor's, after a Ctrl-C) must not turn this into a death.
+    for number in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(number, signal.SIG_IGN)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed or broken pipe: nothing more to say
+            pass
+    os._exit(code)

@@ -31,6 +31,8 @@ EPISODE_STATUS = '/episode/status'
 """diagnostic_msgs/DiagnosticArray: one status 'episode' with step, success, faults, ..."""
 MARKERS = '/hand/markers'
 """visualization_msgs/MarkerArray: hand bodies, links, object and goal for Foxglove/RViz."""
+IMAGE = '/hand/image'
+"""sensor_msgs/CompressedImage: camera_node's picture of the hand (``magcla launch --camera``)."""
 DIAGNOSTICS = '/diagnostics'
 """diagnostic_msgs/DiagnosticArray: one status per agent (OK / STALE) and one for the sim."""
 FAULT_INPUT = '/fault'
@@ -92,6 +94,11 @@ LATCHED_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 """The fault set: late joiners (the simulator, the recorder) get the current value."""
 
+IMAGE_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=5,
+    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+"""``/hand/image``: reliable, so the recorder's reliable reader matches; a few frames deep."""
+
 FAULT_INPUT_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=10,
     reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
@@ -114,6 +121,7 @@ def graph_topics(command_agents: Sequence[str], fingers: Sequence[str]
         GOAL_POSE: ('geometry_msgs/msg/PoseStamped', STEP_QOS),
         EPISODE_STATUS: ('diagnostic_msgs/msg/DiagnosticArray', STEP_QOS),
         MARKERS: ('visualization_msgs/msg/MarkerArray', STEP_QOS),
+        IMAGE: ('sensor_msgs/msg/CompressedImage', IMAGE_QOS),
         DIAGNOSTICS: ('diagnostic_msgs/msg/DiagnosticArray', COMMAND_QOS),
         FAULT_INPUT: ('std_msgs/msg/String', FAULT_INPUT_QOS),
         FAULT_STATE: ('diagnostic_msgs/msg/DiagnosticStatus', LATCHED_QOS),

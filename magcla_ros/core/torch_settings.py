@@ -1,0 +1,51 @@
+"""How torch computes on this machine: the update's precision (bf16 or fp32) and its threads.
+
+'auto' precision asks the hardware: bf16 on CPUs with AMX tiles and on GPUs that support bf16,
+fp32 elsewhere. How the learner then uses bf16 (hidden layers only, fp32 master weights) is
+described in :mod:`magcla_ros.core.learner`.
+"""
+from __future__ import annotations
+
+import functools
+import pathlib
+
+import torch
+
+from magcla_ros.core.config import ConfigError
+from magcla_ros.core.train_config import TrainConfig
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_has_amx() -> bool:
+    """Whether this CPU has AMX bf16 tiles (torch's capability or ``/proc/cpuinfo`` flags)."""
+    if 'AMX' in str(torch.backends.cpu.get_cpu_capability()).upper():
+        return True
+    try:
+        flags = pathlib.Path('/proc/cpuinfo').read_text()
+    except OSError:
+        return False
+    return 'amx_bf16' in flags
+
+
+def resolve_precision(precision: str, device: torch.device | str) -> torch.dtype | None:
+    """Autocast dtype for ``precision`` on ``device``: bf16, or None for plain fp32.
+
+    'auto' picks bf16 on CPUs with AMX (measured 7-10x fp32 for the batched matmuls here) and
+    on GPUs that support bf16, fp32 elsewhere.
+    """
+    device = torch.device(device)
+    if precision == 'fp32':
+        return None
+    if precision == 'bf16':
+        return torch.bfloat16
+    if precision != 'auto':
+        raise ConfigError(f"precision: {precision!r} is not one of ['fp32', 'bf16', 'auto']")
+    if device.type == 'cuda':
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
+    return torch.bfloat16 if cpu_has_amx() else None
+
+
+def configure_torch(config: TrainConfig) -> None:
+    """Apply process-wide torch settings of ``config`` (intra-op threads)."""
+    if config.threads is not None:
+        torch.set_num_threads(config.threads)

@@ -1,0 +1,224 @@
+"""Warm start: a new run whose learner is another run's checkpoint, bit for bit.
+
+A warm-started run (``init_from``: another run's folder or its ``checkpoint.safetensors``)
+starts with the source's actors, critics, targets, both Adam states and the normalizers'
+running sums instead of a fresh initialization. Everything else is the new run's own: epoch,
+episode, step and update counters start at 0, the replay buffer starts empty (offline: only the
+recorded episodes), and the seed (exploration, sampling, normalizer draws) is its config's. The
+source file is read once, as safetensors bytes (never unpickled), next to its run.json; a
+source of another task, algorithm, observation layout, network sizes or normalizer clipping is
+refused (:data:`INIT_STRUCTURE`, :class:`CheckpointError`). run.json and the exported
+manifest's ``training`` block record the source (``init``: path, size, SHA-256, its epoch and
+updates, and the source's own ``init``, so a chain of warm starts keeps its lineage). A
+warm-started run resumes from its own checkpoint like any other (the source is not read again;
+it may have changed since); killed before its first checkpoint, it starts over from the source
+named in run.json.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+from typing import Any
+
+import torch
+
+from magcla_ros.core import evaluate
+from magcla_ros.core.checkpoint import CheckpointError, decode_tensors
+from magcla_ros.core.config import from_mapping
+from magcla_ros.core.layout import ObservationLayout
+from magcla_ros.core.learner import MultiAgentDDPG
+from magcla_ros.core.train_config import TrainConfig
+from magcla_ros.core.training.run_folder import CHECKPOINT_FILE, CHECKPOINT_FORMAT, RUN_FILE
+
+# Config fields a warm-started run must share with its source: what the networks' weights and
+# the normalizers' sums mean (task, actor inputs, widths, how observations are normalized).
+INIT_STRUCTURE = ('task', 'algo', 'hidden_sizes', 'clip_obs', 'norm_clip', 'norm_eps')
+SNAPSHOT_FILE = 'snapshot.json'
+"""Beside a copied checkpoint (``magcla loop --init-run``): where and when it was copied from."""
+
+
+@dataclasses.dataclass
+class InitSource:
+    """A run's checkpoint that a new run starts from, read once (safetensors, never pickle).
+
+    Attributes:
+        checkpoint: the ``checkpoint.safetensors`` file.
+        sha256, bytes: of the file's bytes as read (the tensors come from these bytes).
+        metadata: the checkpoint's JSON metadata (epoch, episodes, env steps, ...).
+        run: the source's run.json (task, algorithm, config, its own ``init``).
+        tensors: the learner's state (:meth:`MultiAgentDDPG.state_dict` names).
+    """
+
+    checkpoint: pathlib.Path
+    sha256: str
+    bytes: int
+    metadata: dict[str, Any]
+    run: dict[str, Any]
+    tensors: dict[str, torch.Tensor] = dataclasses.field(repr=False)
+
+    @property
+    def epoch(self) -> int:
+        """Epochs the source had completed at this checkpoint."""
+        return int(self.metadata['epoch'])
+
+    @property
+    def updates(self) -> int:
+        """Updates the source's learner had made at this checkpoint."""
+        return int(self.tensors['meta.n_updates'][0])
+
+    def manifest(self) -> dict[str, Any]:
+        """Describe the source: the ``init`` entry of run.json and the exported manifest."""
+        about = {
+            'path': str(self.checkpoint.resolve()), 'bytes': self.bytes, 'sha256': self.sha256,
+            'epoch': self.epoch, 'updates': self.updates,
+            'episodes': self.metadata.get('episodes'), 'env_steps': self.metadata.get('env_steps'),
+            'validation_success': self.metadata.get('validation_success'),
+            'task': self.run.get('task'), 'algo': self.run.get('algo'),
+            'replay': self.run.get('replay'), 'seed': self.run.get('seed'),
+            'collect': self.run.get('collect', True),
+            'recorded_episodes': (self.run.get('recorded') or {}).get('episodes'),
+            # The source's own start: a chain of warm starts keeps its whole lineage.
+            'init': self.run.get('init'),
+        }
+        snapshot = self.checkpoint.parent / SNAPSHOT_FILE
+        if snapshot.is_file():
+            about['copied_from'] = json.loads(snapshot.read_text()).get('source')
+        return about
+
+    def normalized_sources(self) -> set[str]:
+        """SHA-256 of every recorded file whose episodes are already in the normalizers."""
+        if 'normalized_sources' in self.run:
+            return set(self.run['normalized_sources'])
+        sources = (self.run.get('recorded') or {}).get('sources', [])
+        return {source['sha256'] for source in sources}
+
+
+def init_checkpoint_path(path: str | os.PathLike[str]) -> pathlib.Path:
+    """Return the checkpoint file of ``path``: a run folder or the file itself."""
+    path = pathlib.Path(path)
+    return path / CHECKPOINT_FILE if path.is_dir() else path
+
+
+def read_init_source(path: str | os.PathLike[str]) -> InitSource:
+    """Read a run's checkpoint (``path``: the run folder or the file) and its run.json.
+
+    The bytes are read once, so the SHA-256 describes exactly the tensors loaded, even while
+    the source run goes on writing checkpoints (each written atomically). Nothing is
+    unpickled: a pickle (``torch.save``) file is refused as not being safetensors.
+    """
+    checkpoint = init_checkpoint_path(path)
+    try:
+        data = checkpoint.read_bytes()
+    except OSError as error:
+        raise CheckpointError(f'cannot read the init checkpoint {checkpoint}: {error}') from error
+    tensors, metadata = decode_tensors(data, checkpoint)
+    if not isinstance(metadata, dict) or metadata.get('format') != CHECKPOINT_FORMAT:
+        raise CheckpointError(f'{checkpoint}: not a {CHECKPOINT_FORMAT} file (give a run '
+                              f'folder or its {CHECKPOINT_FILE}, as the trainer writes it)')
+    run_file = checkpoint.parent / RUN_FILE
+    try:
+        run = json.loads(run_file.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise CheckpointError(f'{checkpoint}: a warm start needs the run.json beside it (task, '
+                              f'algorithm, config): {error}') from error
+    learner_tensors = {k[len('learner.'):]: v for k, v in tensors.items()
+                       if k.startswith('learner.')}
+    if 'meta.dims' not in learner_tensors or 'meta.n_updates' not in learner_tensors:
+        raise CheckpointError(f'{checkpoint}: holds no learner state')
+    return InitSource(checkpoint, hashlib.sha256(data).hexdigest(), len(data), metadata, run,
+                      learner_tensors)
+
+
+def check_init_source(init: InitSource, config: TrainConfig,
+                      layout: ObservationLayout | None = None) -> None:
+    """Refuse a source whose task, algorithm, layout, widths or normalizing differ from ours.
+
+    ``layout`` is compared with the source's run.json ``layout`` where it has one (runs
+    started before it was written have none; their tensor shapes are still checked when the
+    learner is loaded).
+    """
+    source_config = init.run.get('config') or {}
+    ours = json.loads(json.dumps(dataclasses.asdict(config)))
+    for key in INIT_STRUCTURE:
+        theirs = source_config.get(key, init.run.get(key))
+        if theirs != ours[key]:
+            raise CheckpointError(
+                f'{init.checkpoint}: cannot start this run from it: the source has '
+                f'{key}={theirs!r}, this run {key}={ours[key]!r} (a warm start needs the same '
+                f'{", ".join(INIT_STRUCTURE)})')
+    if layout is not None and 'layout' in init.run:
+        if init.run['layout'] != json.loads(json.dumps(layout.manifest())):
+            raise CheckpointError(
+                f'{init.checkpoint}: cannot start this run from it: its observation layout '
+                '(agents, actuators, observed neighbour actions) differs from this run\'s '
+                '(config/hand.yaml changed?)')
+
+
+def warm_start(learner: MultiAgentDDPG, init: InitSource, config: TrainConfig) -> None:
+    """Load ``init``'s learner state into ``learner`` (checked); the update count starts at 0.
+
+    Networks, targets, Adam moments and steps and the normalizers' running sums become the
+    source's, bit for bit. ``n_updates`` is reset: it counts this run's updates (the source's
+    are in ``init``); Adam's own step counts go on, so its bias correction continues as in an
+    uninterrupted run.
+    """
+    check_init_source(init, config, learner.layout)
+    try:
+        learner.load_state_dict(init.tensors)
+    except (KeyError, ValueError) as error:
+        raise CheckpointError(f'{init.checkpoint}: cannot start this run from it: '
+                              f'{error}') from error
+    learner.n_updates = 0
+
+
+def learner_from_checkpoint(path: str | os.PathLike[str] | InitSource,
+                            device: str = 'cpu') -> MultiAgentDDPG:
+    """Rebuild a run's learner from its checkpoint, with the run's config (``n_updates`` kept).
+
+    For exporting a checkpoint's policy without training (``magcla loop --init-run``).
+    """
+    init = path if isinstance(path, InitSource) else read_init_source(path)
+    config = from_mapping(TrainConfig, {**(init.run.get('config') or {}), 'device': device},
+                          f'{init.checkpoint.parent / RUN_FILE}:config')
+    env = evaluate.make_batched_env(config.task, 1, 1)
+    try:
+        layout = ObservationLayout(env.partition, config.algo, env.obs_dim, env.goal_dim)
+    finally:
+        env.close()
+    learner = MultiAgentDDPG(layout, config, device=device,
+                             horizon=evaluate.episode_steps(config.task))
+    updates = init.updates
+    warm_start(learner, init, config)
+    learner.n_updates = updates
+    return learner
+
+
+def export_checkpoint_policy(path: str | os.PathLike[str] | InitSource,
+                             export_dir: str | os.PathLike[str]) -> pathlib.Path:
+    """Export the policy of a run's checkpoint as the trainer would have exported it there."""
+    from magcla_ros.core.policy import export_policy
+
+    init = path if isinstance(path, InitSource) else read_init_source(path)
+    learner = learner_from_checkpoint(init)
+    config = learner.config
+    meta = init.metadata
+    return export_policy(learner, export_dir, {
+        'task': config.task, 'replay': config.replay, 'seed': config.seed,
+        'preset': init.run.get('preset'),
+        'validation_success': meta.get('validation_success'),
+        'run_dir': str(init.checkpoint.parent),
+        'training': {
+            'epochs': init.epoch, 'cycles_per_epoch': config.cycles_per_epoch,
+            'batches_per_cycle': config.batches_per_cycle,
+            'episodes': meta.get('episodes'), 'env_steps': meta.get('env_steps'),
+            'updates': init.updates, 'wall_time_s': meta.get('wall_time_s'),
+            'collect': init.run.get('collect', True),
+            'recorded': init.run.get('recorded'),
+            'init': init.run.get('init'),
+            'exported_from_checkpoint': {k: v for k, v in init.manifest().items()
+                                         if k in ('path', 'bytes', 'sha256', 'epoch')},
+        },
+    })

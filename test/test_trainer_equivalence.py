@@ -1,0 +1,345 @@
+"""Training gives the results recorded in test/fixtures, bit for bit; old run folders resume.
+
+``test/fixtures/trainer_equivalence.json`` holds digests of everything small runs write
+(progress.csv without its wall times, checkpoint and replay-chunk tensors and metadata,
+TensorBoard scalars, run.json, the export, the counters of ``TrainResult``), recorded with
+the trainer as it was before it became the ``magcla_ros.core.training`` package. A change
+that moves code around must keep them; one that changes results on purpose records them again
+(``python test/test_trainer_equivalence.py --record``) and says why in its commit.
+
+``test/fixtures/trainer_resume/`` holds run folders written by that trainer, killed after a
+checkpoint; resuming them must continue exactly as that trainer continued them (the
+experiments' long runs are resumed by newer code). ``toy-legacy`` is a run.json from before the
+``random_scope`` field existed (the key removed; such runs explored per agent).
+
+Floating-point results are only reproducible on the same numerical stack (torch, numpy and
+MuJoCo versions, CPU kernels), recorded as ``platform``: elsewhere the digests are not
+compared (the test says so), the resume checks of the folders still run.
+"""
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import pathlib
+import platform
+import shutil
+import sys
+from typing import Any, Callable
+
+import numpy as np
+import pytest
+import torch
+
+from magcla_ros.core import checkpoint
+from magcla_ros.core.checkpoint import CheckpointError
+from magcla_ros.core.train_config import LEGACY_DEFAULTS, load_train_config
+from magcla_ros.core.trainer import CHECKPOINT_FILE, collect_episodes, RecordedEpisodes, train
+
+FIXTURES = pathlib.Path(__file__).resolve().parent / 'fixtures'
+DIGESTS = FIXTURES / 'trainer_equivalence.json'
+RESUME_FOLDERS = FIXTURES / 'trainer_resume'
+# As test_trainer.TOY: wraps the replay ring (10 episodes, 6 stored per epoch).
+TOY = {'task': 'toy', 'epochs': 4, 'cycles_per_epoch': 3, 'batches_per_cycle': 3,
+       'episodes_per_cycle': 2, 'validate_every': 2, 'validation_trials': 4,
+       'checkpoint_every': 1, 'buffer_transitions': 200, 'threads': 1}
+HAND = {'task': 'block', 'epochs': 2}
+# Scalars that measure this machine, not the run.
+VOLATILE_SCALARS = ('charts/wall_time_s', 'charts/peak_rss_mb', 'charts/env_steps_per_s',
+                    'charts/updates_per_s')
+
+
+def toy_config(**overrides: Any) -> Any:
+    return load_train_config('smoke', {**TOY, **overrides})
+
+
+def hand_config(**overrides: Any) -> Any:
+    return load_train_config('smoke', {**HAND, **overrides})
+
+
+def numerical_platform() -> dict[str, str]:
+    """What bit-exact floating-point results depend on."""
+    import mujoco
+
+    return {'torch': torch.__version__, 'numpy': np.__version__, 'mujoco': mujoco.__version__,
+            'cpu': torch.backends.cpu.get_cpu_capability(), 'machine': platform.machine(),
+            'python': platform.python_version()}
+
+
+# ------------------------------------------------------------------------------- digests
+
+def sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def json_sha(value: Any) -> str:
+    return sha(json.dumps(value, sort_keys=True).encode())
+
+
+def tensors_sha(tensors: dict[str, torch.Tensor]) -> str:
+    """One digest of every tensor's name, dtype, shape and bytes."""
+    digest = hashlib.sha256()
+    for name in sorted(tensors):
+        tensor = tensors[name].detach().cpu().contiguous()
+        digest.update(f'{name}|{tensor.dtype}|{tuple(tensor.shape)}|'.encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
+def safetensors_digest(path: pathlib.Path, drop: tuple[str, ...] = ()) -> dict[str, str]:
+    tensors, meta = checkpoint.load_tensors(path)
+    if isinstance(meta, dict):
+        meta = {k: v for k, v in meta.items() if k not in drop}
+    return {'tensors': tensors_sha(tensors), 'metadata': json_sha(meta)}
+
+
+def without_paths(manifest: dict[str, Any]) -> dict[str, Any]:
+    """``manifest`` without what depends on where and how fast the run ran (layout: hashed)."""
+    manifest = json.loads(json.dumps(manifest))
+    manifest.pop('run_dir', None)
+    for block in (manifest, manifest.get('training') or {}):
+        if isinstance(block.get('init'), dict):
+            # The source checkpoint's bytes hold its wall time.
+            for key in ('path', 'sha256', 'bytes'):
+                block['init'].pop(key, None)
+    (manifest.get('training') or {}).pop('wall_time_s', None)
+    if 'layout' in manifest:  # the bulk of the file, and the same in every scenario
+        manifest['layout'] = json_sha(manifest['layout'])
+    return manifest
+
+
+def tensorboard_digest(folder: pathlib.Path) -> dict[str, str]:
+    """Every event of every events file, in an order that file names (times, pids) don't set."""
+    from tensorboard.backend.event_processing.event_file_loader import LegacyEventFileLoader
+
+    events: dict[str, list[Any]] = {}
+    for path in folder.glob('events.out.tfevents.*'):
+        for event in LegacyEventFileLoader(str(path)).Load():
+            kind = event.WhichOneof('what')
+            if kind == 'summary':
+                for value in event.summary.value:
+                    # Values where they are the run's, steps only where they measure the machine.
+                    events.setdefault(value.tag, []).append(
+                        event.step if value.tag in VOLATILE_SCALARS
+                        else [event.step, value.simple_value])
+            elif kind != 'file_version':
+                events.setdefault(kind, []).append([event.step, str(getattr(event, kind))])
+    return {tag: json_sha(sorted(items)) for tag, items in sorted(events.items())}
+
+
+def run_digest(run_dir: pathlib.Path, export_dir: pathlib.Path | None = None,
+               result: Any = None) -> dict[str, Any]:
+    """Digests of everything a run wrote (and returned) that must not change."""
+    with open(run_dir / 'progress.csv', newline='') as stream:
+        rows = list(csv.DictReader(stream))
+    for row in rows:
+        assert float(row.pop('wall_time_s')) >= 0
+    out: dict[str, Any] = {
+        'run.json': without_paths(json.loads((run_dir / 'run.json').read_text())),
+        'progress.csv': json_sha(rows),
+        'epochs_in_csv': [int(row['epoch']) for row in rows],
+        'checkpoint': safetensors_digest(run_dir / CHECKPOINT_FILE, drop=('wall_time_s',)),
+        'tensorboard': tensorboard_digest(run_dir / 'tb'),
+    }
+    for chunk in sorted((run_dir / 'replay').glob('rank*/*.safetensors')):
+        out[str(chunk.relative_to(run_dir))] = safetensors_digest(chunk)
+    if export_dir is not None:
+        for item in sorted(export_dir.iterdir()):
+            if item.name == 'manifest.json':
+                out['export/manifest.json'] = without_paths(json.loads(item.read_text()))
+            else:
+                out[f'export/{item.name}'] = sha(item.read_bytes())
+    if result is not None:
+        out['result'] = {
+            'epochs_completed': result.epochs_completed, 'episodes': result.episodes,
+            'env_steps': result.env_steps, 'updates': result.updates,
+            'validation_success': result.validation_success,
+            'steps_collected': result.steps_collected, 'updates_done': result.updates_done,
+            'sections': sorted(result.timings), 'exported': result.export_dir is not None,
+        }
+    return out
+
+
+# ----------------------------------------------------------------------------- scenarios
+
+def toy_recorded(seed: int, n: int, name: str) -> RecordedEpisodes:
+    """``n`` toy episodes of a random learner, as if read from a bag file ``name``."""
+    from magcla_ros.core.layout import ObservationLayout
+    from magcla_ros.core.learner import MultiAgentDDPG
+    from magcla_ros.core.toy_task import BatchedToyEnv
+
+    env = BatchedToyEnv(n)
+    layout = ObservationLayout(env.partition, 'magcla', env.obs_dim, env.goal_dim)
+    learner = MultiAgentDDPG(layout, toy_config(seed=seed))
+    episodes, _ = collect_episodes(env, learner, range(seed, seed + n), 20, True,
+                                   np.random.default_rng(seed))
+    return RecordedEpisodes(episodes, [{'path': f'/bags/{name}.mcap', 'bytes': 1000 + n,
+                                        'sha256': name * 64, 'episodes': n}])
+
+
+def killed_and_resumed(tmp: pathlib.Path, config: Any, kill_after: int,
+                       **options: Any) -> dict[str, Any]:
+    """Train ``config`` killed after ``kill_after``, then resumed to the end and exported."""
+    run_dir, model = tmp / 'run', tmp / 'model'
+    options.setdefault('progress_bar', False)
+    first = train(config, run_dir, stop_after_epoch=kill_after, **options)
+    killed = run_digest(run_dir, result=first)
+    final = train(config, run_dir, resume=True, export_dir=model, **options)
+    return {'killed': killed, 'final': run_digest(run_dir, model, final)}
+
+
+def toy_collect(tmp: pathlib.Path) -> dict[str, Any]:
+    # The progress bar on: it only draws, and must keep drawing.
+    return killed_and_resumed(tmp, toy_config(), 2, progress_bar=True)
+
+
+def toy_overlap(tmp: pathlib.Path) -> dict[str, Any]:
+    config = toy_config(epochs=2, algo='maddpg', replay='her', overlap_collection=True)
+    return killed_and_resumed(tmp, config, 1)
+
+
+def toy_offline(tmp: pathlib.Path) -> dict[str, Any]:
+    return killed_and_resumed(tmp, toy_config(epochs=2, algo='ddpg'), 1, collect=False,
+                              recorded=toy_recorded(100, 5, 'a'))
+
+
+def toy_online_recorded(tmp: pathlib.Path) -> dict[str, Any]:
+    return killed_and_resumed(tmp, toy_config(epochs=2, replay='her', random_scope='agent'),
+                              1, recorded=toy_recorded(200, 3, 'b'))
+
+
+def toy_warm_start(tmp: pathlib.Path) -> dict[str, Any]:
+    source = tmp / 'source'
+    train(toy_config(epochs=2), source, progress_bar=False)
+    return killed_and_resumed(tmp, toy_config(seed=3, epochs=3), 1, init_from=source,
+                              recorded=toy_recorded(300, 2, 'c'))
+
+
+def hand_first_epoch(tmp: pathlib.Path) -> dict[str, Any]:
+    """The hand (smoke preset) killed after epoch 1: the fixture folder ``hand-smoke``."""
+    run_dir = tmp / 'run'
+    result = train(hand_config(), run_dir, progress_bar=False, stop_after_epoch=1,
+                   env_threads=1)
+    return {'killed': run_digest(run_dir, result=result)}
+
+
+SCENARIOS: dict[str, Callable[[pathlib.Path], dict[str, Any]]] = {
+    'toy-collect': toy_collect, 'toy-overlap': toy_overlap, 'toy-offline': toy_offline,
+    'toy-online-recorded': toy_online_recorded, 'toy-warm-start': toy_warm_start,
+    'hand-smoke': hand_first_epoch,
+}
+
+
+def resume_hand_folder(run_dir: pathlib.Path, model: pathlib.Path) -> dict[str, Any]:
+    """Resume ``hand-smoke`` the way the campaign does: ``magcla train --resume``."""
+    from magcla_ros.cli import main
+
+    assert main(['train', '--task', 'block', '--preset', 'smoke', '--epochs', '2',
+                 '--run-dir', str(run_dir), '--resume', '--export', str(model),
+                 '--no-progress', '--threads', '1', '--env-threads', '1']) == 0
+    return run_digest(run_dir, model)
+
+
+def resume_toy_legacy_folder(run_dir: pathlib.Path, model: pathlib.Path) -> dict[str, Any]:
+    # A run.json without random_scope was explored per agent: resuming it as joint is refused.
+    with pytest.raises(CheckpointError, match='random_scope'):
+        train(toy_config(), run_dir, resume=True, progress_bar=False)
+    result = train(toy_config(random_scope='agent'), run_dir, resume=True, export_dir=model,
+                   progress_bar=False)
+    return run_digest(run_dir, model, result)
+
+
+RESUMES: dict[str, Callable[[pathlib.Path, pathlib.Path], dict[str, Any]]] = {
+    'hand-smoke': resume_hand_folder, 'toy-legacy': resume_toy_legacy_folder,
+}
+
+
+# --------------------------------------------------------------------------------- tests
+
+def recorded() -> dict[str, Any]:
+    return json.loads(DIGESTS.read_text())
+
+
+def same_platform_or_skip(fixture: dict[str, Any]) -> None:
+    here = numerical_platform()
+    if fixture['platform'] != here:
+        pytest.skip(f'digests were recorded on {fixture["platform"]}, this is {here}: '
+                    'bit-exact floats are only defined on the same numerical stack')
+
+
+def differences(expected: Any, actual: Any, where: str = '') -> list[str]:
+    """Where ``actual`` differs from ``expected``.
+
+    A key the recording did not have is no difference if it is a config field added since,
+    at the value that reproduces the behaviour from before it (``LEGACY_DEFAULTS``).
+    """
+    if isinstance(expected, dict) and isinstance(actual, dict):
+        added_as_before = {key for key in set(actual) - set(expected)
+                           if key in LEGACY_DEFAULTS and actual[key] == LEGACY_DEFAULTS[key]}
+        return [d for key in sorted((set(expected) | set(actual)) - added_as_before)
+                for d in differences(expected.get(key), actual.get(key), f'{where}/{key}')]
+    return [] if expected == actual else [f'{where}: {expected!r} != {actual!r}']
+
+
+@pytest.mark.parametrize('name', sorted(SCENARIOS))
+def test_training_gives_the_recorded_results(name: str, tmp_path: pathlib.Path) -> None:
+    fixture = recorded()
+    same_platform_or_skip(fixture)
+    assert differences(fixture['scenarios'][name], SCENARIOS[name](tmp_path)) == []
+
+
+@pytest.mark.parametrize('name', sorted(RESUMES))
+def test_a_run_folder_written_before_resumes_as_it_did_then(
+        name: str, tmp_path: pathlib.Path) -> None:
+    fixture = recorded()
+    run_dir = tmp_path / 'run'
+    shutil.copytree(RESUME_FOLDERS / name, run_dir)
+    assert differences(fixture['folders'][name], run_digest(run_dir)) == []  # as committed
+    digest = RESUMES[name](run_dir, tmp_path / 'model')
+    expected = fixture['resumed'][name]
+    # These hold on any machine: the run went on from its checkpoint to the end.
+    assert digest['epochs_in_csv'] == expected['epochs_in_csv']
+    assert {k for k in digest if k.startswith('replay/')} == \
+        {k for k in expected if k.startswith('replay/')}
+    same_platform_or_skip(fixture)
+    assert differences(expected, digest) == []
+
+
+# ------------------------------------------------------------------------------- record
+
+def record(scratch: pathlib.Path) -> None:
+    """Run every scenario with the trainer as it is, write the digests and resume folders."""
+    import magcla_ros
+
+    print(f'recording with {magcla_ros.__file__}')
+    out: dict[str, Any] = {'platform': numerical_platform(), 'scenarios': {}, 'folders': {},
+                           'resumed': {}}
+    for name, scenario in SCENARIOS.items():
+        out['scenarios'][name] = scenario(scratch / name)
+        print(f'{name}: done')
+    # The resume folders: the hand killed after epoch 1 (its scenario's folder), and a toy run
+    # of before random_scope existed, killed after epoch 2.
+    shutil.rmtree(RESUME_FOLDERS, ignore_errors=True)
+    RESUME_FOLDERS.mkdir(parents=True)
+    shutil.copytree(scratch / 'hand-smoke' / 'run', RESUME_FOLDERS / 'hand-smoke')
+    legacy = RESUME_FOLDERS / 'toy-legacy'
+    train(toy_config(random_scope='agent'), legacy, progress_bar=False, stop_after_epoch=2)
+    run = json.loads((legacy / 'run.json').read_text())
+    del run['config']['random_scope']
+    (legacy / 'run.json').write_text(json.dumps(run, indent=2, sort_keys=True) + '\n')
+    for name, resume in RESUMES.items():
+        out['folders'][name] = run_digest(RESUME_FOLDERS / name)
+        copy = scratch / f'resume-{name}'
+        shutil.copytree(RESUME_FOLDERS / name, copy)
+        out['resumed'][name] = resume(copy, scratch / f'resume-{name}-model')
+        print(f'resumed {name}: done')
+    DIGESTS.write_text(json.dumps(out, indent=1, sort_keys=True) + '\n')
+
+
+if __name__ == '__main__':
+    import tempfile
+
+    if sys.argv[1:] != ['--record']:
+        sys.exit(f'usage: {sys.argv[0]} --record   (writes {DIGESTS} and {RESUME_FOLDERS})')
+    with tempfile.TemporaryDirectory() as folder:
+        record(pathlib.Path(folder))
