@@ -37,8 +37,15 @@ from magcla_ros.launcher import free_domain_id, graph_environment
 
 AGENT_TIMEOUT = 0.5
 """The shipped agent_timeout (config/graph.yaml): the bound is measured with the default."""
-STALE_MARGIN = 1.0
-"""Allowed on top of agent_timeout between a kill and its STALE status (a loaded machine)."""
+STALE_MARGIN = 4.0
+"""Allowed on top of agent_timeout between a kill and its STALE status arriving here.
+
+Gross on purpose: the wall time includes this process's and the simulator's scheduling on
+two shared cores (1.51 s in a lockstep CI run, 2026-12-15; 2.37 s in realtime once another
+graph competed). It catches a STALE that waits for ``startup_timeout`` (60 s) or never comes;
+the exact claim is the tick check of ``Kill.check_stale_tick`` (lockstep), and the times
+themselves are printed for docs/reliability.md, not asserted.
+"""
 BOUNDS: dict[str, list[float]] = {}
 """Measured kill -> STALE times per mode, printed at the end of each graph test."""
 
@@ -123,6 +130,26 @@ class Kill:
         self.bound = self.stale_at - self.killed_at
         """Seconds from the kill to the STALE status arriving on /diagnostics."""
         self.restarted_at = 0.0
+
+    def check_stale_tick(self) -> None:
+        """Lockstep: STALE at the first tick the dead agent did not answer, not later.
+
+        The simulator waits ``agent_timeout`` once, at that tick, then holds the finger open:
+        the last command of the killed process is for the step executed just before (the
+        previous tick, or the last step of the previous episode). Or it is for the STALE tick
+        itself: sent just before the kill but taken by the simulator's executor after the
+        wait had ended (on a loaded machine). Never older: then the simulator would have
+        stepped without it and waited again.
+        """
+        from magcla_ros.nodes import conversions, topics
+
+        answered = [conversions.stamp_to_tick(m.header.stamp)
+                    for arrived, m in self.listener.got(topics.command_topic(self.finger))
+                    if arrived <= self.stale_at]
+        stepped_before = max(t for t in executed(self.listener, self.finger)
+                             if t < self.stale_tick)
+        assert answered and stepped_before <= max(answered) <= self.stale_tick, \
+            (self.finger, max(answered, default=None), stepped_before, self.stale_tick)
 
     def restarted(self) -> None:
         """Note that a new process of the agent has been started (from now on)."""
@@ -320,12 +347,15 @@ def test_recorder_with_a_full_disk_says_so_and_keeps_every_flushed_message(
     contents = reader.BagContents()
     got = [deserialize_message(m.data, JointState).position[0]
            for m in reader.read_messages(path, contents)]
-    # Every flushed message is there, in order, nothing else; the cut chunk is dropped whole.
-    assert flushed > 0 and got == [float(i) for i in range(len(got))] and len(got) == flushed
+    # Every flushed message is there, in order, nothing else; a cut chunk is dropped whole.
+    # The chunk whose write failed can still be there whole: the write is chunk then message
+    # index, and the limit may fall in the index (a CI run kept one chunk more, 2026-12-15).
+    assert flushed > 0 and got == [float(i) for i in range(len(got))] and len(got) >= flushed
+    assert len(got) <= sent
     assert path.stat().st_size <= limit and not contents.finalized
     assert contents.stopped.startswith('the file ends inside a record')
     recovered = reader.recover(path, tmp_path / 'recovered.mcap')
-    assert recovered == flushed and reader.scan(tmp_path / 'recovered.mcap').finalized
+    assert recovered == len(got) and reader.scan(tmp_path / 'recovered.mcap').finalized
 
 
 # ---------------------------------------------------------------- training: kill -9
@@ -490,6 +520,7 @@ def test_lockstep_each_agent_killed_in_turn_is_held_open_reported_and_rejoins(
     kills = []
     for finger in FINGERS:
         kills.append(Kill(listener, finger, running.pid(finger), running.wait_until))
+        kills[-1].check_stale_tick()
         bounds.append(kills[-1].bound)
     for kill in kills:
         child = running.launcher.children[kill.finger]

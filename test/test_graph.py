@@ -417,7 +417,9 @@ def test_realtime_counts_the_steps_a_paused_agent_answers_late(
     fifo = 30 if os.geteuid() == 0 else 0
     running = graph(GraphOptions(model=str(model), episodes=3, mode='realtime', record=False,
                                  agent_timeout=0.5, fifo_priority=fifo))
-    running.wait_until(lambda: len(running.episodes()) >= 1, 120, 'the first episode')
+    # Generous waits: seven processes importing torch under SCHED_FIFO leave the test process
+    # (SCHED_OTHER) only the kernel's 5 % RT-throttling share of the cores (one CI run timed out).
+    running.wait_until(lambda: len(running.episodes()) >= 1, 240, 'the first episode')
     if fifo:
         for name in ('sim', *FINGERS):
             assert os.sched_getscheduler(running.pid(name)) == os.SCHED_FIFO, name
@@ -428,7 +430,7 @@ def test_realtime_counts_the_steps_a_paused_agent_answers_late(
     os.kill(running.pid('thumb'), signal.SIGSTOP)
     time.sleep(0.3)
     os.kill(running.pid('thumb'), signal.SIGCONT)
-    assert running.launcher.wait_for('sim', timeout=60) == 0, running.text()
+    assert running.launcher.wait_for('sim', timeout=120) == 0, running.text()
     summary = json.loads(running.results.read_text().splitlines()[-1])['summary']
     assert summary['steps'] == 300 and summary['timeouts']['thumb'] == 0, running.text()
     # 0.3 s is 7.5 periods: at least 6 steps executed an older answer of the thumb.

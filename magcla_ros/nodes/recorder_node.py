@@ -216,7 +216,8 @@ class RecorderNode(Node):
         self.writer.abandon()
         raise RecordingError(
             f'writing {self.writer.path} failed: {error}; recording stopped. The bag keeps the '
-            f'{self.writer.flushed_messages} messages written up to its last flush: read it '
+            f'{self.writer.flushed_messages} messages written up to its last flush (and the '
+            f'chunk being written if it reached the disk whole): read it '
             f'(magcla bag info) or finalize a copy with magcla_ros.bag.reader.recover') from None
 
     def close(self) -> bool:
