@@ -28,6 +28,7 @@ from hypothesis import given, HealthCheck, settings, strategies as st
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import JointState
 
+from magcla_ros.core import fault_schedule
 from magcla_ros.core.hand import AGENT_NAMES, partition_from_model
 from magcla_ros.nodes import conversions as conv
 from magcla_ros.nodes.conversions import MessageError
@@ -281,7 +282,7 @@ def test_fault_states_parse_or_raise_message_error(items: list[tuple[str, str]])
     values = dict(items)
     try:
         requested = PARTITION.parse_faults(values['requested'])
-        schedule = conv.parse_fault_schedule(values.get('schedule', ''), PARTITION)
+        schedule = fault_schedule.parse_fault_schedule(values.get('schedule', ''), PARTITION)
     except (KeyError, ValueError):
         with pytest.raises(MessageError):
             conv.faults_from_state_message(message, PARTITION)

@@ -76,6 +76,7 @@ def write_bag(path: pathlib.Path, rollouts: list[Rollout], joint_names, first_ep
     """Write the rollouts as sim_node publishes them; ``drop``/``change`` damage messages."""
     from rclpy.serialization import serialize_message
 
+    from magcla_ros.core.fault_schedule import format_faults
     from magcla_ros.core.hand import partition_from_model
     from magcla_ros.core.hand_env import is_success
     from magcla_ros.nodes import conversions, topics
@@ -122,7 +123,7 @@ def write_bag(path: pathlib.Path, rollouts: list[Rollout], joint_names, first_ep
             put(topics.EPISODE_STATUS, conversions.episode_status_message(tick, {
                 'seed': r.seed, 'success': bool(is_success(r.achieved[step], r.goal) > 0.5),
                 'done': step == 100, 'mode': 'lockstep',
-                'faults': conversions.format_faults(r.faults[step], partition),
+                'faults': format_faults(r.faults[step], partition),
                 'stale_agents': 'none'}), episode, step)
             if foreign and step == 5:
                 clock[0] += 1000

@@ -7,9 +7,10 @@ from builtin_interfaces.msg import Time
 from hypothesis import given, settings, strategies as st
 from hypothesis.extra.numpy import arrays
 
+from magcla_ros.core import fault_schedule
 from magcla_ros.core.hand import partition_from_model
 from magcla_ros.core.hand_env import HandEnv
-from magcla_ros.nodes import conversions as conv
+from magcla_ros.nodes import conversions as conv, markers
 from magcla_ros.nodes.conversions import MessageError
 
 MODEL = conv.load_hand_model('block')
@@ -209,21 +210,22 @@ def test_ticks_and_stamps() -> None:
 
 
 def test_fault_schedule() -> None:
-    schedule = conv.parse_fault_schedule('60:none; 30:thumb,Index', PARTITION)
+    schedule = fault_schedule.parse_fault_schedule('60:none; 30:thumb,Index', PARTITION)
     assert schedule == ((30, frozenset({'thumb', 'index'})), (60, frozenset()))
-    assert conv.parse_fault_schedule(['30:thumb,index', '60:none'], PARTITION) == schedule
-    assert conv.format_fault_schedule(schedule) == '30:index,thumb;60:none'
-    assert conv.scheduled_faults(schedule, 29) == frozenset()
-    assert conv.scheduled_faults(schedule, 30) == {'thumb', 'index'}
-    assert conv.scheduled_faults(schedule, 99) == frozenset()
-    assert conv.parse_fault_schedule('', PARTITION) == ()
+    listed = fault_schedule.parse_fault_schedule(['30:thumb,index', '60:none'], PARTITION)
+    assert listed == schedule
+    assert fault_schedule.format_fault_schedule(schedule) == '30:index,thumb;60:none'
+    assert fault_schedule.scheduled_faults(schedule, 29) == frozenset()
+    assert fault_schedule.scheduled_faults(schedule, 30) == {'thumb', 'index'}
+    assert fault_schedule.scheduled_faults(schedule, 99) == frozenset()
+    assert fault_schedule.parse_fault_schedule('', PARTITION) == ()
     for bad in ('thumb', '30', '101:thumb', 'x:thumb', '30:pinky'):
         with pytest.raises(ValueError):
-            conv.parse_fault_schedule(bad, PARTITION)
+            fault_schedule.parse_fault_schedule(bad, PARTITION)
 
 
 def test_fault_state_round_trip_and_rejection() -> None:
-    schedule = conv.parse_fault_schedule('30:ring', PARTITION)
+    schedule = fault_schedule.parse_fault_schedule('30:ring', PARTITION)
     message = conv.fault_state_message({'thumb'}, schedule, {'thumb', 'ring'}, PARTITION)
     assert message.message == 'thumb,ring' and message.name == 'faults'
     assert message.level == message.WARN
@@ -252,12 +254,12 @@ def test_episode_status_and_diagnostics() -> None:
 def test_markers_follow_bodies_object_and_goal() -> None:
     env = HandEnv('block')
     obs = env.reset(5)
-    builder = conv.MarkerBuilder(NAMES)
-    markers = builder.update(env.data.xpos, obs['achieved_goal'], obs['desired_goal'], 7)
-    bodies, links, obj, goal = markers.markers
+    builder = markers.MarkerBuilder(NAMES)
+    array = builder.update(env.data.xpos, obs['achieved_goal'], obs['desired_goal'], 7)
+    bodies, links, obj, goal = array.markers
     assert len(bodies.points) == len(NAMES.body_ids)
     assert bodies.points[0].x == env.data.xpos[NAMES.body_ids[0]][0]
     assert len(links.points) % 2 == 0 and links.points
     assert obj.pose.position.z == obs['achieved_goal'][2]
     assert goal.pose.orientation.w == obs['desired_goal'][3]
-    assert all(conv.stamp_to_tick(m.header.stamp) == 7 for m in markers.markers)
+    assert all(conv.stamp_to_tick(m.header.stamp) == 7 for m in array.markers)

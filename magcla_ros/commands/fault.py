@@ -32,7 +32,8 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     """Validate the names, publish once, wait for the acknowledgement."""
     from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.nodes.conversions import format_faults, load_hand_model
+    from magcla_ros.core.fault_schedule import format_faults
+    from magcla_ros.nodes.conversions import load_hand_model
     from magcla_ros.nodes.fault_node import parse_request
 
     partition = partition_from_model(load_hand_model('block'))

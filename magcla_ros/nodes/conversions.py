@@ -42,8 +42,9 @@ from nav_msgs.msg import Odometry
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
-from visualization_msgs.msg import Marker, MarkerArray
 
+from magcla_ros.core.fault_schedule import (
+    FaultSchedule, format_fault_schedule, format_faults, parse_fault_schedule)
 from magcla_ros.core.hand import HandPartition, NO_FAULT
 from magcla_ros.core.tasks import CONTROL_DT, EPISODE_STEPS
 
@@ -228,18 +229,18 @@ def state_messages(observation: np.ndarray, goal: np.ndarray, tick: int,
     odom.header.frame_id = WORLD_FRAME
     odom.child_frame_id = OBJECT_FRAME
     velocity = observation[2 * n:2 * n + 6]
-    _write_pose(odom.pose.pose, observation[2 * n + 6:])
+    write_pose(odom.pose.pose, observation[2 * n + 6:])
     twist = odom.twist.twist
     twist.linear.x, twist.linear.y, twist.linear.z = (float(v) for v in velocity[0:3])
     twist.angular.x, twist.angular.y, twist.angular.z = (float(v) for v in velocity[3:6])
     goal_pose = PoseStamped()
     goal_pose.header.stamp = stamp
     goal_pose.header.frame_id = WORLD_FRAME
-    _write_pose(goal_pose.pose, goal)
+    write_pose(goal_pose.pose, goal)
     return joints, odom, goal_pose
 
 
-def _write_pose(pose: Any, vector: np.ndarray) -> None:
+def write_pose(pose: Any, vector: np.ndarray) -> None:
     """Position + MuJoCo quaternion (w, x, y, z) -> geometry_msgs/Pose (x, y, z, w)."""
     p, q = pose.position, pose.orientation
     p.x, p.y, p.z = float(vector[0]), float(vector[1]), float(vector[2])
@@ -399,62 +400,7 @@ def actions_from_message(message: JointState, actuator_names: Sequence[str],
     return actions, tick
 
 
-# ---------------------------------------------------------------- faults
-
-FaultSchedule = tuple[tuple[int, frozenset[str]], ...]
-"""(episode step, fault set) entries sorted by step: from that step on, that set is disabled."""
-
-
-def parse_fault_schedule(entries: Iterable[str], partition: HandPartition) -> FaultSchedule:
-    """Parse ``['30:thumb', '60:none']`` (or one string ``'30:thumb;60:none'``).
-
-    Each entry ``STEP:FAULTS`` disables ``FAULTS`` (a finger, a comma list, or ``none``) from
-    episode step ``STEP`` on, in every episode; before the first entry nothing is scheduled.
-    Raises ``ValueError`` naming the bad entry.
-    """
-    if isinstance(entries, str):
-        entries = entries.split(';')
-    schedule: dict[int, frozenset[str]] = {}
-    for entry in entries:
-        entry = entry.strip()
-        if not entry:
-            continue
-        step_text, sep, spec = entry.partition(':')
-        try:
-            step = int(step_text)
-        except ValueError:
-            step = -1
-        if not sep or not 0 <= step <= EPISODE_STEPS:
-            raise ValueError(
-                f'fault schedule entry {entry!r}: expected STEP:FAULTS with STEP in '
-                f'0..{EPISODE_STEPS}, e.g. 30:thumb or 60:none')
-        schedule[step] = partition.parse_faults(spec)
-    return tuple(sorted(schedule.items()))
-
-
-def format_fault_schedule(schedule: FaultSchedule) -> str:
-    """``'30:thumb;60:none'``: the inverse of :func:`parse_fault_schedule`."""
-    return ';'.join(f'{step}:{format_faults(faults)}' for step, faults in schedule)
-
-
-def format_faults(faults: Iterable[str], partition: HandPartition | None = None) -> str:
-    """``'thumb,index'`` in partition order (alphabetical without one) or ``'none'``."""
-    faults = set(faults)
-    if not faults:
-        return NO_FAULT
-    order = list(partition.agents) if partition is not None else sorted(faults)
-    return ','.join(a for a in order if a in faults)
-
-
-def scheduled_faults(schedule: FaultSchedule, step: int) -> frozenset[str]:
-    """Return the fault set the schedule asks for at episode step ``step``."""
-    active: frozenset[str] = frozenset()
-    for start, faults in schedule:
-        if start > step:
-            break
-        active = faults
-    return active
-
+# ---------------------------------------------------------------- faults (the latched state)
 
 def fault_state_message(requested: Iterable[str], schedule: FaultSchedule,
                         active: Iterable[str], partition: HandPartition) -> DiagnosticStatus:
@@ -532,66 +478,7 @@ def agent_diagnostics(stamp: Time, agents: Mapping[str, tuple[bool, str]]) -> Di
     return message
 
 
-# ---------------------------------------------------------------- markers
-
-LINK_RADIUS = 0.008
-BODY_RADIUS = 0.012
-OBJECT_SIZE = 0.05
-
-
-class MarkerBuilder:
-    """Builds the hand's MarkerArray once and refreshes only the poses each step.
-
-    Spheres at the robot bodies (``data.xpos``), a line list along the kinematic chain, the
-    object as a cube at its pose and the goal as a translucent cube at the goal pose: enough to
-    see the scene in Foxglove or RViz without a URDF.
-    """
-
-    def __init__(self, names: HandNames) -> None:
-        self.names = names
-        self._body_ids = np.asarray(names.body_ids, dtype=np.int64)
-        self._links = [(p, b) for b, p in zip(names.body_ids, names.body_parents)
-                       if p in set(names.body_ids)]
-        bodies = Marker(ns='hand', id=0, type=Marker.SPHERE_LIST, action=Marker.ADD)
-        bodies.scale.x = bodies.scale.y = bodies.scale.z = 2 * BODY_RADIUS
-        bodies.color.r, bodies.color.g, bodies.color.b, bodies.color.a = 0.8, 0.7, 0.6, 1.0
-        links = Marker(ns='hand', id=1, type=Marker.LINE_LIST, action=Marker.ADD)
-        links.scale.x = LINK_RADIUS
-        links.color.r, links.color.g, links.color.b, links.color.a = 0.5, 0.5, 0.55, 1.0
-        obj = Marker(ns='object', id=2, type=Marker.CUBE, action=Marker.ADD)
-        obj.scale.x = obj.scale.y = obj.scale.z = OBJECT_SIZE
-        obj.color.r, obj.color.g, obj.color.b, obj.color.a = 0.2, 0.5, 0.9, 1.0
-        goal = Marker(ns='goal', id=3, type=Marker.CUBE, action=Marker.ADD)
-        goal.scale.x = goal.scale.y = goal.scale.z = OBJECT_SIZE
-        goal.color.r, goal.color.g, goal.color.b, goal.color.a = 0.2, 0.9, 0.3, 0.35
-        for marker in (bodies, links, obj, goal):
-            marker.header.frame_id = WORLD_FRAME
-            marker.pose.orientation.w = 1.0
-        self._markers = (bodies, links, obj, goal)
-        self.message = MarkerArray(markers=list(self._markers))
-
-    def update(self, body_positions: np.ndarray, object_pose: np.ndarray, goal: np.ndarray,
-               tick: int) -> MarkerArray:
-        """Refresh from ``data.xpos`` (nbody, 3), the object pose (7) and goal (7)."""
-        from geometry_msgs.msg import Point
-
-        bodies, links, obj, goal_marker = self._markers
-        stamp = tick_to_stamp(tick)
-        xpos = np.asarray(body_positions, dtype=np.float64)
-        bodies.points = [Point(x=float(p[0]), y=float(p[1]), z=float(p[2]))
-                         for p in xpos[self._body_ids]]
-        points = []
-        for parent, child in self._links:
-            for body in (parent, child):
-                p = xpos[body]
-                points.append(Point(x=float(p[0]), y=float(p[1]), z=float(p[2])))
-        links.points = points
-        _write_pose(obj.pose, object_pose)
-        _write_pose(goal_marker.pose, goal)
-        for marker in self._markers:
-            marker.header.stamp = stamp
-        return self.message
-
+# ---------------------------------------------------------------- the model
 
 def load_hand_model(task: str) -> Any:
     """Load the task's ``mujoco.MjModel`` (names, partition) for a node without an env."""

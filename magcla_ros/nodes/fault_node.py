@@ -26,6 +26,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 from std_msgs.msg import String
 
+from magcla_ros.core.fault_schedule import (
+    format_fault_schedule, format_faults, parse_fault_schedule, scheduled_faults)
 from magcla_ros.core.hand import HandPartition, partition_from_model
 from magcla_ros.nodes import conversions, spinning, topics
 
@@ -66,7 +68,7 @@ class FaultNode(Node):
         self.partition = partition_from_model(conversions.load_hand_model(task))
         # Bad parameters are a start-up error: better than running a test without its fault.
         self.requested = self.partition.parse_faults(initial)
-        self.schedule = conversions.parse_fault_schedule(schedule_text, self.partition)
+        self.schedule = parse_fault_schedule(schedule_text, self.partition)
         self.step = 0
         self.state_publisher = self.create_publisher(
             DiagnosticStatus, topics.FAULT_STATE, topics.LATCHED_QOS)
@@ -80,12 +82,12 @@ class FaultNode(Node):
         self.published_active: frozenset[str] | None = None
         self.publish_state(force=True)
         self.get_logger().info(
-            f'faults: {conversions.format_faults(self.requested, self.partition)}; schedule: '
-            f'{conversions.format_fault_schedule(self.schedule) or "none"}')
+            f'faults: {format_faults(self.requested, self.partition)}; schedule: '
+            f'{format_fault_schedule(self.schedule) or "none"}')
 
     def active(self) -> frozenset[str]:
         """Return the fault set at the current episode step."""
-        return self.requested | conversions.scheduled_faults(self.schedule, self.step)
+        return self.requested | scheduled_faults(self.schedule, self.step)
 
     def publish_state(self, force: bool = False) -> None:
         """Publish the latched state if the active set changed (or ``force``)."""
@@ -106,7 +108,7 @@ class FaultNode(Node):
             return
         self.requested = requested
         self.get_logger().info(
-            f'fault set now {conversions.format_faults(requested, self.partition)}')
+            f'fault set now {format_faults(requested, self.partition)}')
         self.publish_state(force=True)
 
     def on_status(self, message: DiagnosticArray) -> None:
@@ -127,7 +129,7 @@ class FaultNode(Node):
         if self.active() != before:
             self.get_logger().info(
                 f'schedule: step {step}: '
-                f'{conversions.format_faults(self.active(), self.partition)} disabled')
+                f'{format_faults(self.active(), self.partition)} disabled')
         self.publish_state()
 
 

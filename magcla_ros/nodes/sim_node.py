@@ -19,9 +19,12 @@ Modes (parameter ``mode``):
 Start-up: the simulator first looks ``discovery_wait`` s for another simulator on its ROS
 domain and refuses to run beside one (exit code 2; 0: do not look). Then, in both modes, the
 first step waits for every agent, logging ``waiting for agents: thumb, ring`` every
-``WAITING_LOG_PERIOD_S`` s, so nodes started by hand come together in any order and with any
-delay; ``startup_timeout`` > 0 bounds that wait (the launchers set it: an agent that never
-came is then held open like a dead one). From the first step on the rules above apply.
+``command_gate.WAITING_LOG_PERIOD_S`` s, so nodes started by hand come together in any order
+and with any delay; ``startup_timeout`` > 0 bounds that wait (the launchers set it: an agent
+that never came is then held open like a dead one). From the first step on the rules above apply.
+
+These rules live in :mod:`magcla_ros.nodes.command_gate` (the agents' state, no topics);
+the ``results_path`` records in :mod:`magcla_ros.nodes.run_report`.
 
 The executed action is ``apply_faults(commands, requested | schedule(step))`` cast to float32,
 exactly what :func:`magcla_ros.core.evaluate.run_trial` executes; the fault set comes latched
@@ -40,16 +43,13 @@ summary).
 """
 from __future__ import annotations
 
-import dataclasses
 import hashlib
-import json
-import math
 import pathlib
 import sys
 import threading
 import time
 import traceback
-from typing import Any, Callable, NoReturn
+from typing import Any, NoReturn
 
 import numpy as np
 import rclpy
@@ -66,40 +66,16 @@ from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
 from magcla_ros.core.evaluate import TEST_SEED_BASE
+from magcla_ros.core.fault_schedule import FaultSchedule, format_faults, scheduled_faults
 from magcla_ros.core.hand import SINGLE_AGENT
 from magcla_ros.core.hand_env import EPISODE_STEPS, HandEnv, is_success
 from magcla_ros.nodes import conversions, spinning, topics
+from magcla_ros.nodes.command_gate import AgentLink, CommandGate, MODES
+from magcla_ros.nodes.markers import MarkerBuilder
+from magcla_ros.nodes.run_report import RunReport
 
-MODES = ('lockstep', 'realtime')
-WAITING_LOG_PERIOD_S = 5.0
-"""How often the first step says which agents it is still waiting for."""
 DEADLINE_SPIN_S = 0.002
 """Realtime: the last part of the wait for a step's deadline is spent spinning, not asleep."""
-
-
-@dataclasses.dataclass
-class AgentLink:
-    """What the simulator knows of one agent: its actuators and whether it answers."""
-
-    name: str
-    actuators: np.ndarray
-    actuator_names: tuple[str, ...]
-    alive: bool = True
-    """True while the simulator waits for (or uses) its commands."""
-    joined: bool = False
-    reason: str = 'waiting for its first command'
-    last_seen: float = 0.0
-    timeouts: int = 0
-    rejected: int = 0
-
-
-@dataclasses.dataclass
-class Command:
-    """A valid command: actions of the agent's actuators, the tick it answers, when it came."""
-
-    actions: np.ndarray
-    tick: int
-    received: float
 
 
 class SimNode(Node):
@@ -129,8 +105,6 @@ class SimNode(Node):
         if not (self.period > 0 and self.agent_timeout > 0):
             raise ValueError(f'period and agent_timeout must be positive, got {self.period} '
                              f'and {self.agent_timeout}')
-        # Realtime: a command answering a state more than agent_timeout older is not taken.
-        self.max_lag_steps = max(1, int(np.ceil(self.agent_timeout / self.period)))
         if self.seed_base < 0 or self.episodes < 0:
             raise ValueError('seed and episodes must not be negative')
         if self.startup_timeout < 0:
@@ -140,7 +114,7 @@ class SimNode(Node):
         self.env = HandEnv(self.task)
         self.partition = self.env.partition
         self.names = conversions.HandNames.from_model(self.env.model)
-        self.markers = conversions.MarkerBuilder(self.names)
+        self.markers = MarkerBuilder(self.names)
         command_partition = (self.partition.single_agent() if agents_text.strip() == SINGLE_AGENT
                              else self.partition)
         agents = ([a.strip() for a in agents_text.split(',') if a.strip()]
@@ -150,28 +124,28 @@ class SimNode(Node):
         covered = sorted(np.concatenate([command_partition.actuators_of(a) for a in agents]))
         if covered != list(range(self.partition.n_actuators)):
             raise ValueError(f'agents {agents} do not command every actuator exactly once')
-        self.links = {a: AgentLink(a, command_partition.actuators_of(a),
-                                   command_partition.actuator_names_of(a)) for a in agents}
+        links = {a: AgentLink(a, command_partition.actuators_of(a),
+                              command_partition.actuator_names_of(a)) for a in agents}
         self.results_path = pathlib.Path(results_path) if results_path else None
         # Two simulators on one domain would interleave their steps in every agent.
         spinning.refuse_if_taken(self, 'another simulator', topics.OBSERVATION, started,
                                  discovery_wait, unique_name=True)
 
-        # Shared between the executor thread (callbacks) and the stepping thread.
-        self.cond = threading.Condition()
-        self.waiting_tick: int | None = None
-        self.current_tick = 0
-        self.pending: dict[str, np.ndarray] = {}
-        self.latest: dict[str, Command] = {}
+        self.stopping = threading.Event()
+        self.gate = CommandGate(links, self.mode, self.agent_timeout, self.period,
+                                self.startup_timeout, self.stopping, self.get_logger())
+        self.links = self.gate.links
+        # Shared between the executor thread (callbacks) and the stepping thread, under the
+        # gate's lock (one lock for all of the simulator's shared state).
+        self.cond = self.gate.cond
         self.requested_faults: frozenset[str] = frozenset()
-        self.schedule: conversions.FaultSchedule = ()
+        self.schedule: FaultSchedule = ()
         self.fault_state_received = False
         self.paused = False
         self.step_budget = 0
         self.reset_requested = False
         self.recorder_tick: int | None = None
         self.recorder_waited = True  # False once the recorder missed recorder_timeout
-        self.stopping = threading.Event()
         self.done = threading.Event()
         self.exit_code = 0
 
@@ -224,43 +198,7 @@ class SimNode(Node):
             self.get_logger().warning(f'rejected command of {agent}: {error}',
                                       throttle_duration_sec=1.0)
             return
-        now = time.monotonic()
-        changed = False
-        with self.cond:
-            link.last_seen = now
-            rejoined = not link.alive
-            if rejoined or not link.joined:
-                link.alive, link.joined, link.reason = True, True, 'ok'
-                changed = True
-                if rejoined:
-                    self.get_logger().info(f'agent {agent} is back')
-            if self.mode == 'lockstep':
-                if tick == self.waiting_tick:
-                    self.pending[agent] = actions
-                    # Wake the stepping thread once per step, when nobody is missing.
-                    if all(a in self.pending for a, other in self.links.items()
-                           if other.alive):
-                        self.cond.notify_all()
-                elif not rejoined:
-                    episode, step = conversions.split_tick(tick)
-                    link.rejected += 1
-                    self.get_logger().warning(
-                        f'rejected command of {agent} for episode {episode} step {step}: '
-                        f'not the step being executed', throttle_duration_sec=1.0)
-            elif tick > self.current_tick:
-                link.rejected += 1
-                self.get_logger().warning(f'rejected command of {agent} from a future step',
-                                          throttle_duration_sec=1.0)
-            elif (tick < self.current_tick - self.max_lag_steps
-                  or (agent in self.latest and tick < self.latest[agent].tick)):
-                # An answer to an old state (a restarted agent answering the history it was
-                # handed, or a reordered one) must not become the latest command.
-                link.rejected += 1
-                self.get_logger().warning(f'rejected command of {agent} from an old step',
-                                          throttle_duration_sec=1.0)
-            else:
-                self.latest[agent] = Command(actions, tick, now)
-        if changed:
+        if self.gate.take(agent, actions, tick, time.monotonic()):
             self.publish_diagnostics()
 
     def on_recorder_progress(self, message: Clock) -> None:
@@ -273,7 +211,8 @@ class SimNode(Node):
             return
         with self.cond:
             self.recorder_tick = tick
-            if not self.recorder_waited and tick >= self.current_tick - self.recorder_lag_steps:
+            if not self.recorder_waited and \
+                    tick >= self.gate.current_tick - self.recorder_lag_steps:
                 self.recorder_waited = True
                 self.get_logger().info('the recorder caught up; waiting for it again')
             self.cond.notify_all()
@@ -347,15 +286,7 @@ class SimNode(Node):
 
     def publish_diagnostics(self) -> None:
         """``/diagnostics``: OK or STALE per agent."""
-        now = time.monotonic()
-        with self.cond:
-            states = {}
-            for agent, link in self.links.items():
-                text = link.reason
-                if link.alive and link.joined:
-                    text = f'ok, last command {now - link.last_seen:.2f} s ago'
-                states[agent] = (link.alive and link.joined, text)
-            tick = self.current_tick
+        tick, states = self.gate.states(time.monotonic())
         self.diagnostics_pub.publish(
             conversions.agent_diagnostics(conversions.tick_to_stamp(tick), states))
 
@@ -379,23 +310,12 @@ class SimNode(Node):
             with self.cond:
                 while not self.fault_state_received and not self.stopping.is_set():
                     self.cond.wait(0.1)
-        self.results: list[dict[str, Any]] = []
-        self.step_starts: list[float] = []
-        self.late_steps = 0
-        # (start, how late, when the step was ready to wait relative to its deadline)
-        self.late_step_times: list[tuple[float, float, float]] = []
-        self.late_commands = 0  # steps executing an agent's answer to an older state (or none)
-        self.late_command_times: list[float] = []
-        self.started = time.monotonic()
-        self.timing_start: float | None = None
-        self.timed_steps = 0
-        self.first_step = True
+        self.report = RunReport(self.results_path, self.late_threshold)
         episode = 0
         while not self.stopping.is_set() and (self.episodes == 0 or episode < self.episodes):
             result = self.run_episode(episode)
             if result is None:
                 break
-            self.results.append(result)
             self.report_episode(result)
             episode += 1
         if not self.stopping.is_set():
@@ -436,11 +356,7 @@ class SimNode(Node):
             faults_seen.update(faults)
             executed = self.compose(commands, faults)
             obs, _, _, _, _ = self.env.step(executed)
-            # Speed is timed from the first executed step: start-up waits are not stepping.
-            if self.timing_start is None:
-                self.timing_start = time.monotonic()
-            else:
-                self.timed_steps += 1
+            self.report.step_executed()
             executed_rows.append(executed)
             previous = executed
             self.publish_effective(tick, executed)
@@ -450,7 +366,7 @@ class SimNode(Node):
                    else np.zeros((0, self.partition.n_actuators), np.float32))
         return {
             'episode': episode, 'seed': seed, 'success': success, 'steps': step,
-            'faults': conversions.format_faults(faults_seen, self.partition),
+            'faults': format_faults(faults_seen, self.partition),
             'stale_agents': sorted(stale_seen), 'reset_early': reset_early,
             'actions_sha256': hashlib.sha256(actions.tobytes()).hexdigest(),
             'final_achieved_goal': obs['achieved_goal'].tolist(),
@@ -459,7 +375,7 @@ class SimNode(Node):
     def faults_at(self, step: int) -> frozenset[str]:
         """Return the requested and scheduled faults at ``step`` (snapshot for this step)."""
         with self.cond:
-            return self.requested_faults | conversions.scheduled_faults(self.schedule, step)
+            return self.requested_faults | scheduled_faults(self.schedule, step)
 
     def wait_while_paused(self) -> bool:
         """Block while paused (a /sim/step lets one step through); False if stopping."""
@@ -483,67 +399,25 @@ class SimNode(Node):
 
     def gather_lockstep(self, tick: int) -> tuple[dict[str, np.ndarray], list[str]]:
         """Wait for every live agent's command for ``tick``, at most the timeout."""
-        timeout, deadline = self.agent_timeout, time.monotonic() + self.agent_timeout
-        changed = False
-        with self.cond:
-            if self.first_step:
-                self.first_step = False
-                self.wait_for_first_step(lambda: [a for a, link in self.links.items()
-                                                  if link.alive and a not in self.pending])
-                # Whoever is still missing had its startup_timeout: held open from now on.
-                timeout, deadline = self.startup_timeout, time.monotonic()
-            while not self.stopping.is_set():
-                waiting = [a for a, link in self.links.items()
-                           if link.alive and a not in self.pending]
-                remaining = deadline - time.monotonic()
-                if not waiting:
-                    break
-                if remaining <= 0:
-                    for agent in waiting:
-                        self.mark_stale(agent, tick, timeout)
-                    changed = True
-                    break
-                self.cond.wait(remaining)
-            commands = dict(self.pending)
-            self.waiting_tick = None
+        commands, changed = self.gate.gather_lockstep(tick)
         if changed:
             self.publish_diagnostics()
         return commands, [a for a in self.links if a not in commands]
 
     def gather_realtime(self, tick: int) -> tuple[dict[str, np.ndarray], list[str]]:
         """Sleep until the step's deadline, then take each agent's latest command."""
-        if self.first_step:
-            self.first_step = False
-            self.wait_for_first_commands()
+        if self.gate.first_step:
+            self.gate.wait_for_first_commands()
             self.deadline = time.monotonic()
         ready = time.monotonic()  # this step's work (publishing, the last step) is done
         self.sleep_until(self.deadline)
         start = time.monotonic()
-        if start - self.deadline > self.late_threshold:
-            self.late_steps += 1
-            # Ready after the deadline: the simulator's own work overran; before: it woke late.
-            self.late_step_times.append((start, start - self.deadline, ready - self.deadline))
-        self.step_starts.append(start)
+        self.report.realtime_step(start, self.deadline, ready)
         # Absolute deadlines: a late step does not shift the ones after it.
         self.deadline = max(self.deadline + self.period, start - self.period)
-        commands: dict[str, np.ndarray] = {}
-        changed = False
-        with self.cond:
-            self.current_tick = tick
-            late = False
-            for agent, link in self.links.items():
-                command = self.latest.get(agent)
-                if command is not None and start - command.received <= self.agent_timeout:
-                    commands[agent] = command.actions
-                    # The answer to this step's state had not come by its deadline: the step
-                    # executes the agent's answer to an older state.
-                    late = late or command.tick < tick
-                elif link.alive:
-                    self.mark_stale(agent, tick, self.agent_timeout)
-                    changed = True
-        if late or changed:
-            self.late_commands += 1
-            self.late_command_times.append(start)
+        commands, late, changed = self.gate.select_realtime(tick, start)
+        if late:
+            self.report.late_command(start)
         if changed:
             self.publish_diagnostics()
         return commands, [a for a in self.links if a not in commands]
@@ -555,45 +429,6 @@ class SimNode(Node):
             return
         while time.monotonic() < deadline and not self.stopping.is_set():
             time.sleep(0)  # let the other threads (the executor's callbacks) run
-
-    def wait_for_first_step(self, missing: Callable[[], list[str]]) -> None:
-        """(Lock held.) Wait until nobody is ``missing()``, at most ``startup_timeout`` if > 0.
-
-        Says who is missing at once and every ``WAITING_LOG_PERIOD_S`` s after.
-        """
-        now = time.monotonic()
-        deadline = now + self.startup_timeout if self.startup_timeout > 0 else math.inf
-        next_log = now
-        while not self.stopping.is_set():
-            waiting = missing()
-            now = time.monotonic()
-            if not waiting or now >= deadline:
-                return
-            if now >= next_log:
-                self.get_logger().info(f'waiting for agents: {", ".join(waiting)}')
-                next_log = now + WAITING_LOG_PERIOD_S
-            # Short waits: in realtime a command does not notify.
-            self.cond.wait(min(deadline - now, next_log - now, 0.05))
-
-    def wait_for_first_commands(self) -> None:
-        """Realtime start: wait (see wait_for_first_step) until every agent has answered."""
-        with self.cond:
-            self.wait_for_first_step(lambda: [a for a in self.links if a not in self.latest])
-            # The first to answer waited for the last one to start: an answer to the state
-            # being executed is fresh however long ago it came (the age is for dead agents).
-            now = time.monotonic()
-            for agent, command in self.latest.items():
-                if command.tick == self.current_tick:
-                    self.latest[agent] = dataclasses.replace(command, received=now)
-
-    def mark_stale(self, agent: str, tick: int, timeout: float) -> None:
-        """(Lock held.) The agent missed ``tick``: hold its finger open, stop waiting for it."""
-        link = self.links[agent]
-        episode, step = conversions.split_tick(tick)
-        link.alive = False
-        link.timeouts += 1
-        link.reason = f'stale: no command for episode {episode} step {step} within {timeout} s'
-        self.get_logger().warning(f'agent {agent} {link.reason}; its finger is held open')
 
     def compose(self, commands: dict[str, np.ndarray], faults: frozenset[str]) -> np.ndarray:
         """Compose the executed action: commands, missing agents and faults open, float32."""
@@ -616,12 +451,8 @@ class SimNode(Node):
         ``/agents/observation`` goes first: it is all the agents wait for; the other topics
         are for people, the recorder and agents run with ``inputs:=topics``.
         """
-        with self.cond:
-            # Before publishing: an agent's answer may arrive before this function returns.
-            self.waiting_tick = None if done else tick
-            self.pending = {}
-            self.current_tick = tick
-            stale = sorted(a for a, link in self.links.items() if not link.alive)
+        # Before publishing: an agent's answer may arrive before this function returns.
+        stale = self.gate.open_step(tick, done)
         self.observation_pub.publish(conversions.observation_message(
             tick, obs['observation'], obs['desired_goal'], previous))
         joints, odom, goal = conversions.state_messages(
@@ -630,7 +461,7 @@ class SimNode(Node):
         success = bool(is_success(obs['achieved_goal'], obs['desired_goal']) > 0.5)
         status = conversions.episode_status_message(tick, {
             'seed': seed, 'success': success, 'done': done, 'mode': self.mode,
-            'faults': conversions.format_faults(faults, self.partition),
+            'faults': format_faults(faults, self.partition),
             'stale_agents': ','.join(stale) or 'none',
         }, DiagnosticStatus.WARN if faults or stale else DiagnosticStatus.OK)
         self.clock_pub.publish(conversions.clock_message(tick))
@@ -662,48 +493,15 @@ class SimNode(Node):
             f'episode {result["episode"] + 1}{total} seed {result["seed"]}: '
             f'{"success" if result["success"] else "failure"}, faults {result["faults"]}, '
             f'stale agents {stale}, steps {result["steps"]}')
-        self.append_result(result)
+        self.report.episode(result)
 
     def report_summary(self) -> None:
         """Log and store the run's summary: success rate, speed, realtime jitter."""
-        now = time.monotonic()
-        wall = now - self.started
-        stepping = now - self.timing_start if self.timing_start is not None else 0.0
-        steps = sum(r['steps'] for r in self.results)
-        successes = sum(r['success'] for r in self.results)
-        summary: dict[str, Any] = {
-            'episodes': len(self.results), 'successes': successes,
-            'success_rate': successes / len(self.results) if self.results else 0.0,
-            'steps': steps, 'wall_s': wall,
-            'steps_per_s': self.timed_steps / stepping if stepping > 0 else 0.0,
-            'mode': self.mode,
-            'timeouts': {a: link.timeouts for a, link in self.links.items()},
-            'rejected_commands': {a: link.rejected for a, link in self.links.items()},
-        }
-        if self.mode == 'realtime' and len(self.step_starts) > 1:
-            periods = np.diff(np.asarray(self.step_starts)) * 1e3
-            summary.update(period_ms_p50=float(np.percentile(periods, 50)),
-                           period_ms_p99=float(np.percentile(periods, 99)),
-                           period_ms_max=float(periods.max()), late_steps=self.late_steps,
-                           late_threshold_ms=self.late_threshold * 1e3,
-                           late_commands=self.late_commands,
-                           stepping_window=[self.step_starts[0], self.step_starts[-1]],
-                           # Monotonic times (the first 1,000), to set beside the machine's own
-                           # stalls (bench/stall_probe.py, same clock).
-                           late_step_times=self.late_step_times[:1000],
-                           late_command_times=self.late_command_times[:1000])
+        summary = self.report.summary(self.mode, self.gate.counts())
         self.get_logger().info(
-            f'summary: {successes}/{len(self.results)} episodes succeeded, {steps} steps in '
-            f'{wall:.1f} s ({summary["steps_per_s"]:.0f} steps/s after the first)')
-        self.append_result({'summary': summary})
-
-    def append_result(self, record: dict[str, Any]) -> None:
-        """Append one JSON line to ``results_path`` (if set)."""
-        if self.results_path is None:
-            return
-        self.results_path.parent.mkdir(parents=True, exist_ok=True)
-        with open(self.results_path, 'a') as stream:
-            stream.write(json.dumps(record) + '\n')
+            f'summary: {summary["successes"]}/{summary["episodes"]} episodes succeeded, '
+            f'{summary["steps"]} steps in {summary["wall_s"]:.1f} s '
+            f'({summary["steps_per_s"]:.0f} steps/s after the first)')
 
 
 def main(args: list[str] | None = None) -> NoReturn:
