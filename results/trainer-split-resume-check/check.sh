@@ -1,5 +1,6 @@
 #!/bin/bash
 # Issue 17: a real (paper-preset) run folder written by the pre-split code resumes bit-exactly.
+# The old code: git worktree add /tmp/oldcode d26ad92 (the commit before the split).
 set -e
 PY=/work/main/.venv/bin/python
 R=/tmp/rf; rm -rf $R; mkdir -p $R
