@@ -38,6 +38,7 @@ defaults:
   overlap_collection: false # true: collect the next cycle on a second thread during updates
   precision: auto       # fp32 | bf16 | auto (bf16 with AMX or a bf16 GPU)
   device: cpu
+  flush_denormals: true # CPU updates: subnormal floats as zero (2x faster late in training)
   threads: null         # torch threads; null = all cores. Use 1 on cores shared with other work
 
 presets:

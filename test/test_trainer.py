@@ -477,3 +477,53 @@ def test_two_workers_warm_start_alike_and_normalize_each_new_episode_once(
         assert torch.equal(a[name], b[name]), name
     assert float(a['obs_norm.count'][0]) == float(saved['learner.obs_norm.count'][0]) + 20
     assert torch.equal(a['critic_optim.1.exp_avg'], saved['learner.critic_optim.1.exp_avg'])
+
+
+SUBNORMAL = 1e-39  # below float32's smallest normal (1.18e-38)
+
+
+def subnormals_kept() -> bool:
+    """Whether float32 arithmetic on this thread keeps a subnormal (IEEE) or flushes it."""
+    return torch.tensor([SUBNORMAL]).mul(1.0).item() != 0.0
+
+
+def test_denormals_are_flushed_inside_the_block_only() -> None:
+    from magcla_ros.core.torch_settings import denormals_flushed
+
+    assert subnormals_kept()
+    with denormals_flushed(False):
+        assert subnormals_kept()
+    with denormals_flushed(True):
+        if subnormals_kept():
+            pytest.skip('this CPU cannot flush subnormals (torch.set_flush_denormal)')
+    assert subnormals_kept()
+    with pytest.raises(RuntimeError), denormals_flushed(True):
+        raise RuntimeError('an update that fails')
+    assert subnormals_kept()  # restored on the way out, whatever happened
+
+
+@pytest.mark.parametrize('flush', [True, False])
+def test_only_the_update_flushes_denormals_never_acting_or_stepping(
+        tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch, flush: bool) -> None:
+    from magcla_ros.core import toy_task
+    from magcla_ros.core.learner import MultiAgentDDPG
+
+    seen: dict[str, set[bool]] = {'update': set(), 'update_targets': set(), 'act': set(),
+                                  'step': set()}
+
+    def probing(owner: type, name: str, key: str) -> None:
+        original = getattr(owner, name)
+
+        def probe(*args: object, **kwargs: object) -> object:
+            seen[key].add(subnormals_kept())
+            return original(*args, **kwargs)
+        monkeypatch.setattr(owner, name, probe)
+
+    probing(MultiAgentDDPG, 'update', 'update')
+    probing(MultiAgentDDPG, 'update_targets', 'update_targets')
+    probing(MultiAgentDDPG, 'act', 'act')
+    probing(toy_task.BatchedToyEnv, 'step', 'step')
+    train(toy_config(epochs=1, flush_denormals=flush), tmp_path / 'run', progress_bar=False)
+    assert seen == {'update': {not flush}, 'update_targets': {not flush}, 'act': {True},
+                    'step': {True}}
+    assert subnormals_kept()

@@ -34,6 +34,7 @@ import torch
 from magcla_ros.core import checkpoint
 from magcla_ros.core.checkpoint import CheckpointError
 from magcla_ros.core.train_config import LEGACY_DEFAULTS, load_train_config
+from magcla_ros.core.training.run_folder import RESUMABLE_CHANGES
 from magcla_ros.core.trainer import CHECKPOINT_FILE, collect_episodes, RecordedEpisodes, train
 
 FIXTURES = pathlib.Path(__file__).resolve().parent / 'fixtures'
@@ -271,11 +272,14 @@ def differences(expected: Any, actual: Any, where: str = '') -> list[str]:
     """Where ``actual`` differs from ``expected``.
 
     A key the recording did not have is no difference if it is a config field added since,
-    at the value that reproduces the behaviour from before it (``LEGACY_DEFAULTS``).
+    at the value that reproduces the behaviour from before it (``LEGACY_DEFAULTS``), or a
+    machine setting a run may change on resume (``RESUMABLE_CHANGES``: how to compute, such
+    as ``flush_denormals``): the digests of what was computed must still match.
     """
     if isinstance(expected, dict) and isinstance(actual, dict):
         added_as_before = {key for key in set(actual) - set(expected)
-                           if key in LEGACY_DEFAULTS and actual[key] == LEGACY_DEFAULTS[key]}
+                           if (key in LEGACY_DEFAULTS and actual[key] == LEGACY_DEFAULTS[key])
+                           or key in RESUMABLE_CHANGES}
         return [d for key in sorted((set(expected) | set(actual)) - added_as_before)
                 for d in differences(expected.get(key), actual.get(key), f'{where}/{key}')]
     return [] if expected == actual else [f'{where}: {expected!r} != {actual!r}']

@@ -1,4 +1,4 @@
-"""How torch computes on this machine: the update's precision (bf16 or fp32) and its threads.
+"""How torch computes on this machine: the update's precision, its threads, subnormal floats.
 
 'auto' precision asks the hardware: bf16 on CPUs with AMX tiles and on GPUs that support bf16,
 fp32 elsewhere. How the learner then uses bf16 (hidden layers only, fp32 master weights) is
@@ -6,8 +6,10 @@ described in :mod:`magcla_ros.core.learner`.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import pathlib
+from typing import Iterator
 
 import torch
 
@@ -49,3 +51,24 @@ def configure_torch(config: TrainConfig) -> None:
     """Apply process-wide torch settings of ``config`` (intra-op threads)."""
     if config.threads is not None:
         torch.set_num_threads(config.threads)
+    if config.flush_denormals and torch.get_num_threads() > 1:
+        # The intra-op threads keep the floating-point mode of the thread that creates them:
+        # create them now, in flush mode (they only ever run torch kernels, never MuJoCo).
+        with denormals_flushed(True):
+            torch.ones(1 << 20).mul_(2.0).sum()
+
+
+@contextlib.contextmanager
+def denormals_flushed(enabled: bool) -> Iterator[None]:
+    """Treat subnormal floats as zero on this thread (x86 FTZ/DAZ) inside the block.
+
+    Only around the learner's update: MuJoCo stepping and acting keep IEEE semantics (the
+    graph, the evaluator and the trainer's episodes must stay bit for bit the same).
+    """
+    if not enabled or not torch.set_flush_denormal(True):  # False: not supported here
+        yield
+        return
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)

@@ -116,6 +116,14 @@ class TrainConfig:
     AMX and on GPUs with bf16, fp32 elsewhere."""
     device: str = 'cpu'
     """Torch device of the learner: 'cpu', 'cuda' or 'cuda:N'."""
+    flush_denormals: bool = True
+    """CPU updates treat subnormal floats (below 1.2e-38) as zero (x86 FTZ/DAZ), only while
+    the learner updates: never while MuJoCo steps or a policy acts. Adam's moments of units
+    whose gradient stays zero decay through the subnormal range for thousands of updates, and
+    arithmetic on subnormals is many times slower: in block MAGCLA+SHER at epoch 176 a fifth of
+    the optimizer state was subnormal and the update ran 2.1x faster with this on
+    (bench/denormals.py, docs/training.md). A machine setting like ``threads``: a run may
+    change it on resume."""
     threads: int | None = None
     """torch intra-op threads; None (the default) keeps torch's default, all cores. On the
     2-core machine with nothing else running, 2 threads made an epoch of the paper's schedule

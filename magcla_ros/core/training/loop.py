@@ -27,6 +27,7 @@ from magcla_ros.core.layout import ObservationLayout
 from magcla_ros.core.learner import MultiAgentDDPG
 from magcla_ros.core.replay import EpisodeBatch, EpisodeReplayBuffer, HindsightSampler
 from magcla_ros.core.replay import TransitionBatch
+from magcla_ros.core.torch_settings import denormals_flushed
 from magcla_ros.core.train_config import TrainConfig
 from magcla_ros.core.training.collection import TrainingEpisodes, Validation
 from magcla_ros.core.training.epoch_log import EpochLog, SectionTimer
@@ -270,14 +271,14 @@ class TrainingRun:
 
     def update(self, batch: TransitionBatch) -> None:
         """Update every critic and actor on ``batch``; keep the losses for the epoch's log."""
-        with self.timer('update'):
+        with self.timer('update'), denormals_flushed(self.config.flush_denormals):
             stats = self.learner.update(batch, self.workers.all_reduce)
         for key, value in stats.items():
             self._losses.setdefault(key, []).append(value)
 
     def update_targets(self) -> None:
         """Move the target networks towards the learned ones (once per cycle)."""
-        with self.timer('update targets'):
+        with self.timer('update targets'), denormals_flushed(self.config.flush_denormals):
             self.learner.update_targets()
 
     # --------------------------------------------------------------------- end of an epoch

@@ -66,7 +66,8 @@ CSV_FIELDS = ('epoch', 'episodes', 'env_steps', 'updates', 'wall_time_s', 'train
               'validation_success', 'critic_loss', 'actor_loss', 'q_mean')
 """progress.csv columns; everything but wall_time_s is identical for a resumed run."""
 # Config fields a resumed run may change: how far to train, how often to log, where to run.
-RESUMABLE_CHANGES = ('epochs', 'validate_every', 'checkpoint_every', 'device', 'threads')
+RESUMABLE_CHANGES = ('epochs', 'validate_every', 'checkpoint_every', 'device', 'threads',
+                     'flush_denormals')
 # What a replay chunk keeps of each episode (EpisodeReplayBuffer arrays of the same names).
 EPISODE_FIELDS = ('obs', 'achieved_goal', 'desired_goal', 'actions')
 
