@@ -224,15 +224,19 @@ def test_killed_launcher_leaves_no_node_of_its_graph(
 
 
 def replay(model: pathlib.Path, seeds: Sequence[int],
-           faults_at: Callable[[int], frozenset[str]]) -> list[np.ndarray]:
-    """The evaluator's trials with a per-tick fault set: each episode's executed actions."""
+           faults_at: Callable[[int], frozenset[str]],
+           episodes: Sequence[int] | None = None) -> list[np.ndarray]:
+    """The evaluator's trials with a per-tick fault set: each episode's executed actions.
+
+    ``episodes``: the graph's episode number of each seed, for the ticks (default 0, 1, ...).
+    """
     from magcla_ros.core.hand_env import HandEnv
     from magcla_ros.core.policy import load_policy
     from magcla_ros.nodes.conversions import tick_of
 
     policy, env = load_policy(model), HandEnv('block')
     out = []
-    for episode, seed in enumerate(seeds):
+    for episode, seed in zip(episodes if episodes is not None else range(len(seeds)), seeds):
         obs = env.reset(seed)
         previous = np.zeros(env.partition.n_actuators, dtype=np.float32)
         rows = []
@@ -400,9 +404,16 @@ def test_the_designs_commands_started_by_hand_come_together(hand_graph: HandGrap
     assert {v['faults'] for t, v in status.items() if t < faulted or t >= cleared} == {'none'}
     whole = [e for e in range(conversions.split_tick(max(executed))[0])
              if all(conversions.tick_of(e, s) in executed for s in range(100))]
-    assert len(whole) >= 3 and whole == list(range(len(whole)))
+    # The episodes this process received whole: the simulator does not wait for it, so a
+    # starved test process can lose steps from the writer's 100-deep history (CI, 2026-12-15:
+    # episodes 2 and 3 came with gaps). Those it has must hold healthy and faulted steps.
+    faulted_whole = [e for e in whole
+                     if any(faulted <= conversions.tick_of(e, s) < cleared for s in range(100))]
+    assert len(whole) >= 3 and faulted_whole and len(faulted_whole) < len(whole), \
+        (whole, faulted_whole)
     expected = replay(shipped, [TEST_SEED_BASE + e for e in whole],
-                      lambda t: frozenset({'thumb'}) if faulted <= t < cleared else frozenset())
+                      lambda t: frozenset({'thumb'}) if faulted <= t < cleared else frozenset(),
+                      episodes=whole)
     for episode, actions in zip(whole, expected):
         got = np.stack([executed[conversions.tick_of(episode, s)] for s in range(100)])
         assert np.array_equal(got, actions), f'episode {episode}'
