@@ -62,8 +62,9 @@ def configure_torch(config: TrainConfig) -> None:
 def denormals_flushed(enabled: bool) -> Iterator[None]:
     """Treat subnormal floats as zero on this thread (x86 FTZ/DAZ) inside the block.
 
-    Only around the learner's update: MuJoCo stepping and acting keep IEEE semantics (the
-    graph, the evaluator and the trainer's episodes must stay bit for bit the same).
+    Only around the learner's update: MuJoCo stepping keeps IEEE semantics (the graph, the
+    evaluator and the trainer's episodes must stay bit for bit the same), and so does acting
+    on one thread; on several, torch's intra-op threads flush throughout (configure_torch).
     """
     if not enabled or not torch.set_flush_denormal(True):  # False: not supported here
         yield

@@ -118,7 +118,8 @@ class TrainConfig:
     """Torch device of the learner: 'cpu', 'cuda' or 'cuda:N'."""
     flush_denormals: bool = True
     """CPU updates treat subnormal floats (below 1.2e-38) as zero (x86 FTZ/DAZ), only while
-    the learner updates: never while MuJoCo steps or a policy acts. Adam's moments of units
+    the learner updates: never while MuJoCo steps (nor, on one thread, while a policy acts;
+    torch's extra intra-op threads flush throughout). Adam's moments of units
     whose gradient stays zero decay through the subnormal range for thousands of updates, and
     arithmetic on subnormals is many times slower: in block MAGCLA+SHER at epoch 176 a fifth of
     the optimizer state was subnormal and the update ran 2.1x faster with this on
