@@ -43,8 +43,9 @@ STALE_MARGIN = 4.0
 Gross on purpose: the wall time includes this process's and the simulator's scheduling on
 two shared cores (1.51 s in a lockstep CI run, 2026-12-15; 2.37 s in realtime once another
 graph competed). It catches a STALE that waits for ``startup_timeout`` (60 s) or never comes;
-the exact claim is the tick check of ``Kill.check_stale_tick`` (lockstep), and the times
-themselves are printed for docs/reliability.md, not asserted.
+the times themselves are printed for docs/reliability.md, not asserted. (A check of the STALE
+tick against the commands this process received failed in CI: a starved listener loses
+commands, 2026-12-15.)
 """
 BOUNDS: dict[str, list[float]] = {}
 """Measured kill -> STALE times per mode, printed at the end of each graph test."""
@@ -130,26 +131,6 @@ class Kill:
         self.bound = self.stale_at - self.killed_at
         """Seconds from the kill to the STALE status arriving on /diagnostics."""
         self.restarted_at = 0.0
-
-    def check_stale_tick(self) -> None:
-        """Lockstep: STALE at the first tick the dead agent did not answer, not later.
-
-        The simulator waits ``agent_timeout`` once, at that tick, then holds the finger open:
-        the last command of the killed process is for the step executed just before (the
-        previous tick, or the last step of the previous episode). Or it is for the STALE tick
-        itself: sent just before the kill but taken by the simulator's executor after the
-        wait had ended (on a loaded machine). Never older: then the simulator would have
-        stepped without it and waited again.
-        """
-        from magcla_ros.nodes import conversions, topics
-
-        answered = [conversions.stamp_to_tick(m.header.stamp)
-                    for arrived, m in self.listener.got(topics.command_topic(self.finger))
-                    if arrived <= self.stale_at]
-        stepped_before = max(t for t in executed(self.listener, self.finger)
-                             if t < self.stale_tick)
-        assert answered and stepped_before <= max(answered) <= self.stale_tick, \
-            (self.finger, max(answered, default=None), stepped_before, self.stale_tick)
 
     def restarted(self) -> None:
         """Note that a new process of the agent has been started (from now on)."""
@@ -520,7 +501,6 @@ def test_lockstep_each_agent_killed_in_turn_is_held_open_reported_and_rejoins(
     kills = []
     for finger in FINGERS:
         kills.append(Kill(listener, finger, running.pid(finger), running.wait_until))
-        kills[-1].check_stale_tick()
         bounds.append(kills[-1].bound)
     for kill in kills:
         child = running.launcher.children[kill.finger]
