@@ -90,3 +90,31 @@ def test_format_p() -> None:
     assert stats.format_p(2.95e-6) == '3e-6'
     assert stats.format_p(1.0) == '1e+0'
     assert stats.format_p(0.0) == '0e+0'
+
+
+def _evaluation(successes: dict[str, int], average_rd: float, start: int = 0) -> dict:
+    return {'task': 'block', 'seeds': 'test set', 'malfunction_at': start,
+            'average_rd': average_rd,
+            'malfunctions': {name: {'successes': s, 'trials': 100, 'sr': s / 100}
+                             for name, s in successes.items()}}
+
+
+def test_fault_training_comparison_tests_each_condition_and_refuses_unlike_runs() -> None:
+    import importlib.util
+    import pathlib
+    path = pathlib.Path(__file__).resolve().parents[1] / 'tools' / 'compare_fault_training.py'
+    spec = importlib.util.spec_from_file_location('compare_fault_training', path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    a = _evaluation({'none': 66, 'thumb': 40}, 0.30)
+    b = _evaluation({'none': 66, 'thumb': 18}, 0.61)
+    table = tool.comparison_markdown(a, b, 'faults', 'control')
+    assert '| healthy | 0.66 | 0.66 | 1e+0 |' in table  # identical counts: p = 1
+    thumb_p = stats.generalizability_p(40, 100, 18, 100)
+    assert f'| No Thumb | 0.40 | 0.18 | {stats.format_p(thumb_p)} |' in table
+    assert thumb_p < 0.01
+    rd_p = stats.adaptability_p(0.30, 0.61, 100)
+    assert f'| Ave rd (fingers) | 0.30 | 0.61 | {stats.format_p(rd_p)} |' in table
+    with pytest.raises(SystemExit, match='malfunction_at'):
+        tool.comparison_markdown(a, _evaluation({'none': 66, 'thumb': 18}, 0.61, start=30),
+                                 'faults', 'control')
