@@ -100,12 +100,7 @@ def _evaluation(successes: dict[str, int], average_rd: float, start: int = 0) ->
 
 
 def test_fault_training_comparison_tests_each_condition_and_refuses_unlike_runs() -> None:
-    import importlib.util
-    import pathlib
-    path = pathlib.Path(__file__).resolve().parents[1] / 'tools' / 'compare_fault_training.py'
-    spec = importlib.util.spec_from_file_location('compare_fault_training', path)
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = _load_tool('compare_fault_training')
     a = _evaluation({'none': 66, 'thumb': 40}, 0.30)
     b = _evaluation({'none': 66, 'thumb': 18}, 0.61)
     table = tool.comparison_markdown(a, b, 'faults', 'control')
@@ -118,3 +113,40 @@ def test_fault_training_comparison_tests_each_condition_and_refuses_unlike_runs(
     with pytest.raises(SystemExit, match='malfunction_at'):
         tool.comparison_markdown(a, _evaluation({'none': 66, 'thumb': 18}, 0.61, start=30),
                                  'faults', 'control')
+
+
+def _load_tool(name: str):
+    import importlib.util
+    import pathlib
+    path = pathlib.Path(__file__).resolve().parents[1] / 'tools' / f'{name}.py'
+    spec = importlib.util.spec_from_file_location(name, path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    return tool
+
+
+def test_fault_training_plot_intervals_and_chart(tmp_path, monkeypatch) -> None:
+    import json
+    import sys
+    tool = _load_tool('plot_fault_training')
+    low, high = tool.wilson_interval(50, 100)
+    assert low == pytest.approx(0.4038, abs=1e-4) and high == pytest.approx(0.5962, abs=1e-4)
+    low, high = tool.wilson_interval(0, 100)
+    assert low == 0.0 and high == pytest.approx(0.0370, abs=1e-4)  # no zero-width interval
+    with pytest.raises(ValueError):
+        tool.wilson_interval(0, 0)
+    names = ('none', 'thumb', 'index', 'middle', 'ring', 'little', 'wrist')
+    paths = []
+    for start in (0, 30):
+        path = tmp_path / f'at{start}.json'
+        path.write_text(json.dumps(_evaluation({name: 40 for name in names}, 0.2, start)))
+        paths.append(f'arm={path}')
+    out = tmp_path / 'chart.png'
+    monkeypatch.setattr(sys, 'argv', ['plot', '--out', str(out), *paths])
+    assert tool.main() == 0
+    assert out.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    partial = tmp_path / 'partial.json'
+    partial.write_text(json.dumps(_evaluation({'none': 40, 'thumb': 10}, 0.2)))
+    monkeypatch.setattr(sys, 'argv', ['plot', '--out', str(out), f'arm={partial}'])
+    with pytest.raises(SystemExit, match='--malfunction all'):
+        tool.main()

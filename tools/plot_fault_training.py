@@ -1,0 +1,100 @@
+"""Bar chart of test success per malfunction test for several evaluations (issue 18).
+
+    .venv/bin/python tools/plot_fault_training.py --out docs/img/fault-aware-success.png \\
+        fault-aware=results/block-magcla-sher-faultaware/eval-faultaware-at0.json \\
+        control=results/block-magcla-sher-faultaware/eval-control-at0.json \\
+        fault-aware=results/block-magcla-sher-faultaware/eval-faultaware-at30.json \\
+        control=results/block-magcla-sher-faultaware/eval-control-at30.json
+
+Each ``LABEL=eval.json`` is one ``magcla eval --malfunction all`` result; one panel per
+``malfunction_at`` (the step the finger breaks at), one bar colour per label, one group per
+test (healthy, then each agent disabled), with the 95 % Wilson interval of each success rate.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pathlib
+from typing import Any
+
+TESTS = ('none', 'thumb', 'index', 'middle', 'ring', 'little', 'wrist')
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
+    """Return the Wilson score interval of a success rate (sound at 0 and at 1 too)."""
+    if trials <= 0:
+        raise ValueError('an interval needs at least one trial')
+    rate = successes / trials
+    denominator = 1.0 + z * z / trials
+    centre = (rate + z * z / (2 * trials)) / denominator
+    half = z * math.sqrt(rate * (1 - rate) / trials + z * z / (4 * trials * trials)) / denominator
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def parse_entries(entries: list[str]) -> list[tuple[str, dict[str, Any]]]:
+    """Read the ``LABEL=path`` arguments (plain JSON, nothing executed)."""
+    parsed = []
+    for entry in entries:
+        label, separator, path = entry.partition('=')
+        if not separator or not label or not path:
+            raise SystemExit(f'expected LABEL=eval.json, got {entry!r}')
+        result = json.loads(pathlib.Path(path).read_text())
+        missing = [test for test in TESTS if test not in result.get('malfunctions', {})]
+        if missing:
+            raise SystemExit(f'{path}: no result for {", ".join(missing)}; evaluate with '
+                             '--malfunction all')
+        parsed.append((label, result))
+    return parsed
+
+
+def main() -> int:
+    """Draw the chart."""
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('entries', nargs='+', metavar='LABEL=eval.json')
+    parser.add_argument('--out', default='fault-training.png', help='PNG to write')
+    args = parser.parse_args()
+    evaluations = parse_entries(args.entries)
+
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    starts = sorted({result.get('malfunction_at', 0) for _, result in evaluations})
+    labels = list(dict.fromkeys(label for label, _ in evaluations))
+    figure, axes = plt.subplots(1, len(starts), figsize=(6.5 * len(starts), 3.8), sharey=True,
+                                squeeze=False)
+    width = 0.8 / len(labels)
+    for axis, start in zip(axes[0], starts):
+        for index, label in enumerate(labels):
+            for name, result in evaluations:
+                if name != label or result.get('malfunction_at', 0) != start:
+                    continue
+                rates, low, high = [], [], []
+                for test in TESTS:
+                    cell = result['malfunctions'][test]
+                    lower, upper = wilson_interval(cell['successes'], cell['trials'])
+                    rates.append(cell['sr'])
+                    low.append(cell['sr'] - lower)
+                    high.append(upper - cell['sr'])
+                offset = (index - (len(labels) - 1) / 2) * width
+                positions = [x + offset for x in range(len(TESTS))]
+                axis.bar(positions, rates, width, yerr=[low, high], capsize=2,
+                         label=f'{label} (Ave rd {result["average_rd"]:.2f})')
+        axis.set_xticks(range(len(TESTS)),
+                        ['healthy'] + [f'No {test.capitalize()}' for test in TESTS[1:]],
+                        rotation=30)
+        axis.set_title('finger broken from the first step' if start == 0
+                       else f'finger broken at step {start}')
+        axis.set_ylim(0, 1)
+        axis.grid(axis='y', alpha=0.3)
+        axis.legend(fontsize=8)
+    axes[0][0].set_ylabel('test success (100 trials, 95 % CI)')
+    figure.tight_layout()
+    figure.savefig(args.out, dpi=100)
+    print(f'wrote {args.out}')
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
