@@ -1,0 +1,43 @@
+"""Every relative link in the README and docs/ names a file that exists, and an anchor in it."""
+import pathlib
+import re
+
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+PAGES = [REPO / 'README.md', *sorted((REPO / 'docs').glob('*.md'))]
+FENCE = re.compile(r'^```.*?^```', re.S | re.M)
+
+
+def heading_anchors(page: pathlib.Path) -> set[str]:
+    """Return the anchors GitHub gives the headings of ``page`` (repeats get -1, -2, ...)."""
+    anchors: set[str] = set()
+    seen: dict[str, int] = {}
+    for match in re.finditer(r'^#{1,6}\s+(.+)$', FENCE.sub('', page.read_text()), re.M):
+        anchor = re.sub(r'[^\w\- ]', '', match.group(1).strip().lower()).replace(' ', '-')
+        repeats = seen.get(anchor, 0)
+        seen[anchor] = repeats + 1
+        anchors.add(anchor if repeats == 0 else f'{anchor}-{repeats}')
+    return anchors
+
+
+def test_anchor_rule_matches_github() -> None:
+    page = REPO / 'docs' / 'results.md'
+    assert 'beyond-the-paper-training-with-broken-fingers-issue-18' in heading_anchors(page)
+    assert 'the-campaign' in heading_anchors(page)
+
+
+@pytest.mark.parametrize('page', PAGES, ids=[page.name for page in PAGES])
+def test_relative_links_resolve(page: pathlib.Path) -> None:
+    broken = []
+    for target in re.findall(r'\]\(([^)\s]+)\)', FENCE.sub('', page.read_text())):
+        if re.match(r'[a-z]+:', target):
+            continue  # http(s), mailto: not checked offline
+        path, _, anchor = target.partition('#')
+        destination = (page.parent / path).resolve() if path else page
+        if not destination.exists():
+            broken.append(f'{target}: no such file')
+        elif anchor and destination.suffix == '.md' and anchor not in heading_anchors(
+                destination):
+            broken.append(f'{target}: no heading with that anchor')
+    assert not broken, f'{page.relative_to(REPO)}: ' + '; '.join(broken)
