@@ -16,9 +16,15 @@ import argparse
 import json
 import math
 import pathlib
+import sys
 from typing import Any
 
-TESTS = ('none', 'thumb', 'index', 'middle', 'ring', 'little', 'wrist')
+REPO = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+from magcla_ros.core.evaluate import TABLE_ORDER  # noqa: E402
+from magcla_ros.core.hand import NO_FAULT  # noqa: E402
+
+TESTS = (NO_FAULT, *TABLE_ORDER)  # Table I's order: healthy, then each agent disabled
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
