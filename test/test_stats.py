@@ -150,3 +150,27 @@ def test_fault_training_plot_intervals_and_chart(tmp_path, monkeypatch) -> None:
     monkeypatch.setattr(sys, 'argv', ['plot', '--out', str(out), f'arm={partial}'])
     with pytest.raises(SystemExit, match='--malfunction all'):
         tool.main()
+
+
+def test_validation_means_average_each_window_and_refuse_a_non_run(tmp_path) -> None:
+    import json
+    import numpy as np
+    tool = _load_tool('validation_means')
+    epochs = np.array([5, 10, 95, 100, 105, 200, 205])
+    success = np.array([0.0, 0.2, 0.4, 0.6, 0.5, 0.7, 0.9])
+    means = tool.window_means(epochs, success, 100)
+    assert means[0] == (1, 100, 4, pytest.approx(0.3))  # epoch 100 is in the first window
+    assert means[1] == (101, 200, 2, pytest.approx(0.6))
+    assert means[2] == (201, 300, 1, pytest.approx(0.9))
+    assert tool.window_means(np.array([], dtype=int), np.array([]), 100) == []
+    with pytest.raises(ValueError, match='window'):
+        tool.window_means(epochs, success, 0)
+    run = tmp_path / 'run'
+    run.mkdir()
+    (run / 'run.json').write_text(json.dumps({'algo': 'ddpg', 'replay': 'her', 'task': 'egg',
+                                              'seed': 0}))
+    (run / 'progress.csv').write_text('epoch,validation_success\n4,\n5,0.1\n10,0.3\n')
+    table = tool.means_markdown([str(run)], 100)
+    assert f'| DDPG+HER (egg, `{run}`) | 0.20 (2) |' in table
+    with pytest.raises(ValueError, match='not a training run folder'):
+        tool.means_markdown([str(tmp_path)], 100)
