@@ -3,7 +3,9 @@
 Runs, in this order (the most important first): MAGCLA+SHER, DDPG+HER, MAGCLA+HER, MADDPG+SHER
 on ``block``, then the same four on ``egg``, then the ablation ``block-magcla-sher-agent``
 (MAGCLA+SHER with per-agent random exploration, ``--random-scope agent``, how runs were trained
-before the joint default); seeds from ``--seeds``. For each one this calls
+before the joint default), then the four-worker check ``block-magcla-sher-paper-4w`` (MAGCLA+SHER
+under the ``paper-4w`` preset, whatever ``--preset`` says); seeds from ``--seeds``. For each one
+this calls
 
     magcla train --task T --algo A --replay R --seed S --preset P --run-dir runs/T-A-R-sS \
         --resume --export models/T-A-R[-sS]
@@ -18,7 +20,8 @@ only lives on the machine that wrote it, because replay buffers are not committe
 ``--parallel N`` keeps N runs going side by side, each on one torch thread and one env thread
 (``--threads 1 --env-threads 1``), starting the next run of the list when one ends. On the
 2-core machine two side by side gave 1.7x the throughput of one at a time on both cores
-(docs/training.md). Each run's output then goes to ``runs/T-A-R-sS.log``.
+(docs/training.md). Each run's output then goes to ``runs/T-A-R-sS.log``. With one run left,
+resume it with ``--parallel 1`` (``--only`` it), so that it gets both cores.
 
     .venv/bin/python tools/reproduce.py                 # everything, seed 0, paper schedule
     .venv/bin/python tools/reproduce.py --only block-magcla-sher --epochs 200
@@ -41,8 +44,9 @@ from typing import IO
 REPO = pathlib.Path(__file__).resolve().parents[1]
 CONFIGS = (('magcla', 'sher'), ('ddpg', 'her'), ('magcla', 'her'), ('maddpg', 'sher'))
 TASKS = ('block', 'egg')
-# (task, algo, replay, random_scope): runs beyond the paper's eight, after them.
-ABLATIONS = (('block', 'magcla', 'sher', 'agent'),)
+# (task, algo, replay, random_scope, preset): runs beyond the paper's eight, after them.
+EXTRA_RUNS = (('block', 'magcla', 'sher', 'agent', None),
+              ('block', 'magcla', 'sher', None, 'paper-4w'))
 PRINT_LOCK = threading.Lock()
 
 
@@ -56,12 +60,14 @@ class Run:
     seed: int
     random_scope: str | None = None
     """None: the config's default (joint); else an ablation's scope, named in the run."""
+    preset: str | None = None
+    """None: the campaign's ``--preset``; else this run's own, named in the run."""
 
     @property
     def name(self) -> str:
-        """Configuration name, ``task-algo-replay[-scope]``."""
-        scope = f'-{self.random_scope}' if self.random_scope else ''
-        return f'{self.task}-{self.algo}-{self.replay}{scope}'
+        """Configuration name, ``task-algo-replay[-scope][-preset]``."""
+        suffix = ''.join(f'-{part}' for part in (self.random_scope, self.preset) if part)
+        return f'{self.task}-{self.algo}-{self.replay}{suffix}'
 
     @property
     def run_id(self) -> str:
@@ -105,9 +111,10 @@ def exported_epochs(model: pathlib.Path) -> int | None:
 
 def selected_runs(only: list[str] | None, seeds: list[int]) -> list[Run]:
     """Every run of the campaign in order, restricted to ``only`` (configuration names)."""
-    configs = [(task, algo, replay, None) for task in TASKS for algo, replay in CONFIGS]
-    configs += list(ABLATIONS)
-    runs = [Run(*config[:3], seed, config[3]) for config in configs for seed in seeds]
+    configs = [(task, algo, replay, None, None) for task in TASKS for algo, replay in CONFIGS]
+    configs += list(EXTRA_RUNS)
+    runs = [Run(task, algo, replay, seed, scope, preset)
+            for task, algo, replay, scope, preset in configs for seed in seeds]
     names = [run.name for run in runs]
     unknown = sorted(set(only or ()) - set(names))
     if unknown:
@@ -155,11 +162,16 @@ def main() -> int:
     sys.path.insert(0, str(REPO))
     from magcla_ros.core.train_config import load_train_config
 
-    epochs = args.epochs or load_train_config(args.preset).epochs
+    def preset_of(run: Run) -> str:
+        return run.preset or args.preset
+
+    def epochs_of(run: Run) -> int:
+        return args.epochs or load_train_config(preset_of(run)).epochs
+
     todo: queue.Queue[Run] = queue.Queue()
     for run in selected_runs(args.only, args.seeds):
-        if exported_epochs(run.model) == epochs and (run.results / 'eval.json').exists():
-            say(f'{run.run_id}: done ({epochs} epochs, evaluated)')
+        if exported_epochs(run.model) == epochs_of(run) and (run.results / 'eval.json').exists():
+            say(f'{run.run_id}: done ({epochs_of(run)} epochs, evaluated)')
         else:
             todo.put(run)
     failed: list[str] = []
@@ -174,11 +186,12 @@ def main() -> int:
             say(f'{time.strftime("%H:%M:%S")} {run.run_id}: started')
             try:
                 if args.parallel == 1:
-                    do_run(run, args.preset, epochs, args.epochs is not None, 1, None)
+                    do_run(run, preset_of(run), epochs_of(run), args.epochs is not None, 1,
+                           None)
                 else:
                     (REPO / 'runs').mkdir(exist_ok=True)
                     with open(REPO / 'runs' / f'{run.run_id}.log', 'a') as log:
-                        do_run(run, args.preset, epochs, args.epochs is not None,
+                        do_run(run, preset_of(run), epochs_of(run), args.epochs is not None,
                                args.parallel, log)
             except subprocess.CalledProcessError as error:
                 failed.append(run.run_id)
