@@ -579,6 +579,10 @@ def test_killed_fault_node_keeps_the_last_set_and_bad_requests_change_nothing(
                  "ignored /fault 'thumb,pinky'", 'empty request'):
         assert text in running.text()
     assert max(len(line) for line in running.text().splitlines()) < 1000
+    # The refusals are logged at once; under load the simulator's next steps can come later,
+    # so wait for some before checking that none of them changed the set.
+    running.wait_until(lambda: len(status_faults(listener, sent_bad)) >= 10, 60,
+                       'steps after the bad requests')
     assert {f for _, f in status_faults(listener, sent_bad)} == {'none'}
 
     # Rapid toggling (200 requests as fast as they go out) ends on the last one; a duplicate
