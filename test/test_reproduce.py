@@ -1,23 +1,13 @@
 """tools/reproduce.py: the campaign's run list, names and folders (no training here)."""
-import importlib.util
 import pathlib
-import sys
 
 import pytest
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
-def _reproduce():
-    spec = importlib.util.spec_from_file_location('reproduce', REPO / 'tools' / 'reproduce.py')
-    tool = importlib.util.module_from_spec(spec)
-    sys.modules['reproduce'] = tool  # dataclasses resolve the module's annotations through it
-    spec.loader.exec_module(tool)
-    return tool
-
-
-def test_campaign_order_names_and_folders() -> None:
-    tool = _reproduce()
+def test_campaign_order_names_and_folders(load_tool) -> None:
+    tool = load_tool('reproduce')
     runs = tool.selected_runs(None, [0])
     names = [run.name for run in runs]
     assert names[:8] == [f'{task}-{config}' for task in ('block', 'egg') for config in (
@@ -34,7 +24,7 @@ def test_campaign_order_names_and_folders() -> None:
     assert seeded[1].model == REPO / 'models' / 'egg-ddpg-her-s1'
 
 
-def test_unknown_run_is_refused_with_the_known_names() -> None:
-    tool = _reproduce()
+def test_unknown_run_is_refused_with_the_known_names(load_tool) -> None:
+    tool = load_tool('reproduce')
     with pytest.raises(SystemExit, match=r"unknown run\(s\) \['egg-magcla-shr'\].*egg-ddpg-her"):
         tool.selected_runs(['egg-magcla-shr'], [0])

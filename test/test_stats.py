@@ -99,8 +99,9 @@ def _evaluation(successes: dict[str, int], average_rd: float, start: int = 0) ->
                              for name, s in successes.items()}}
 
 
-def test_fault_training_comparison_tests_each_condition_and_refuses_unlike_runs() -> None:
-    tool = _load_tool('compare_fault_training')
+def test_fault_training_comparison_tests_each_condition_and_refuses_unlike_runs(
+        load_tool) -> None:
+    tool = load_tool('compare_fault_training')
     a = _evaluation({'none': 66, 'thumb': 40}, 0.30)
     b = _evaluation({'none': 66, 'thumb': 18}, 0.61)
     table = tool.comparison_markdown(a, b, 'faults', 'control')
@@ -115,20 +116,10 @@ def test_fault_training_comparison_tests_each_condition_and_refuses_unlike_runs(
                                  'faults', 'control')
 
 
-def _load_tool(name: str):
-    import importlib.util
-    import pathlib
-    path = pathlib.Path(__file__).resolve().parents[1] / 'tools' / f'{name}.py'
-    spec = importlib.util.spec_from_file_location(name, path)
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
-    return tool
-
-
-def test_fault_training_plot_intervals_and_chart(tmp_path, monkeypatch) -> None:
+def test_fault_training_plot_intervals_and_chart(tmp_path, monkeypatch, load_tool) -> None:
     import json
     import sys
-    tool = _load_tool('plot_fault_training')
+    tool = load_tool('plot_fault_training')
     low, high = tool.wilson_interval(50, 100)
     assert low == pytest.approx(0.4038, abs=1e-4) and high == pytest.approx(0.5962, abs=1e-4)
     low, high = tool.wilson_interval(0, 100)
@@ -152,10 +143,11 @@ def test_fault_training_plot_intervals_and_chart(tmp_path, monkeypatch) -> None:
         tool.main()
 
 
-def test_validation_means_average_each_window_and_refuse_a_non_run(tmp_path) -> None:
+def test_validation_means_average_each_window_and_refuse_a_non_run(tmp_path,
+                                                                   load_tool) -> None:
     import json
     import numpy as np
-    tool = _load_tool('validation_means')
+    tool = load_tool('validation_means')
     epochs = np.array([5, 10, 95, 100, 105, 200, 205])
     success = np.array([0.0, 0.2, 0.4, 0.6, 0.5, 0.7, 0.9])
     means = tool.window_means(epochs, success, 100)
