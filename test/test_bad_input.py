@@ -587,3 +587,22 @@ def test_agent_refuses_a_model_of_another_task(tmp_path: pathlib.Path) -> None:
             process.kill()
         process.wait()
     assert process.returncode == 2
+
+
+def test_the_graph_domain_is_the_option_else_ros_domain_id_else_free(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from magcla_ros.commands.launch import choose_domain
+    from magcla_ros.core.config import ConfigError
+
+    monkeypatch.setenv('ROS_DOMAIN_ID', '12')
+    assert choose_domain(7) == 7
+    assert choose_domain(None) == 12
+    for bad in ('abc', '1.5', '0x10'):
+        monkeypatch.setenv('ROS_DOMAIN_ID', bad)
+        assert choose_domain(3) == 3  # an explicit --domain-id does not read it
+        with pytest.raises(ConfigError, match='is not a whole number'):
+            choose_domain(None)
+    monkeypatch.delenv('ROS_DOMAIN_ID')
+    from magcla_ros.launcher import MAX_DOMAIN_ID
+
+    assert 1 <= choose_domain(None) <= MAX_DOMAIN_ID

@@ -23,7 +23,6 @@ import copy
 import dataclasses
 import io
 import json
-import os
 import pathlib
 import secrets
 import sys
@@ -149,11 +148,12 @@ def collect(options: CollectOptions, output: IO[str] | None = None) -> CollectRe
     Raises ``ConfigError`` / ``PolicyError`` for a bad model or options.
     """
     from magcla_ros.bag.episodes import read_bag
-    from magcla_ros.commands.launch import check_domain, graph_specs, GraphOptions, read_results
+    from magcla_ros.commands.launch import (
+        check_domain, choose_domain, graph_specs, GraphOptions, read_results)
     from magcla_ros.core.config import ConfigError, load_yaml
     from magcla_ros.core.evaluate import TRAINING_SEED_SPACE
     from magcla_ros.core.policy import read_manifest
-    from magcla_ros.launcher import free_domain_id, graph_environment, Launcher, stop_signals
+    from magcla_ros.launcher import graph_environment, Launcher, stop_signals
 
     if options.episodes < 1:
         raise ConfigError(f'--episodes must be at least 1, got {options.episodes}')
@@ -182,12 +182,7 @@ def collect(options: CollectOptions, output: IO[str] | None = None) -> CollectRe
             record=True, bag_dir=options.bag_dir, faults=options.faults,
             fault_schedule=options.fault_schedule, noise=options.noise,
             agent_timeout=options.agent_timeout, results_path=str(results)), config)
-        if options.domain_id is not None:
-            domain = options.domain_id
-        elif os.environ.get('ROS_DOMAIN_ID'):
-            domain = int(os.environ['ROS_DOMAIN_ID'])
-        else:
-            domain = free_domain_id()
+        domain = choose_domain(options.domain_id)
         busy = check_domain(domain)
         if busy:
             raise ConfigError(busy)

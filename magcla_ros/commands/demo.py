@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import os
 import pathlib
 import sys
 import tempfile
@@ -106,9 +105,9 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.core.config import ConfigError, load_yaml
     from magcla_ros.core.policy import PolicyError
     from magcla_ros.core.render import RenderUnavailable
-    from magcla_ros.commands.launch import check_domain
+    from magcla_ros.commands.launch import check_domain, choose_domain
     from magcla_ros.core.shipped import find_model
-    from magcla_ros.launcher import free_domain_id, graph_environment, stop_signals
+    from magcla_ros.launcher import graph_environment, stop_signals
 
     if args.episodes < 1:
         print('magcla demo: --episodes must be at least 1', file=sys.stderr)
@@ -130,8 +129,11 @@ def run(args: argparse.Namespace) -> int:
     bag_dir = pathlib.Path(args.bag_dir or node_parameters(config, 'recorder_node').get(
         'bag_dir', 'bags'))
     bag_dir.mkdir(parents=True, exist_ok=True)
-    domain = int(os.environ['ROS_DOMAIN_ID']) if os.environ.get('ROS_DOMAIN_ID') \
-        else free_domain_id()
+    try:
+        domain = choose_domain(None)
+    except ConfigError as error:
+        print(f'magcla demo: {error}', file=sys.stderr)
+        return 2
     busy = check_domain(domain)
     if busy:
         print(f'magcla demo: {busy}', file=sys.stderr)

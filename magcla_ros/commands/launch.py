@@ -203,6 +203,25 @@ def check_faults(task: str, fault: Mapping[str, Any]) -> None:
         raise ConfigError(str(error)) from None
 
 
+def choose_domain(requested: int | None) -> int:
+    """Return the ROS domain a graph runs on: ``requested``, else ROS_DOMAIN_ID, else a free one.
+
+    Raises ConfigError for a ROS_DOMAIN_ID that is not a whole number (rather than a traceback
+    from int() deep in a command).
+    """
+    if requested is not None:
+        return requested
+    from_env = os.environ.get('ROS_DOMAIN_ID', '').strip()
+    if not from_env:
+        return free_domain_id()
+    try:
+        return int(from_env)
+    except ValueError:
+        from magcla_ros.core.config import ConfigError
+
+        raise ConfigError(f'ROS_DOMAIN_ID={from_env!r} is not a whole number') from None
+
+
 def check_domain(domain: int) -> str | None:
     """Return why ``domain`` cannot take a graph (another one's nodes run on it), or None.
 
@@ -288,12 +307,11 @@ def run(args: argparse.Namespace) -> int:
             except RenderUnavailable as error:  # before anything starts, as a bad option
                 print(f'magcla launch: --camera: {error}', file=sys.stderr)
                 return 2
-        if args.domain_id is not None:
-            domain = args.domain_id
-        elif os.environ.get('ROS_DOMAIN_ID'):
-            domain = int(os.environ['ROS_DOMAIN_ID'])
-        else:
-            domain = free_domain_id()
+        try:
+            domain = choose_domain(args.domain_id)
+        except ConfigError as error:
+            print(f'magcla launch: {error}', file=sys.stderr)
+            return 2
         busy = check_domain(domain)
         if busy:
             print(f'magcla launch: {busy}', file=sys.stderr)
