@@ -203,3 +203,40 @@ def test_eval_and_plot_commands(tmp_path: pathlib.Path, capsys: pytest.CaptureFi
     assert magcla(['plot', *runs, '--out', str(png), '--label-with', 'precision']) == 0
     assert magcla(['plot', *runs, '--out', str(png), '--label-with', 'nonsense']) == 2
     assert 'no config field' in capsys.readouterr().err
+
+
+def test_plot_against_env_steps_and_refuse_to_average_different_schedules(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
+    from magcla_ros.core.plots import mean_and_spread, read_run
+
+    def run_folder(name: str, seed: int, workers: int, values: list[float]) -> str:
+        run_dir = tmp_path / name
+        run_dir.mkdir()
+        (run_dir / 'run.json').write_text(json.dumps(
+            {'task': 'block', 'algo': 'magcla', 'replay': 'sher', 'seed': seed,
+             'config': {'emulated_workers': workers}}))
+        steps = 2500 * workers  # an epoch's environment steps grow with the workers
+        (run_dir / 'progress.csv').write_text('epoch,env_steps,validation_success\n' + ''.join(
+            f'{e},{e * steps},{v}\n' for e, v in enumerate(values, start=1)))
+        return str(run_dir)
+
+    one_a = run_folder('one-a', 0, 1, [0.1, 0.3])
+    one_b = run_folder('one-b', 1, 1, [0.3, 0.5])
+    four = run_folder('four', 0, 4, [0.4, 0.8])
+    x, mean, _, _ = mean_and_spread([read_run(one_a), read_run(one_b)], 'env_steps')
+    assert x.tolist() == [2500, 5000]
+    np.testing.assert_allclose(mean, [0.2, 0.4])
+    x, _, _, _ = mean_and_spread([read_run(four)], 'env_steps')
+    assert x.tolist() == [10000, 20000]
+    # One and four workers are not two seeds of one curve, on either axis.
+    for axis in ('epoch', 'env_steps'):
+        with pytest.raises(ValueError, match='--label-with'):
+            mean_and_spread([read_run(one_a), read_run(four)], axis)
+    png = tmp_path / 'curves.png'
+    assert magcla(['plot', one_a, four, '--out', str(png)]) == 2
+    assert 'emulated_workers' in capsys.readouterr().err
+    assert magcla(['plot', one_a, one_b, four, '--out', str(png), '--x', 'env_steps',
+                   '--label-with', 'emulated_workers']) == 0
+    assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    with pytest.raises(ValueError, match='x axis'):
+        mean_and_spread([read_run(one_a)], 'updates')

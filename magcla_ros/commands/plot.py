@@ -18,6 +18,9 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     parser.add_argument('--label-with', default='',
                         help='comma list of config fields that also split the curves, '
                              'for example precision,threads')
+    parser.add_argument('--x', choices=('epoch', 'env_steps'), default='epoch',
+                        help='x axis: epoch (default, as the paper) or env_steps (the data '
+                             'collected, for runs of different schedules)')
     parser.set_defaults(run=run)
     return parser
 
@@ -28,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         fields = [f.strip() for f in args.label_with.split(',') if f.strip()]
-        path = plot_learning_curves(args.runs, args.out, args.title, fields)
+        path = plot_learning_curves(args.runs, args.out, args.title, fields, args.x)
     except ValueError as error:
         print(f'magcla plot: {error}', file=sys.stderr)
         return 2

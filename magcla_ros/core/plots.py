@@ -1,5 +1,8 @@
 """Learning curves like the paper's Fig. 5: validation success vs epoch, mean and spread.
 
+Against epochs (the paper's axis) or against environment steps, which tells runs of different
+schedules apart by the data they used (a four-worker epoch collects four times the episodes).
+
 A run folder (written by :mod:`magcla_ros.core.trainer`) holds ``run.json`` (task, algorithm,
 replay, seed) and ``progress.csv`` (one row per epoch). Runs with the same task, algorithm and
 replay are one configuration; its curve is the mean over seeds with a min-max band, one color
@@ -16,6 +19,9 @@ import pathlib
 from typing import Iterable, Sequence
 
 import numpy as np
+
+X_AXES: dict[str, str] = {'epoch': 'epoch', 'env_steps': 'environment steps'}
+"""The x axes :func:`plot_learning_curves` can draw against, with their axis titles."""
 
 RUN_FILE = 'run.json'
 PROGRESS_FILE = 'progress.csv'
@@ -46,6 +52,8 @@ class RunCurve:
     """(n,) epochs (1-based) that have a validation success rate."""
     success: np.ndarray
     """(n,) validation success rate at those epochs."""
+    env_steps: np.ndarray
+    """(n,) environment steps collected by the end of those epochs (-1 where not recorded)."""
 
 
 def read_run(run_dir: str | os.PathLike[str], label_fields: Sequence[str] = ()) -> RunCurve:
@@ -61,12 +69,13 @@ def read_run(run_dir: str | os.PathLike[str], label_fields: Sequence[str] = ()) 
             rows = list(csv.DictReader(stream))
     except (OSError, json.JSONDecodeError) as error:
         raise ValueError(f'{run_dir}: not a training run folder ({error})') from error
-    epochs, success = [], []
+    epochs, success, env_steps = [], [], []
     for row in rows:
         value = row.get('validation_success', '')
         if value not in ('', None):
             epochs.append(int(row['epoch']))
             success.append(float(value))
+            env_steps.append(int(row.get('env_steps') or -1))
     label = configuration_label(run['algo'], run['replay'])
     config = run.get('config') or {}
     for field in label_fields:
@@ -75,7 +84,8 @@ def read_run(run_dir: str | os.PathLike[str], label_fields: Sequence[str] = ()) 
         label += f' {field}={config[field]}'
     return RunCurve(run_dir, str(run['task']), label, int(run['seed']),
                     np.asarray(epochs, dtype=np.int64),
-                    np.asarray(success, dtype=np.float64))
+                    np.asarray(success, dtype=np.float64),
+                    np.asarray(env_steps, dtype=np.int64))
 
 
 def group_curves(curves: Iterable[RunCurve]) -> dict[str, dict[str, list[RunCurve]]]:
@@ -86,26 +96,47 @@ def group_curves(curves: Iterable[RunCurve]) -> dict[str, dict[str, list[RunCurv
     return groups
 
 
-def mean_and_spread(curves: Sequence[RunCurve]) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                         np.ndarray]:
-    """Return ``(epochs, mean, min, max)`` over the epochs every run has."""
+def mean_and_spread(curves: Sequence[RunCurve], x_axis: str = 'epoch',
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Return ``(x, mean, min, max)`` over the epochs every run has.
+
+    ``x`` is those epochs, or (``x_axis='env_steps'``) the environment steps at them. Runs that
+    collected different numbers of steps by the same epoch (a one-worker and a four-worker
+    schedule) are not seeds of one configuration: a ValueError says how to split them, on
+    either axis, rather than averaging them.
+    """
+    if x_axis not in X_AXES:
+        raise ValueError(f'x axis {x_axis!r}: choose one of {", ".join(X_AXES)}')
     common = set(curves[0].epochs.tolist())
     for curve in curves[1:]:
         common &= set(curve.epochs.tolist())
     epochs = np.asarray(sorted(common), dtype=np.int64)
-    values = np.stack([
-        np.asarray([curve.success[curve.epochs == e][0] for e in epochs]) for curve in curves
-    ]) if len(epochs) else np.zeros((len(curves), 0))
-    return epochs, values.mean(axis=0), values.min(axis=0), values.max(axis=0)
+    at_common = [np.isin(curve.epochs, epochs) for curve in curves]
+    steps = np.stack([curve.env_steps[mask] for curve, mask in zip(curves, at_common)])
+    if len(epochs) and not (steps == steps[0]).all():
+        raise ValueError(f'{curves[0].label}: {", ".join(str(c.run_dir) for c in curves)} '
+                         'collected different numbers of environment steps by the same epoch '
+                         '(different schedules); split them with --label-with, for example '
+                         'emulated_workers')
+    if x_axis == 'env_steps' and len(epochs) and (steps[0] < 0).any():
+        raise ValueError(f'{curves[0].run_dir}: progress.csv has no env_steps column')
+    values = np.stack([curve.success[mask] for curve, mask in zip(curves, at_common)]) \
+        if len(epochs) else np.zeros((len(curves), 0))
+    x = epochs if x_axis == 'epoch' else steps[0]
+    return x, values.mean(axis=0), values.min(axis=0), values.max(axis=0)
 
 
 def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]],
                          out_path: str | os.PathLike[str], title: str | None = None,
-                         label_fields: Sequence[str] = ()) -> pathlib.Path:
+                         label_fields: Sequence[str] = (),
+                         x_axis: str = 'epoch') -> pathlib.Path:
     """Write a PNG of validation success vs epoch for the given run folders.
 
     ``label_fields``: config fields that split configurations further (see :func:`read_run`).
+    ``x_axis``: ``epoch`` or ``env_steps`` (:data:`X_AXES`).
     """
+    if x_axis not in X_AXES:
+        raise ValueError(f'x axis {x_axis!r}: choose one of {", ".join(X_AXES)}')
     import matplotlib
     matplotlib.use('Agg')  # files only; never needs a display
     import matplotlib.pyplot as plt
@@ -126,13 +157,13 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]],
             # Split configurations get colors of their own, not the paper's.
             paper_color = None if label_fields else CONFIGURATION_COLORS.get(label)
             color = colors.setdefault(label, paper_color or next(spare_colors))
-            epochs, mean, low, high = mean_and_spread(runs)
-            axis.plot(epochs, mean, color=color, label=f'{label} (n={len(runs)})',
-                      marker='o' if len(epochs) < 30 else None, markersize=3)
+            x, mean, low, high = mean_and_spread(runs, x_axis)
+            axis.plot(x, mean, color=color, label=f'{label} (n={len(runs)})',
+                      marker='o' if len(x) < 30 else None, markersize=3)
             if len(runs) > 1:
-                axis.fill_between(epochs, low, high, color=color, alpha=0.2, linewidth=0)
+                axis.fill_between(x, low, high, color=color, alpha=0.2, linewidth=0)
         axis.set_title(f'{task}: validation success (mean, min-max over seeds)')
-        axis.set_xlabel('epoch')
+        axis.set_xlabel(X_AXES[x_axis])
         axis.set_ylabel('success rate')
         axis.set_ylim(-0.02, 1.02)
         axis.grid(True, alpha=0.3)
