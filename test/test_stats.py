@@ -166,3 +166,24 @@ def test_validation_means_average_each_window_and_refuse_a_non_run(tmp_path,
     assert f'| DDPG+HER (egg, `{run}`) | 0.20 (2) |' in table
     with pytest.raises(ValueError, match='not a training run folder'):
         tool.means_markdown([str(tmp_path)], 100)
+
+
+def test_critic_bias_returns_and_a_toy_run(tmp_path, load_tool) -> None:
+    from magcla_ros.core.train_config import load_train_config
+    from magcla_ros.core.trainer import train
+
+    import numpy as np
+
+    tool = load_tool('critic_bias')
+    returns = tool.discounted_returns(np.array([[-1.0, -1.0, 0.0], [0.0, -1.0, -1.0]]), 0.5)
+    np.testing.assert_allclose(returns, [[-1.5, -1.0, 0.0], [-0.75, -1.5, -1.0]])
+    run_dir = tmp_path / 'run'
+    train(load_train_config('smoke', {'task': 'toy', 'epochs': 1, 'threads': 1}), run_dir,
+          progress_bar=False)
+    row = tool.measure(run_dir, episodes=3, extra=4)
+    assert row['configuration'] == 'MAGCLA+SHER' and len(row['bias_per_agent']) == 3
+    assert -1.0 / (1.0 - row['gamma']) <= row['return_mean'] <= 0.0
+    assert row['bias_mean'] == pytest.approx(row['q_mean'] - row['return_mean'])
+    assert row['bias_mean'] == pytest.approx(np.mean(row['bias_per_agent']))
+    assert row['tail_bound'] == pytest.approx(row['gamma'] ** 4 / (1.0 - row['gamma']))
+    assert 0.0 <= row['success_at_T'] <= 1.0
