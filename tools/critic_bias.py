@@ -59,10 +59,8 @@ def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
 def critic_values(learner: MultiAgentDDPG, obs: np.ndarray, goal: np.ndarray,
                   actions: np.ndarray) -> np.ndarray:
     """Every agent's Q(s, a) in fp32: ``(n_agents, N)`` for ``(N, ...)`` inputs."""
-    learner.amp_dtype = None
-    learner._target_cache = None
     obs_goal = learner._obs_goal(learner._tensor(obs)[None], learner._tensor(goal)[None])
-    critic = learner.critic.bind(None)
+    critic = learner.critic.bind(None)  # fp32, whatever precision the run trained in
     q = critic(learner._critic_input(obs_goal, learner._tensor(actions)[None]))
     return q.squeeze(-1).double().cpu().numpy()
 

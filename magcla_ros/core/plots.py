@@ -96,6 +96,11 @@ def group_curves(curves: Iterable[RunCurve]) -> dict[str, dict[str, list[RunCurv
     return groups
 
 
+def _check_x_axis(x_axis: str) -> None:
+    if x_axis not in X_AXES:
+        raise ValueError(f'x axis {x_axis!r}: choose one of {", ".join(X_AXES)}')
+
+
 def mean_and_spread(curves: Sequence[RunCurve], x_axis: str = 'epoch',
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Return ``(x, mean, min, max)`` over the epochs every run has.
@@ -105,8 +110,7 @@ def mean_and_spread(curves: Sequence[RunCurve], x_axis: str = 'epoch',
     schedule) are not seeds of one configuration: a ValueError says how to split them, on
     either axis, rather than averaging them.
     """
-    if x_axis not in X_AXES:
-        raise ValueError(f'x axis {x_axis!r}: choose one of {", ".join(X_AXES)}')
+    _check_x_axis(x_axis)
     common = set(curves[0].epochs.tolist())
     for curve in curves[1:]:
         common &= set(curve.epochs.tolist())
@@ -135,8 +139,7 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]],
     ``label_fields``: config fields that split configurations further (see :func:`read_run`).
     ``x_axis``: ``epoch`` or ``env_steps`` (:data:`X_AXES`).
     """
-    if x_axis not in X_AXES:
-        raise ValueError(f'x axis {x_axis!r}: choose one of {", ".join(X_AXES)}')
+    _check_x_axis(x_axis)
     import matplotlib
     matplotlib.use('Agg')  # files only; never needs a display
     import matplotlib.pyplot as plt
