@@ -19,17 +19,11 @@ import numpy as np
 from magcla_ros.bag.episodes import read_bag, STATE_STEPS
 from magcla_ros.bag.records import BagReport, EpisodeRecord
 from magcla_ros.core.hand import NO_FAULT
+from magcla_ros.core.motion import yaw_degrees, yaw_speed
 from magcla_ros.core.tasks import CONTROL_DT
 
 FAULT_COLOR = '#d62728'
 SUCCESS_COLOR = '#2ca02c'
-
-
-def yaw_degrees(quaternions: np.ndarray) -> np.ndarray:
-    """Rotation about the world Z axis (degrees, unwrapped) of (n, 4) w, x, y, z quaternions."""
-    w, x, y, z = (quaternions[:, i] for i in range(4))
-    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return np.degrees(np.unwrap(yaw))
 
 
 def rotation_error_degrees(achieved: np.ndarray, desired: np.ndarray) -> float:
@@ -91,7 +85,7 @@ def plot_episode(record: EpisodeRecord, path: pathlib.Path, partition: object) -
                      label='goal reached')
     axes[1].set_ylabel('rotation about Z (deg)')
     axes[1].legend(loc='upper right', ncol=3, fontsize=8)
-    axes[2].plot(time_s, np.gradient(yaw, CONTROL_DT), color='C5')
+    axes[2].plot(time_s, yaw_speed(yaw), color='C5')
     axes[2].set_ylabel('Z speed (deg/s)')
     for row, agent in enumerate(agents, start=3):
         axis = axes[row]

@@ -1,7 +1,7 @@
 """``magcla render``: a video or keyframes of a policy's episodes, to see what the hand does.
 
     magcla render MODEL [MODEL ...] [--task block] [--seed S] [--episodes N]
-                  [--faults thumb [--fault-step 50]] [--side-by-side] [--keyframes K]
+                  [--faults thumb [--fault-step 50]] [--side-by-side] [--keyframes K | --plot]
                   --out x.mp4|x.gif|x.png
 
 Runs the evaluator's episodes (env seeds S, S+1, ...; by default 2**31, the first trial of the
@@ -12,6 +12,11 @@ fingers). ``--faults`` disables fingers from ``--fault-step`` on; ``--side-by-si
 healthy run and the faulted run of the same seed next to each other; several models are
 drawn next to each other too. ``--keyframes K`` writes a PNG strip instead: K frames of each
 run spread over the episode, one row per run (the layout of the paper's Fig. 6).
+
+``--plot`` writes the paper's Fig. 7 instead, without OpenGL: the object's x, y, z, its
+rotation about Z and the rotation's speed against time, one colour per run, and per run which
+agents touch the object when (:mod:`magcla_ros.core.motion`); each episode's motion (time to
+the goal, rotation speed, height range, wrist travel, contacts) is printed too.
 
 ``magcla bag render`` (:func:`render_bag`) draws a bag's recorded states the same way.
 Rendering needs offscreen OpenGL (Mesa's EGL, or OSMesa); without it these commands stop with
@@ -51,6 +56,9 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
                         help='the step the fingers fail at (default 0: the whole episode)')
     parser.add_argument('--side-by-side', action='store_true',
                         help='the healthy and the faulted run of the same seed side by side')
+    parser.add_argument('--plot', action='store_true',
+                        help="write the paper's Fig. 7 (.png): object position, rotation about "
+                             'Z and its speed, and contacts, one colour per run; no OpenGL')
     add_output_arguments(parser)
     parser.set_defaults(run=run)
     return parser
@@ -69,9 +77,14 @@ def add_output_arguments(parser: argparse.ArgumentParser, out_required: bool = T
                              '(default: render.yaml)')
 
 
-def check_output(out: pathlib.Path, keyframes: int | None, command: str) -> str | None:
-    """Return why ``--out``/``--keyframes`` do not fit together, or None."""
+def check_output(out: pathlib.Path, keyframes: int | None, command: str,
+                 plot: bool = False) -> str | None:
+    """Return why ``--out``/``--keyframes``/``--plot`` do not fit together, or None."""
     suffix = out.suffix.lower()
+    if plot:
+        if keyframes is not None:
+            return f'{command}: --plot and --keyframes are two different pictures; pick one'
+        return None if suffix == '.png' else f'{command}: --plot writes a .png, got {out}'
     if suffix not in OUTPUT_SUFFIXES:
         return f'{command}: --out must end in .mp4, .gif or .png, got {out}'
     if keyframes is not None and keyframes < 1:
@@ -137,10 +150,11 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.core.evaluate import episode_steps, TEST_SEED_BASE
     from magcla_ros.core.hand import partition_from_model
     from magcla_ros.core.policy import PolicyError, read_manifest
+    from magcla_ros.core.posed_hand import PosedHand
     from magcla_ros.core.render import FaultPlan, HandScene, live_episodes, RenderUnavailable
 
     out = pathlib.Path(args.out)
-    problem = check_output(out, args.keyframes, 'magcla render')
+    problem = check_output(out, args.keyframes, 'magcla render', args.plot)
     seed = TEST_SEED_BASE if args.seed is None else args.seed
     if problem is None and args.episodes < 1:
         problem = 'magcla render: --episodes must be at least 1'
@@ -161,14 +175,11 @@ def run(args: argparse.Namespace) -> int:
             f'{m} was trained on {t}' for m, t in wrong.items()), file=sys.stderr)
         return 2
     try:
-        scene = HandScene(task, config=config)
-    except RenderUnavailable as error:
-        print(f'magcla render: {error}', file=sys.stderr)
-        return 1
+        hand = PosedHand(task)
     except ValueError as error:  # a task without a hand (the toy task)
         print(f'magcla render: {error}', file=sys.stderr)
         return 2
-    partition = partition_from_model(scene.model)
+    partition = partition_from_model(hand.model)
     try:
         fingers = partition.parse_faults(args.faults)
     except ValueError as error:
@@ -184,6 +195,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     faulted = FaultPlan(tuple(a for a in partition.agents if a in fingers), args.fault_step)
     plans = [FaultPlan(), faulted] if args.side_by_side else [faulted]
+    try:  # before the episodes run: without OpenGL, fail at once
+        scene = None if args.plot else HandScene(task, config=config)
+    except RenderUnavailable as error:
+        print(f'magcla render: {error}', file=sys.stderr)
+        return 1
     seeds = [seed + i for i in range(args.episodes)]
     started = time.monotonic()
     runs = []
@@ -191,12 +207,30 @@ def run(args: argparse.Namespace) -> int:
         prefix = f'{pathlib.Path(model).name}: ' if len(args.models) > 1 else ''
         for plan in plans:
             runs.append(live_episodes(model, seeds, plan, prefix))
+    if scene is None:
+        return write_plot(out, runs, hand, started)
     with scene:
         path, what = write_output(out, runs, scene, args.keyframes, config.caption, config.fps)
     for episode in (e for run_ in runs for e in run_):
         print(describe(episode))
     print(f'magcla render: wrote {path} ({what}; {path.stat().st_size / 1e6:.2f} MB, '
           f'{time.monotonic() - started:.0f} s, OpenGL {scene.backend})')
+    return 0
+
+
+def write_plot(out: pathlib.Path, runs: Sequence[Sequence[Any]], hand: Any,
+               started: float) -> int:
+    """Write Fig. 7 of the runs' episodes and print each episode's motion."""
+    from magcla_ros.core.motion import episode_motion, motion_line, plot_trajectories
+
+    episodes = [e for run_ in runs for e in run_]
+    path = plot_trajectories(episodes, [e.title for e in episodes], out, hand,
+                             title=f'{hand.task.name}: the object and who touches it')
+    for episode in episodes:
+        print(describe(episode))
+        print(f'  {motion_line(episode_motion(episode, hand))}')
+    print(f'magcla render: wrote {path} ({len(episodes)} episode'
+          f'{"s" if len(episodes) > 1 else ""}; {time.monotonic() - started:.0f} s)')
     return 0
 
 
