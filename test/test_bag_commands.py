@@ -59,6 +59,25 @@ def test_bag_report_writes_plots_and_a_summary_naming_the_fault(
     assert [p.name for p in (tmp_path / 'one').glob('*.png')] == ['faulty_episode1.png']
 
 
+def test_bag_report_shows_who_touches_the_object(fault_bag, tmp_path) -> None:
+    from PIL import Image
+
+    from magcla_ros.bag.episodes import hand_names, read_bag
+    from magcla_ros.bag.report import plot_episode
+    from magcla_ros.core.posed_hand import PosedHand
+
+    partition, joints = hand_names('block')
+    record = read_bag(fault_bag, partition, joints, with_commands=True).used[1]
+    hand = PosedHand('block')
+    hand.pose_observation(record.obs[0])
+    assert 'wrist' in hand.object_contacts()  # the block starts on the palm
+    heights = []
+    for name, with_hand in (('plain.png', None), ('contacts.png', hand)):
+        with Image.open(plot_episode(record, tmp_path / name, partition, with_hand)) as image:
+            heights.append(image.size[1])
+    assert heights[1] - heights[0] == 160  # one more 2-inch panel at 80 dpi
+
+
 def test_train_from_bags_exports_a_loadable_policy(fault_bag, tmp_path, capsys) -> None:
     from magcla_ros.core.policy import load_policy
 

@@ -4,23 +4,28 @@ Per episode one PNG: the object position x, y, z (goal dashed), its rotation abo
 axis (yaw of the recorded quaternion, unwrapped; goal dashed) with the steps where the goal was
 reached marked, the yaw speed (finite difference of the unwrapped yaw over the 0.04 s step),
 and one panel per agent with its commands (``/agents/<agent>/command``: what the actor asked
-for) and, dashed, what the hand executed (``/agents/<finger>/effective``). Faults (from
-``/episode/status``) shade every panel. ``report.md`` summarizes the bag and every episode.
+for) and, dashed, what the hand executed (``/agents/<finger>/effective``), and last which
+agents' links touch the object in each recorded state (the contacts MuJoCo finds there,
+``PosedHand``). Faults (from ``/episode/status``) shade every
+panel. ``report.md`` summarizes the bag and every episode.
 Only whole episodes are plotted; skipped ones are listed with their reason.
 """
 from __future__ import annotations
 
 import os
 import pathlib
-from typing import Sequence
+from typing import Sequence, TYPE_CHECKING
 
 import numpy as np
 
 from magcla_ros.bag.episodes import read_bag, STATE_STEPS
 from magcla_ros.bag.records import BagReport, EpisodeRecord
 from magcla_ros.core.hand import NO_FAULT
-from magcla_ros.core.motion import yaw_degrees, yaw_speed
+from magcla_ros.core.motion import contact_panel, yaw_degrees, yaw_speed
 from magcla_ros.core.tasks import CONTROL_DT
+
+if TYPE_CHECKING:
+    from magcla_ros.core.posed_hand import PosedHand
 
 FAULT_COLOR = '#d62728'
 SUCCESS_COLOR = '#2ca02c'
@@ -52,8 +57,9 @@ def stale_text(record: EpisodeRecord) -> str:
     return ', '.join(f'{a} from step {s}' for a, s in first.items()) or NO_FAULT
 
 
-def plot_episode(record: EpisodeRecord, path: pathlib.Path, partition: object) -> pathlib.Path:
-    """Write one episode's figure to ``path`` (PNG)."""
+def plot_episode(record: EpisodeRecord, path: pathlib.Path, partition: object,
+                 hand: PosedHand | None = None) -> pathlib.Path:
+    """Write one episode's figure to ``path`` (PNG); with ``hand``, who touches the object."""
     import matplotlib
 
     matplotlib.use('Agg')
@@ -65,7 +71,7 @@ def plot_episode(record: EpisodeRecord, path: pathlib.Path, partition: object) -
     # Partition order (wrist, thumb, ...), then any other commanding agent ('all').
     agents = [a for a in partition.agents if a in record.commands or not record.commands]
     agents += [a for a in record.commands if a not in agents]
-    rows = 3 + len(agents)
+    rows = 3 + len(agents) + (hand is not None)
     figure, axes = plt.subplots(rows, 1, figsize=(9, 2.0 * rows), sharex=True)
     position = record.obs[:, 54:57]
     for k, (axis_name, color) in enumerate(zip('xyz', ('C0', 'C1', 'C2'))):
@@ -102,6 +108,12 @@ def plot_episode(record: EpisodeRecord, path: pathlib.Path, partition: object) -
         axis.set_ylabel(f'{agent}\ncommand')
         if agent in record.commands:
             axis.legend(loc='upper right', ncol=5, fontsize=6)
+    if hand is not None:
+        touching = []
+        for observation in record.obs:
+            hand.pose_observation(observation)
+            touching.append(hand.object_contacts())
+        contact_panel(axes[-1], time_s, touching, hand.agents, 'C0')
     for first, last, faults in record.fault_intervals():
         for axis in axes:
             axis.axvspan(first * CONTROL_DT, (last + 1) * CONTROL_DT, color=FAULT_COLOR,
@@ -153,8 +165,10 @@ def write_report(bag: str | os.PathLike[str], out_dir: str | os.PathLike[str],
     Returns the markdown file and the images.
     """
     from magcla_ros.bag.episodes import hand_names
+    from magcla_ros.core.posed_hand import PosedHand
 
     partition, joints = hand_names(task)
+    hand = PosedHand(task)
     report = read_bag(bag, partition, joints, with_commands=True)
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -165,7 +179,7 @@ def write_report(bag: str | os.PathLike[str], out_dir: str | os.PathLike[str],
         if episodes is not None and record.episode not in episodes:
             continue
         name = f'{stem}_{record.label.replace(" ", "")}.png'
-        written.append(plot_episode(record, out / name, partition))
+        written.append(plot_episode(record, out / name, partition, hand))
         images[record.label] = name
     markdown = out / f'{stem}_report.md'
     markdown.write_text(summary_markdown(report, images))

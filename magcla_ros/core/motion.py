@@ -197,8 +197,8 @@ def plot_trajectories(episodes: Sequence[EpisodeLike], labels: Sequence[str],
         if reached:
             axes[3].plot(time_s[reached], yaw[reached], 'o', color=color, markersize=2.5)
         axes[4].plot(time_s, yaw_speed(yaw), color=color, label=label)
-        _contact_panel(axes[5 + k], time_s, contacts_per_state(episode, hand), agents, color,
-                       label)
+        contact_panel(axes[5 + k], time_s, contacts_per_state(episode, hand), agents, color,
+                      label)
     for axis, name in zip(axes, ('object x (m)', 'object y (m)', 'object z (m)',
                                  'rotation about Z\n(deg; goal dashed,\ndots at the goal)',
                                  'Z speed (deg/s)')):
@@ -215,9 +215,9 @@ def plot_trajectories(episodes: Sequence[EpisodeLike], labels: Sequence[str],
     return path
 
 
-def _contact_panel(axis: object, time_s: np.ndarray, touching: Iterable[frozenset[str]],
-                   agents: Sequence[str], color: str, label: str) -> None:
-    """One bar per agent over the states in which its links touch the object."""
+def contact_panel(axis: object, time_s: np.ndarray, touching: Iterable[frozenset[str]],
+                  agents: Sequence[str], color: str, label: str = '') -> None:
+    """Draw one bar per agent over the states in which its links touch the object."""
     touching = list(touching)
     for row, agent in enumerate(agents):
         on = np.array([agent in t for t in touching])
@@ -227,4 +227,5 @@ def _contact_panel(axis: object, time_s: np.ndarray, touching: Iterable[frozense
     axis.set_ylim(-0.6, len(agents) - 0.4)
     axis.invert_yaxis()
     axis.set_ylabel('touching', fontsize=8)
-    axis.set_title(label, fontsize=7, loc='left', color=color, pad=2)
+    if label:
+        axis.set_title(label, fontsize=7, loc='left', color=color, pad=2)

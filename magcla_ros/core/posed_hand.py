@@ -16,10 +16,12 @@ from typing import Any, Mapping
 import numpy as np
 
 from magcla_ros.core.hand import partition_from_model
-from magcla_ros.core.hand_env import GOAL_DIM, OBJECT_JOINT, ROBOT_JOINT_PREFIX
+from magcla_ros.core.hand_env import GOAL_DIM, OBJECT_JOINT, OBS_DIM, ROBOT_JOINT_PREFIX
 
 N_JOINTS = 24
 """Robot joints: HandEnv's observation is 24 positions, 24 velocities, object twist 6, pose 7."""
+JOINT_POSITIONS = slice(0, N_JOINTS)
+OBJECT_POSE = slice(OBS_DIM - GOAL_DIM, OBS_DIM)
 GOAL_JOINT = 'target:joint'
 OBJECT_BODY = 'object'
 UNACTUATED = 'arm'
@@ -88,6 +90,12 @@ class PosedHand:
             qpos[self._goal_qpos] = goal if goal_offset is None else goal + goal_offset
         self.data.qvel[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
+
+    def pose_observation(self, observation: np.ndarray,
+                         goal_pose: np.ndarray | None = None) -> None:
+        """Put the hand in the state of one HandEnv observation (61), with its goal (7)."""
+        observation = checked(observation, OBS_DIM, 'observation')
+        self.pose(observation[JOINT_POSITIONS], observation[OBJECT_POSE], goal_pose)
 
     def object_contacts(self) -> frozenset[str]:
         """Agents (and ``'arm'``) whose links touch the object in the current state."""

@@ -13,12 +13,11 @@ import weakref
 import numpy as np
 
 from magcla_ros.core.hand_env import GOAL_DIM, OBS_DIM
-from magcla_ros.core.posed_hand import checked, N_JOINTS, PosedHand
+from magcla_ros.core.posed_hand import checked, JOINT_POSITIONS, N_JOINTS, OBJECT_POSE, PosedHand
 from magcla_ros.core.render.opengl import open_renderer
 from magcla_ros.core.render.settings import check_size, load_render_config, RenderConfig
 
-JOINT_POSITIONS = slice(0, N_JOINTS)
-OBJECT_POSE = slice(OBS_DIM - GOAL_DIM, OBS_DIM)
+__all__ = ['HandScene', 'JOINT_POSITIONS', 'N_JOINTS', 'OBJECT_POSE']
 
 
 class HandScene:
