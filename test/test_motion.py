@@ -202,3 +202,13 @@ def test_motion_stats_tool_tabulates_the_test_trials(model: pathlib.Path, load_t
     table = (tmp_path / 'm.md').read_text()
     assert table == capsys.readouterr().out
     assert table.count('\n') == 3 and 'thumb touching' in table
+
+
+def test_motion_stats_tool_holds_fingers_open_and_refuses_unknown_ones(
+        model: pathlib.Path, load_tool, capsys) -> None:
+    tool = load_tool('motion_stats')
+    assert tool.main([str(model), '--trials', '1', '--faults', 'thumb,little']) == 0
+    assert '| MAGCLA+SHER, thumb, little disabled |' in capsys.readouterr().out
+    with pytest.raises(SystemExit) as stopped:
+        tool.main([str(model), '--trials', '1', '--faults', 'pinky'])
+    assert stopped.value.code == 2 and 'unknown finger(s) pinky' in capsys.readouterr().err

@@ -8,7 +8,8 @@ exported model (healthy hand, deterministic policy) and averages what
 :func:`magcla_ros.core.motion.episode_motion` measures: success, the first step at the goal,
 rotation speed about Z, the object's height range, the wrist's travel, the share of states in
 which nothing of the hand touches the object, the number of agents touching it, and each
-agent's share of states in contact.
+agent's share of states in contact. ``--faults thumb`` holds fingers open in every trial, as
+the malfunction tests do, to see what the policy does without them.
 
     .venv/bin/python tools/motion_stats.py models/egg-magcla-sher models/egg-ddpg-her \\
         --trials 100 --json results/motion-egg.json --markdown results/motion-egg.md
@@ -47,16 +48,24 @@ COLUMNS = (
 """Markdown columns: header, summary key, format (height in mm)."""
 
 
-def measure(model: str, trials: int) -> dict[str, Any]:
-    """Run the first ``trials`` test trials of ``model`` and summarize how it moves."""
+def measure(model: str, trials: int, faults: str = 'none') -> dict[str, Any]:
+    """Run the first ``trials`` test trials of ``model`` and summarize how it moves.
+
+    ``faults``: fingers held open for the whole of every trial, as the malfunction tests do.
+    """
+    from magcla_ros.core.hand import partition_from_model
+
     manifest = read_manifest(model)
     task = manifest['task']
     hand = PosedHand(task)
+    fingers = partition_from_model(hand.model).parse_faults(faults)
+    plan = FaultPlan(tuple(a for a in hand.agents if a in fingers))
     seeds = [TEST_SEED_BASE + i for i in range(trials)]
-    motions = [episode_motion(e, hand) for e in live_episodes(model, seeds, FaultPlan())]
+    motions = [episode_motion(e, hand) for e in live_episodes(model, seeds, plan)]
     summary = summarize(motions)
-    return {'model': model, 'task': task,
-            'label': configuration_label(manifest['algo'], manifest['replay']),
+    label = configuration_label(manifest['algo'], manifest['replay'])
+    return {'model': model, 'task': task, 'faults': plan.label,
+            'label': label if not plan.fingers else f'{label}, {plan.label}',
             'seeds': f'test set: env seed {TEST_SEED_BASE} + i for i < {trials}',
             'summary': summary,
             'per_trial': [dataclasses.asdict(m) for m in motions]}
@@ -95,6 +104,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('models', nargs='+', help='exported model folders')
     parser.add_argument('--trials', type=int, default=100, help='test trials (default 100)')
+    parser.add_argument('--faults', default='none',
+                        help='fingers held open in every trial, e.g. thumb (default: none)')
     parser.add_argument('--json', help='write every row here')
     parser.add_argument('--markdown', help='write the table here')
     args = parser.parse_args(argv)
@@ -103,7 +114,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows = []
     for model in args.models:
         started = time.monotonic()
-        rows.append(measure(model, args.trials))
+        try:
+            rows.append(measure(model, args.trials, args.faults))
+        except ValueError as error:  # an unknown finger
+            parser.error(f'--faults: {error}')
         print(f'{model}: {args.trials} trials in {time.monotonic() - started:.0f} s',
               file=sys.stderr)
     table = markdown(rows)
