@@ -36,6 +36,7 @@ from magcla_ros.core.render.episodes import FaultPlan, live_episodes  # noqa: E4
 
 COLUMNS = (
     ('sr', 'success_at_end', '{:.2f}'),
+    ('at the goal at some step', 'reached_goal', '{:.2f}'),
     ('first at the goal (median step)', 'median_first_success_step', '{:.0f}'),
     ('there to the end from (median step)', 'median_settled_step', '{:.0f}'),
     ('mean Z speed (deg/s)', 'mean_yaw_speed', '{:.0f}'),
