@@ -107,9 +107,10 @@ def episode_motion(episode: EpisodeLike, hand: PosedHand) -> EpisodeMotion:
     contact = {a: sum(a in t for t in touching) / n for a in hand.agents}
     successes = [bool(s) for s in episode.successes]
     settled = None
-    if successes[-1]:
-        settled = n - next(i for i, ok in enumerate(reversed(successes)) if not ok) \
-            if not all(successes) else 0
+    if successes[-1]:  # walk back over the run of successes that ends the episode
+        settled = n - 1
+        while settled > 0 and successes[settled - 1]:
+            settled -= 1
     heights = episode.object_poses[:, 2]
     return EpisodeMotion(
         states=n,
