@@ -518,7 +518,7 @@ def run(args: list[str] | None = None) -> int:
         executor = spinning.events_executor(node)
         node.step_thread.start()
         while rclpy.ok() and not node.done.is_set():
-            executor.spin_once(timeout_sec=0.1)
+            spinning.spin_slice(executor, node, 0.1)
         return node.exit_code
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0

@@ -150,15 +150,24 @@ def spin_until_shutdown(node: Node) -> None:
     executor = events_executor(node)
     try:
         while node.context.ok():
-            try:
-                executor.spin_once(timeout_sec=SHUTDOWN_POLL_S)
-            except Exception:  # noqa: B902 - rclpy raises RCLError, among others
-                if node.context.ok():
-                    raise
-                # A callback that ran as a signal shut the context down (its publish failed:
-                # "publisher's context is invalid"): that is the stop, not an error.
+            spin_slice(executor, node, SHUTDOWN_POLL_S)
     finally:
         executor.shutdown()
+
+
+def spin_slice(executor: Executor, node: Node, timeout_sec: float) -> None:
+    """Spin ``executor`` once for up to ``timeout_sec``; a stop signal mid-slice is no error.
+
+    When SIGINT/SIGTERM shuts the context down during the slice, rclpy may raise from inside
+    it: a callback's publish fails ("publisher's context is invalid"), or the events executor
+    raises a pybind11 RuntimeError ("Unable to convert call argument '0' to Python object").
+    Either is the stop, not an error; the same exception while the context is still up is.
+    """
+    try:
+        executor.spin_once(timeout_sec=timeout_sec)
+    except Exception:  # noqa: B902 - rclpy raises RCLError and RuntimeError, among others
+        if node.context.ok():
+            raise
 
 
 def run_node(name: str, make_node: Callable[[], Node],

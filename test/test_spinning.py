@@ -1,0 +1,68 @@
+"""A stop signal in the middle of a spin slice is a stop, not a crash (spinning.spin_slice).
+
+Once in about ten CI runs, SIGINT reached ``sim_node`` inside ``EventsExecutor.spin_once``,
+which raised pybind11's ``RuntimeError: Unable to convert call argument '0' to Python object``
+after rclpy's handler had shut the context down; the simulator then exited 1 with a traceback.
+"""
+from __future__ import annotations
+
+from typing import Iterator
+
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.node import Node
+from test_graph import USED_DOMAINS
+
+from magcla_ros.launcher import free_domain_id
+from magcla_ros.nodes import spinning
+
+PYBIND_ERROR = "Unable to convert call argument '0' to Python object"
+
+
+class RaisingExecutor:
+    """Stands in for the events executor: its slice raises what rclpy raised in CI."""
+
+    def __init__(self) -> None:
+        self.slices = 0
+
+    def spin_once(self, timeout_sec: float) -> None:
+        """Count the slice, then fail as the events executor did."""
+        self.slices += 1
+        raise RuntimeError(PYBIND_ERROR)
+
+
+@pytest.fixture
+def node() -> Iterator[Node]:
+    """A node on a context of its own, on a domain no other test graph uses."""
+    domain = free_domain_id(start=20, avoid=USED_DOMAINS)
+    USED_DOMAINS.append(domain)
+    context = Context()
+    rclpy.init(context=context, domain_id=domain)
+    made = rclpy.create_node('spin_slice_test', context=context)
+    yield made
+    made.destroy_node()
+    rclpy.try_shutdown(context=context)
+
+
+def test_an_error_while_the_context_is_up_is_raised(node: Node) -> None:
+    executor = RaisingExecutor()
+    with pytest.raises(RuntimeError, match='Unable to convert'):
+        spinning.spin_slice(executor, node, 0.01)
+    assert executor.slices == 1
+
+
+def test_an_error_after_the_context_shut_down_is_the_stop(node: Node) -> None:
+    executor = RaisingExecutor()
+    rclpy.shutdown(context=node.context)
+    spinning.spin_slice(executor, node, 0.01)
+    assert executor.slices == 1 and not node.context.ok()
+
+
+def test_a_real_slice_returns_after_its_timeout(node: Node) -> None:
+    executor = spinning.events_executor(node)
+    try:
+        spinning.spin_slice(executor, node, 0.01)
+    finally:
+        executor.shutdown()
+    assert node.context.ok()
