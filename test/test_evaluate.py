@@ -160,6 +160,32 @@ def test_compare_prints_table_ii(tmp_path: pathlib.Path, capsys: pytest.CaptureF
     assert len(p_values) == 6
 
 
+def test_compare_per_model_keeps_variants_of_one_configuration(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
+    """An ablation: two MAGCLA+SHER models of seed 0 are two rows; one model twice is refused."""
+    joint = fake_result('MAGCLA+SHER', 0.91, 0.33)
+    agent = dict(fake_result('MAGCLA+SHER', 0.76, 0.47), model='models/block-magcla-sher-agent')
+    files = [tmp_path / 'joint.json', tmp_path / 'agent.json']
+    for path, result in zip(files, (joint, agent)):
+        path.write_text(json.dumps(result))
+    out_json = tmp_path / 'p.json'
+    # Grouped by configuration (the default) the two are one row: nothing to compare.
+    assert magcla(['compare', *map(str, files)]) == 0
+    assert '| b |' not in capsys.readouterr().out
+    assert magcla(['compare', *map(str, files), '--per-model', '--json', str(out_json)]) == 0
+    table = capsys.readouterr().out
+    assert '(a) MAGCLA+SHER (models/MAGCLA+SHER): sr 0.91' in table
+    assert '(b) MAGCLA+SHER (models/block-magcla-sher-agent): sr 0.76' in table
+    row_a = next(line for line in table.splitlines() if line.startswith('| a |'))
+    assert [c.strip() for c in row_a.strip('|').split('|')][2] == '**4e-3**'  # .91 vs .76
+    assert len(json.loads(out_json.read_text())['block']['generalizability']) == 2
+    # The same model twice: which evaluation counts would be a guess.
+    assert magcla(['compare', str(files[0]), str(files[0]), '--per-model']) == 2
+    assert 'two results of the model' in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # the groupings exclude each other (argparse: exit 2)
+        magcla(['compare', str(files[0]), '--per-model', '--per-seed'])
+
+
 def test_eval_and_plot_commands(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
     model = export_untrained(tmp_path / 'model', 'toy')
     out_json, out_md = tmp_path / 'eval.json', tmp_path / 'table.md'

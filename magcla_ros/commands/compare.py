@@ -20,10 +20,15 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
         description='Table II from `magcla eval --json` outputs: p-values between every pair '
                     'of configurations (labelled algorithm+replay from the manifests). Several '
                     'models of one configuration: the one with the best test success rate '
-                    'counts, as in the paper, unless --per-seed.')
+                    'counts, as in the paper, unless --per-seed or --per-model.')
     parser.add_argument('results', nargs='+', help='eval JSON files')
-    parser.add_argument('--per-seed', action='store_true',
-                        help='compare every model, not the best per configuration')
+    rows = parser.add_mutually_exclusive_group()
+    rows.add_argument('--per-seed', dest='by', action='store_const', const='seed',
+                      default='configuration',
+                      help='a row per seed of a configuration, not its best seed')
+    rows.add_argument('--per-model', dest='by', action='store_const', const='model',
+                      help='a row per model, labelled with its path: variants of one '
+                           'configuration, such as an ablation')
     parser.add_argument('--json', metavar='FILE', help='write the p-values as JSON')
     parser.add_argument('--markdown', metavar='FILE', help='write the table as markdown')
     parser.set_defaults(run=run)
@@ -56,14 +61,15 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         results = load_results(args.results)
+        rows = select_configurations(results, args.by)
     except ValueError as error:
         print(f'magcla compare: {error}', file=sys.stderr)
         return 2
-    table = table_ii_markdown(results, args.per_seed)
+    table = table_ii_markdown(results, args.by)
     print(table, end='')
     if args.json:
         out = {}
-        for task, configurations in select_configurations(results, args.per_seed).items():
+        for task, configurations in rows.items():
             p_values = pairwise_p_values(configurations)
             out[task] = {kind: [{'a': a, 'b': b, 'p': p} for (a, b), p in pairs.items()]
                          for kind, pairs in p_values.items()}

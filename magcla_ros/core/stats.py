@@ -103,19 +103,35 @@ def format_p(p: float) -> str:
 SIGNIFICANCE_LEVEL = 0.05
 
 
-def select_configurations(results: Sequence[Mapping[str, Any]], per_seed: bool = False
-                          ) -> dict[str, dict[str, Mapping[str, Any]]]:
-    """Group evaluation results by task, then by configuration label.
+GROUPINGS = ('configuration', 'seed', 'model')
+"""How ``select_configurations`` makes rows: per configuration, per seed or per model."""
 
-    Several results of one configuration (seeds) are reduced to the one with the highest test
-    success rate, as the paper reports "the highest success rate among the trained policies";
-    ``per_seed`` keeps each, labelled with its seed.
+
+def select_configurations(results: Sequence[Mapping[str, Any]], by: str = 'configuration'
+                          ) -> dict[str, dict[str, Mapping[str, Any]]]:
+    """Group evaluation results by task, then by row label.
+
+    ``by='configuration'``: several results of one configuration (seeds) are reduced to the one
+    with the highest test success rate, as the paper reports "the highest success rate among
+    the trained policies". ``'seed'`` keeps each seed, labelled with it. ``'model'`` keeps each
+    result, labelled with its model path: variants of one configuration, such as an ablation's
+    runs, are rows of their own; two results of one model path raise ValueError (one model
+    evaluated twice, which of the two counts would be a guess).
     """
+    if by not in GROUPINGS:
+        raise ValueError(f'by must be one of {GROUPINGS}, got {by!r}')
     chosen: dict[str, dict[str, Mapping[str, Any]]] = {}
     for result in results:
-        label = result['label'] + (f' (seed {result.get("seed")})' if per_seed else '')
+        label = result['label']
+        if by == 'seed':
+            label += f' (seed {result.get("seed")})'
+        elif by == 'model':
+            label += f' ({result.get("model", "")})'
         by_label = chosen.setdefault(result['task'], {})
         current = by_label.get(label)
+        if current is not None and by == 'model':
+            raise ValueError(f'two results of the model {result.get("model", "")!r}: '
+                             'compare each model once')
         if current is None or _sr(result) > _sr(current):
             by_label[label] = result
     return chosen
@@ -150,10 +166,10 @@ def pairwise_p_values(configurations: Mapping[str, Mapping[str, Any]]
     return {'generalizability': general, 'adaptability': adapt}
 
 
-def table_ii_markdown(results: Sequence[Mapping[str, Any]], per_seed: bool = False) -> str:
-    """Table II: two-tailed p-values between configurations, significant ones in bold."""
+def table_ii_markdown(results: Sequence[Mapping[str, Any]], by: str = 'configuration') -> str:
+    """Table II: two-tailed p-values between rows (``select_configurations``), bold if < 0.05."""
     lines = []
-    for task, configurations in select_configurations(results, per_seed).items():
+    for task, configurations in select_configurations(results, by).items():
         labels = list(configurations)
         letters = [chr(ord('a') + i) if i < 26 else f'c{i}' for i in range(len(labels))]
         p_values = pairwise_p_values(configurations)
