@@ -196,8 +196,9 @@ def table_ii_markdown(results: Sequence[Mapping[str, Any]], by: str = 'configura
         for letter, label in zip(letters, labels):
             result = configurations[label]
             rd = result.get('average_rd')
+            model = '' if by == 'model' else f' ({result.get("model", "")})'  # in the label
             lines.append(f'- ({letter}) {label}: sr {_sr(result):.2f}, Ave rd '
-                         f'{"–" if rd is None else f"{rd:.2f}"} ({result.get("model", "")})')
+                         f'{"–" if rd is None else f"{rd:.2f}"}{model}')
         lines.append('')
     lines.append('N-1 chi-squared, two-tailed, 1 dof. Gen: test-set successes vs failures. '
                  'Ada: average finger rd as a proportion of the trials. '
