@@ -379,7 +379,19 @@ def test_the_designs_commands_started_by_hand_come_together(hand_graph: HandGrap
         requests['none'].process.stdin.flush()
         sim.wait_for(lambda: first_tick('none', faulted) is not None, 60, 'the fault cleared')
         cleared = first_tick('none', faulted)
-        sim.wait_for(reached(conversions.split_tick(cleared)[0] + 1), 60, 'its episode end')
+
+        def healthy_episode_received_whole() -> bool:
+            """Whether an episode after the one the fault was cleared in came here whole."""
+            ticks = {conversions.stamp_to_tick(m.header.stamp)
+                     for m in listener.got(topics.EFFECTIVE)}
+            after_cleared = range(conversions.split_tick(cleared)[0] + 1,
+                                  conversions.split_tick(max(ticks))[0] + 1)
+            return any(all(conversions.tick_of(e, s) in ticks for s in range(100))
+                       for e in after_cleared)
+
+        # Not only its first status: a starved test process can miss steps of an episode
+        # (CI, 2026-12-15: the one healthy episode it had received whole was the first).
+        sim.wait_for(healthy_episode_received_whole, 60, 'a healthy episode received whole')
         assert sim.stop() == 0, sim.text()
     finally:
         listener.close()
@@ -402,7 +414,7 @@ def test_the_designs_commands_started_by_hand_come_together(hand_graph: HandGrap
     assert all(v['stale_agents'] == 'none' for v in status.values())
     assert {v['faults'] for t, v in status.items() if faulted <= t < cleared} == {'thumb'}
     assert {v['faults'] for t, v in status.items() if t < faulted or t >= cleared} == {'none'}
-    whole = [e for e in range(conversions.split_tick(max(executed))[0])
+    whole = [e for e in range(conversions.split_tick(max(executed))[0] + 1)
              if all(conversions.tick_of(e, s) in executed for s in range(100))]
     # The episodes this process received whole: the simulator does not wait for it, so a
     # starved test process can lose steps from the writer's 100-deep history (CI, 2026-12-15:
