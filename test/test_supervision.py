@@ -29,7 +29,7 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Collection, Iterator, Sequence
 
 import numpy as np
 import pytest
@@ -365,6 +365,11 @@ def test_the_designs_commands_started_by_hand_come_together(hand_graph: HandGrap
         def reached(episode: int) -> Callable[[], bool]:
             return lambda: any(conversions.split_tick(t)[0] >= episode for t, _ in statuses())
 
+        def whole_episodes(ticks: Collection[int]) -> list[int]:
+            """The episodes every one of whose 100 steps' ticks is in ``ticks``."""
+            return [e for e in range(conversions.split_tick(max(ticks))[0] + 1)
+                    if all(conversions.tick_of(e, s) in ticks for s in range(100))]
+
         def first_tick(faults: str, after: int = -1) -> int | None:
             return next((t for t, v in statuses() if t > after and v['faults'] == faults), None)
 
@@ -384,10 +389,7 @@ def test_the_designs_commands_started_by_hand_come_together(hand_graph: HandGrap
             """Whether an episode after the one the fault was cleared in came here whole."""
             ticks = {conversions.stamp_to_tick(m.header.stamp)
                      for m in listener.got(topics.EFFECTIVE)}
-            after_cleared = range(conversions.split_tick(cleared)[0] + 1,
-                                  conversions.split_tick(max(ticks))[0] + 1)
-            return any(all(conversions.tick_of(e, s) in ticks for s in range(100))
-                       for e in after_cleared)
+            return any(e > conversions.split_tick(cleared)[0] for e in whole_episodes(ticks))
 
         # Not only its first status: a starved test process can miss steps of an episode
         # (CI, 2026-12-15: the one healthy episode it had received whole was the first).
@@ -414,8 +416,7 @@ def test_the_designs_commands_started_by_hand_come_together(hand_graph: HandGrap
     assert all(v['stale_agents'] == 'none' for v in status.values())
     assert {v['faults'] for t, v in status.items() if faulted <= t < cleared} == {'thumb'}
     assert {v['faults'] for t, v in status.items() if t < faulted or t >= cleared} == {'none'}
-    whole = [e for e in range(conversions.split_tick(max(executed))[0] + 1)
-             if all(conversions.tick_of(e, s) in executed for s in range(100))]
+    whole = whole_episodes(executed)
     # The episodes this process received whole: the simulator does not wait for it, so a
     # starved test process can lose steps from the writer's 100-deep history (CI, 2026-12-15:
     # episodes 2 and 3 came with gaps). Those it has must hold healthy and faulted steps.

@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as error:
         print(f'magcla compare: {error}', file=sys.stderr)
         return 2
-    table = table_ii_markdown(results, args.by)
+    table = table_ii_markdown(rows, args.by)
     print(table, end='')
     if args.json:
         out = {}

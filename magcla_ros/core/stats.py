@@ -166,10 +166,14 @@ def pairwise_p_values(configurations: Mapping[str, Mapping[str, Any]]
     return {'generalizability': general, 'adaptability': adapt}
 
 
-def table_ii_markdown(results: Sequence[Mapping[str, Any]], by: str = 'configuration') -> str:
-    """Table II: two-tailed p-values between rows (``select_configurations``), bold if < 0.05."""
+def table_ii_markdown(rows: Mapping[str, Mapping[str, Mapping[str, Any]]],
+                      by: str = 'configuration') -> str:
+    """Table II: two-tailed p-values between the rows ``select_configurations(..., by)`` chose.
+
+    Significant ones (p < 0.05) in bold.
+    """
     lines = []
-    for task, configurations in select_configurations(results, by).items():
+    for task, configurations in rows.items():
         labels = list(configurations)
         letters = [chr(ord('a') + i) if i < 26 else f'c{i}' for i in range(len(labels))]
         p_values = pairwise_p_values(configurations)
