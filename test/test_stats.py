@@ -164,8 +164,29 @@ def test_validation_means_average_each_window_and_refuse_a_non_run(tmp_path,
     (run / 'progress.csv').write_text('epoch,validation_success\n4,\n5,0.1\n10,0.3\n')
     table = tool.means_markdown([str(run)], 100)
     assert f'| DDPG+HER (egg, `{run}`) | 0.20 (2) |' in table
+    with pytest.raises(ValueError, match='no env_steps column'):
+        tool.means_markdown([str(run)], 100, 'env_steps')
     with pytest.raises(ValueError, match='not a training run folder'):
         tool.means_markdown([str(tmp_path)], 100)
+
+    # By environment steps: a four-worker run collects 4x the steps per epoch, so its epochs
+    # 5 and 10 fall in the second and fourth windows of 10 steps where the other's fall in one.
+    four = tmp_path / 'four'
+    four.mkdir()
+    (four / 'run.json').write_text((run / 'run.json').read_text())
+    (four / 'progress.csv').write_text('epoch,env_steps,validation_success\n'
+                                       '5,20,0.5\n10,40,0.7\n')
+    (run / 'progress.csv').write_text('epoch,env_steps,validation_success\n'
+                                      '4,4,\n5,5,0.1\n10,10,0.3\n')
+    table = tool.means_markdown([str(run), str(four)], 10, 'env_steps')
+    header = table.splitlines()[0]
+    assert header == '| run | env steps 0-10 | env steps 10-20 | env steps 30-40 |'
+    assert tool.span_name(500_001, 1_000_000, 'env_steps') == 'env steps 500k-1M'
+    assert tool.span_name(1_000_001, 1_500_000, 'env_steps') == 'env steps 1M-1.5M'
+    assert f'| DDPG+HER (egg, `{run}`) | 0.20 (2) | - | - |' in table
+    assert f'| DDPG+HER (egg, `{four}`) | - | 0.50 (1) | 0.70 (1) |' in table
+    with pytest.raises(ValueError, match='x axis'):
+        tool.means_markdown([str(run)], 10, 'updates')
 
 
 def test_critic_bias_returns_and_a_toy_run(tmp_path, load_tool) -> None:
