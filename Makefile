@@ -33,8 +33,10 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_env.py
 
 # Start or resume the paper's training runs, export and evaluate them (hours; see
-# docs/training.md). Options: REPRODUCE_ARGS='--only block-magcla-sher --epochs 200'.
-REPRODUCE_ARGS ?=
+# docs/training.md): two runs side by side, the campaign's way (1.24x the throughput of one at a
+# time there). Options: REPRODUCE_ARGS='--only block-magcla-sher --epochs 200'
+# (one at a time unless --parallel 2 is among them).
+REPRODUCE_ARGS ?= --parallel 2
 reproduce: $(STAMP)
 	$(BIN)/python tools/reproduce.py $(REPRODUCE_ARGS)
 
