@@ -50,6 +50,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print('interrupted', file=sys.stderr)
         return 130
+    except OSError as error:
+        # A full disk, a folder that cannot be written, a file gone meanwhile: the user's
+        # machine, not a bug, so one line rather than a traceback.
+        print(f'magcla {args.command}: {error}', file=sys.stderr)
+        return 1
 
 
 if __name__ == '__main__':

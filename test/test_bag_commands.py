@@ -108,7 +108,7 @@ def test_train_from_bags_exports_a_loadable_policy(fault_bag, tmp_path, capsys) 
     copy.write_bytes(fault_bag.read_bytes())
     assert main(['train', '--bags', str(copy), '--preset', 'smoke', '--epochs', '3',
                  '--run-dir', str(run_dir), '--resume', '--no-progress']) == 2
-    assert 'recorded episodes differ' in capsys.readouterr().out
+    assert 'recorded episodes differ' in capsys.readouterr().err
     # Without bags there is nothing to be offline about.
     assert main(['train', '--offline', '--preset', 'smoke', '--run-dir',
                  str(tmp_path / 'x')]) == 2

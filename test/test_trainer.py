@@ -437,7 +437,7 @@ def test_magcla_train_init_from_warm_starts_and_refuses_a_mismatch(
     capsys.readouterr()
     assert main(['train', *common, '--algo', 'ddpg', '--run-dir', str(tmp_path / 'bad'),
                  '--init-from', str(source)]) == 2
-    assert "algo='magcla'" in capsys.readouterr().out
+    assert "algo='magcla'" in capsys.readouterr().err
 
 
 def warm_worker(rank: int, port: int, out: str) -> None:

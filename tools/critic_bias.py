@@ -40,6 +40,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from magcla_ros.core import evaluate  # noqa: E402
+from magcla_ros.core.checkpoint import CheckpointError  # noqa: E402
 from magcla_ros.core.learner import MultiAgentDDPG  # noqa: E402
 from magcla_ros.core.plots import configuration_label  # noqa: E402
 from magcla_ros.core.trainer import collect_episodes, learner_from_checkpoint  # noqa: E402
@@ -132,7 +133,11 @@ def main() -> int:
           'corr(Q, G) | agents\' bias (min, max) | in-episode residual (mean, mean abs) |')
     print('|---|---|---|---|---|---|---|---|---|')
     for run in args.runs:
-        row = measure(run, args.episodes, args.extra)
+        try:
+            row = measure(run, args.episodes, args.extra)
+        except CheckpointError as error:
+            print(f'critic_bias: {error}', file=sys.stderr)
+            return 2
         rows.append(row)
         biases = row['bias_per_agent']
         print(f'| {row["configuration"]} ({run.name}) | {row["updates"]} | '

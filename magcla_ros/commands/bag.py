@@ -63,9 +63,28 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     return parser
 
 
+MCAP_MAGIC = b'\x89MCAP0\r\n'
+"""The eight bytes every MCAP file starts with (the recorder writes them when it opens one)."""
+
+
+def _not_a_bag(bag: str) -> str | None:
+    """Say why ``bag`` is no MCAP file at all, or None; a cut-off MCAP file is still a bag."""
+    path = pathlib.Path(bag)
+    if not path.is_file():
+        return f'no such file: {bag}'
+    with open(path, 'rb') as stream:
+        head = stream.read(len(MCAP_MAGIC))
+    if not head:
+        return f'{bag} is empty (0 bytes): nothing was recorded in it'
+    if head != MCAP_MAGIC[:len(head)]:  # a shorter head that matches is a bag cut off early
+        return f'{bag} is not an MCAP file (it does not start with the MCAP magic bytes)'
+    return None
+
+
 def _missing(bag: str) -> int | None:
-    if not pathlib.Path(bag).is_file():
-        print(f'magcla bag: no such file: {bag}', file=sys.stderr)
+    problem = _not_a_bag(bag)
+    if problem:
+        print(f'magcla bag: {problem}', file=sys.stderr)
         return 2
     return None
 

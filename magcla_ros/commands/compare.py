@@ -49,16 +49,51 @@ def load_results(paths: list[str]) -> list[dict[str, Any]]:
         for result in data if isinstance(data, list) else [data]:
             if not isinstance(result, dict) or result.get('format') != EVAL_FORMAT:
                 raise ValueError(f'{path}: not a `magcla eval --json` output')
+            problem = _eval_result_problem(result)
+            if problem:
+                raise ValueError(f'{path}: a damaged `magcla eval --json` output: {problem}')
             results.append(result)
     return results
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _eval_result_problem(result: dict[str, Any]) -> str | None:
+    """Say what the tests read from one result and is missing or ill-typed, or None."""
+    for key in ('label', 'task'):
+        if not isinstance(result.get(key), str):
+            return f'{key!r} is not a string'
+    malfunctions = result.get('malfunctions')
+    if not isinstance(malfunctions, dict) or not isinstance(malfunctions.get('none'), dict):
+        return "no 'malfunctions' with a 'none' (healthy) entry"
+    healthy = malfunctions['none']
+    for key in ('successes', 'trials'):
+        if not isinstance(healthy.get(key), int) or isinstance(healthy.get(key), bool):
+            return f'malfunctions.none.{key} is not an integer'
+    if not 0 <= healthy['successes'] <= healthy['trials'] or healthy['trials'] < 1:
+        return (f"malfunctions.none: {healthy['successes']} successes of "
+                f"{healthy['trials']} trials")
+    if not _is_number(healthy.get('sr')):
+        return 'malfunctions.none.sr is not a number'
+    rd = result.get('average_rd')
+    if rd is not None and not _is_number(rd):
+        return 'average_rd is neither a number nor null'
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     """Print Table II; write the files asked for."""
-    from magcla_ros.core.checkpoint import atomic_write_text
+    from magcla_ros.core.checkpoint import atomic_write_text, output_file_problem
     from magcla_ros.core.stats import pairwise_p_values, select_configurations
     from magcla_ros.core.stats import table_ii_markdown
 
+    for option, path in (('--json', args.json), ('--markdown', args.markdown)):
+        problem = path and output_file_problem(path)
+        if problem:
+            print(f'magcla compare: {option}: {problem}', file=sys.stderr)
+            return 2
     try:
         results = load_results(args.results)
         rows = select_configurations(results, args.by)

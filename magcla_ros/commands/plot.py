@@ -13,7 +13,8 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
         description='One panel per task, one color per configuration (algorithm + replay), '
                     'the mean over seeds with a min-max band.')
     parser.add_argument('runs', nargs='+', help='run folders (runs/*)')
-    parser.add_argument('--out', default='curves.png', help='PNG to write (default curves.png)')
+    parser.add_argument('--out', default='curves.png',
+                        help='figure to write: .png (default curves.png), .svg or .pdf')
     parser.add_argument('--title', help='figure title')
     parser.add_argument('--label-with', default='',
                         help='comma list of config fields that also split the curves, '

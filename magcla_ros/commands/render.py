@@ -80,6 +80,11 @@ def add_output_arguments(parser: argparse.ArgumentParser, out_required: bool = T
 def check_output(out: pathlib.Path, keyframes: int | None, command: str,
                  plot: bool = False) -> str | None:
     """Return why ``--out``/``--keyframes``/``--plot`` do not fit together, or None."""
+    from magcla_ros.core.checkpoint import output_file_problem
+
+    unwritable = output_file_problem(out)
+    if unwritable:
+        return f'{command}: --out: {unwritable}'
     suffix = out.suffix.lower()
     if plot:
         if keyframes is not None:

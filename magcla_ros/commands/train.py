@@ -193,6 +193,15 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.core.train_config import load_train_config
     from magcla_ros.core.trainer import format_profile, train
 
+    run_dir = pathlib.Path(args.run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        print(f'magcla train: --run-dir {run_dir} is a file, not a folder', file=sys.stderr)
+        return 2
+    if args.resume and not (run_dir / 'run.json').is_file():
+        # Not an error: tools/reproduce.py starts every run with --resume. But a mistyped
+        # folder should not start hours of training unnoticed.
+        print(f'magcla train: nothing to resume in {run_dir} (no run.json): starting a new run',
+              file=sys.stderr)
     try:
         config = load_train_config(args.preset, resume_overrides(args))
         bags = recorded_bags(args.bags, args.run_dir, args.resume)
@@ -209,7 +218,7 @@ def run(args: argparse.Namespace) -> int:
                        env_threads=args.env_threads, recorded=recorded, collect=collect,
                        init_from=args.init_from)
     except (ConfigError, CheckpointError) as error:
-        print(f'magcla train: {error}')
+        print(f'magcla train: {error}', file=sys.stderr)
         return 2
     validation = ('-' if result.validation_success is None
                   else f'{result.validation_success:.3f}')

@@ -51,12 +51,58 @@ def fsync_directory(directory: pathlib.Path) -> None:
         os.close(fd)
 
 
+def output_file_problem(path: str | os.PathLike[str]) -> str | None:
+    """Say why ``path`` cannot be written as a file, or None.
+
+    Commands check their output paths with it before long work (a 100-trial evaluation), so a
+    typo does not throw the results away at the end. Missing folders are fine: the writers
+    create them.
+    """
+    path = pathlib.Path(path)
+    if path.is_dir():
+        return f'{path} is a folder, not a file'
+    ancestor = path.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        return f'{ancestor} is not a folder'
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        return f'cannot write in {ancestor}'
+    return None
+
+
+def _umask() -> int:
+    # Linux says it in /proc without changing it; os.umask() can only be read by setting it,
+    # which would race with files other threads create meanwhile.
+    try:
+        for line in pathlib.Path('/proc/self/status').read_text().splitlines():
+            if line.startswith('Umask:'):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    umask = os.umask(0o022)
+    os.umask(umask)
+    return umask
+
+
+def file_mode() -> int:
+    """Return the mode ``open()`` gives a new file under this process's umask (0644 usually)."""
+    return 0o666 & ~_umask()
+
+
+def folder_mode() -> int:
+    """Return the mode ``mkdir()`` gives a new folder under this umask (0755 usually)."""
+    return 0o777 & ~_umask()
+
+
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> pathlib.Path:
     """Write ``data`` to ``path`` atomically (temp file in the same folder, fsync, replace)."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, temp_name = tempfile.mkstemp(prefix=f'.tmp-{path.name}.', dir=path.parent)
     try:
+        # mkstemp makes the file 0600; results and plots are for others to read too.
+        os.fchmod(fd, file_mode())
         with os.fdopen(fd, 'wb') as stream:
             stream.write(data)
             stream.flush()

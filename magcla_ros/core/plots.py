@@ -14,11 +14,17 @@ import csv
 import dataclasses
 import io
 import json
+import logging
 import os
 import pathlib
 from typing import Iterable, Sequence
 
 import numpy as np
+
+logger = logging.getLogger(__name__)
+
+IMAGE_FORMATS = ('png', 'svg', 'pdf')
+"""What :func:`plot_learning_curves` writes, told by the output's suffix."""
 
 X_AXES: dict[str, str] = {'epoch': 'epoch', 'env_steps': 'environment steps'}
 """The x axes :func:`plot_learning_curves` can draw against, with their axis titles."""
@@ -134,21 +140,37 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]],
                          out_path: str | os.PathLike[str], title: str | None = None,
                          label_fields: Sequence[str] = (),
                          x_axis: str = 'epoch') -> pathlib.Path:
-    """Write a PNG of validation success vs epoch for the given run folders.
+    """Write a PNG (or .svg, .pdf) of validation success vs epoch for the given run folders.
 
     ``label_fields``: config fields that split configurations further (see :func:`read_run`).
-    ``x_axis``: ``epoch`` or ``env_steps`` (:data:`X_AXES`).
+    ``x_axis``: ``epoch`` or ``env_steps`` (:data:`X_AXES`). Runs with no validation yet (just
+    started) are left out with a warning; ValueError when none has one.
     """
     _check_x_axis(x_axis)
+    from magcla_ros.core.checkpoint import atomic_write_bytes, output_file_problem
+
+    image_format = pathlib.Path(out_path).suffix.lower().lstrip('.')
+    if image_format not in IMAGE_FORMATS:
+        raise ValueError(f'{out_path}: the figure is written as '
+                         f'{", ".join("." + f for f in IMAGE_FORMATS)}; pick one of those')
+    problem = output_file_problem(out_path)
+    if problem:
+        raise ValueError(problem)
+    curves = [read_run(d, label_fields) for d in run_dirs]
+    if not curves:
+        raise ValueError('no runs to plot')
+    empty = [curve for curve in curves if len(curve.epochs) == 0]
+    if len(empty) == len(curves):
+        raise ValueError('no validation success recorded yet in '
+                         + ', '.join(str(curve.run_dir) for curve in empty))
+    for curve in empty:
+        logger.warning('%s: no validation success recorded yet; left out', curve.run_dir)
+    curves = [curve for curve in curves if len(curve.epochs)]
+
     import matplotlib
     matplotlib.use('Agg')  # files only; never needs a display
     import matplotlib.pyplot as plt
 
-    from magcla_ros.core.checkpoint import atomic_write_bytes
-
-    curves = [read_run(d, label_fields) for d in run_dirs]
-    if not curves:
-        raise ValueError('no runs to plot')
     groups = group_curves(curves)
     figure, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 4.0),
                                 squeeze=False)
@@ -175,6 +197,6 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]],
         figure.suptitle(title)
     figure.tight_layout()
     buffer = io.BytesIO()
-    figure.savefig(buffer, format='png', dpi=120)
+    figure.savefig(buffer, format=image_format, dpi=120)
     plt.close(figure)
     return atomic_write_bytes(out_path, buffer.getvalue())

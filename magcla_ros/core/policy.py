@@ -34,7 +34,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from magcla_ros.core.checkpoint import fsync_directory
+from magcla_ros.core.checkpoint import folder_mode, fsync_directory
 
 MANIFEST_FILE = 'manifest.json'
 NORMALIZER_FILE = 'normalizer.safetensors'
@@ -106,6 +106,8 @@ def export_policy(learner: Any, directory: str | os.PathLike[str],
     staging = pathlib.Path(tempfile.mkdtemp(prefix=f'.tmp-{directory.name}.',
                                             dir=directory.parent))
     try:
+        # mkdtemp makes the folder 0700; a model is for every user of the machine to load.
+        staging.chmod(folder_mode())
         files = {agent_file(a): learner.agent_actor_tensors(a) for a in layout.agents}
         files[NORMALIZER_FILE] = learner.normalizer_tensors()
         for name, tensors in files.items():
@@ -177,7 +179,9 @@ def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
                       ('actor', dict), ('obs_dim', int), ('goal_dim', int),
                       ('n_actuators', int)):
         if not isinstance(manifest.get(key), kind):
-            raise PolicyError(f'{path}: field {key!r} is missing or not a {kind.__name__}')
+            article = 'an' if kind.__name__[0] in 'aeiou' else 'a'
+            raise PolicyError(f'{path}: field {key!r} is missing or not {article} '
+                              f'{kind.__name__}')
     agents = manifest['agents']
     layout_agents = manifest['layout'].get('agents')
     if not isinstance(layout_agents, dict) or sorted(layout_agents) != sorted(agents):

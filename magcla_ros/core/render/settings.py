@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from magcla_ros.core.config import from_mapping, load_yaml
+from magcla_ros.core.config import ConfigError, from_mapping, load_yaml
 
 MAX_SIZE = 4096
 
@@ -63,5 +63,15 @@ def check_size(width: int, height: int) -> None:
 def load_render_config(overrides: dict[str, Any] | None = None) -> RenderConfig:
     """Read ``config/render.yaml``; ``overrides`` replace top-level keys (``ConfigError``)."""
     values = load_yaml('render.yaml')
-    values.update({k: v for k, v in (overrides or {}).items() if v is not None})
-    return from_mapping(RenderConfig, values, 'render.yaml')
+    given = {k: v for k, v in (overrides or {}).items() if v is not None}
+    config = from_mapping(RenderConfig, values, 'render.yaml')
+    if not given:
+        return config
+    try:
+        return from_mapping(RenderConfig, {**values, **given}, 'render.yaml')
+    except ConfigError as error:
+        # The file alone was valid, so the error is a command-line value's: name its option.
+        message = str(error)
+        for key in given:
+            message = message.replace(f'render.yaml.{key}:', f'--{key}:')
+        raise ConfigError(message) from None

@@ -1,0 +1,170 @@
+"""The offline commands' error paths: one clear line and a non-zero exit, checked before work.
+
+Each case here once gave a traceback, exit 0 on an error, or threw results away at the end
+(found by trying every command with bad input, 2026-12-15).
+"""
+import json
+import os
+import pathlib
+
+import pytest
+
+from magcla_ros.cli import main as magcla
+from magcla_ros.core.checkpoint import atomic_write_text, file_mode, output_file_problem
+
+from test_evaluate import export_untrained, fake_result
+
+
+def test_output_file_problem_names_what_cannot_be_written(tmp_path: pathlib.Path) -> None:
+    assert output_file_problem(tmp_path / 'new' / 'deeper' / 'x.json') is None  # made on write
+    assert 'is a folder' in output_file_problem(tmp_path)
+    a_file = tmp_path / 'file'
+    a_file.write_text('x')
+    assert output_file_problem(a_file) is None  # replaced on write
+    assert 'is not a folder' in output_file_problem(a_file / 'x.json')
+
+
+def test_written_files_and_models_get_the_umask_modes(tmp_path: pathlib.Path) -> None:
+    """Not mkstemp's 0600 and mkdtemp's 0700: results and models are for others to read."""
+    old = os.umask(0o022)
+    try:
+        assert file_mode() == 0o644
+        path = atomic_write_text(tmp_path / 'results.json', '{}\n')
+        assert path.stat().st_mode & 0o777 == 0o644
+        model = export_untrained(tmp_path / 'model', 'toy')
+        assert model.stat().st_mode & 0o777 == 0o755
+        assert all(f.stat().st_mode & 0o777 == 0o644 for f in model.iterdir())
+        os.umask(0o077)
+        assert atomic_write_text(tmp_path / 'private.json', '{}\n').stat().st_mode & 0o777 \
+            == 0o600
+    finally:
+        os.umask(old)
+
+
+def test_eval_refuses_an_unwritable_output_before_running_trials(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
+    model = export_untrained(tmp_path / 'model', 'toy')
+    # A 100-trial evaluation would otherwise run to the end and then fail to write.
+    assert magcla(['eval', str(model), '--trials', '100', '--json', str(tmp_path),
+                   '--no-progress']) == 2
+    captured = capsys.readouterr()
+    assert f'magcla eval: --json: {tmp_path} is a folder' in captured.err
+    assert captured.out == ''  # no table: no trial ran
+    assert magcla(['eval', str(model), '--trials', '1', '--workers', '0']) == 2
+    assert '--workers must be at least 1' in capsys.readouterr().err
+
+
+def test_compare_refuses_damaged_results_naming_the_file(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
+    good = tmp_path / 'good.json'
+    good.write_text(json.dumps(fake_result('DDPG+HER', 0.76, 0.47)))
+    damages = {
+        'no-label': lambda r: r.pop('label'),
+        'no-malfunctions': lambda r: r.pop('malfunctions'),
+        'text-successes': lambda r: r['malfunctions']['none'].update(successes='76'),
+        'more-successes-than-trials': lambda r: r['malfunctions']['none'].update(successes=101),
+        'text-rd': lambda r: r.update(average_rd='x'),
+    }
+    for name, damage in damages.items():
+        result = fake_result('MAGCLA+SHER', 0.91, 0.33)
+        damage(result)
+        path = tmp_path / f'{name}.json'
+        path.write_text(json.dumps(result))
+        assert magcla(['compare', str(good), str(path)]) == 2, name
+        assert f'{path}: a damaged `magcla eval --json` output' in capsys.readouterr().err
+    assert magcla(['compare', str(good), '--markdown', str(tmp_path)]) == 2
+    assert 'is a folder' in capsys.readouterr().err
+
+
+def write_run(run_dir: pathlib.Path, progress: str) -> pathlib.Path:
+    run_dir.mkdir()
+    (run_dir / 'run.json').write_text(json.dumps({'algo': 'magcla', 'replay': 'sher',
+                                                  'task': 'block', 'seed': 0}))
+    (run_dir / 'progress.csv').write_text(progress)
+    return run_dir
+
+
+def test_plot_leaves_out_runs_without_validations_and_refuses_when_none_has_one(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture,
+        caplog: pytest.LogCaptureFixture) -> None:
+    empty = write_run(tmp_path / 'empty', '')
+    header_only = write_run(tmp_path / 'header', 'epoch,validation_success\n')
+    good = write_run(tmp_path / 'good', 'epoch,validation_success\n5,0.2\n10,0.4\n')
+    out = tmp_path / 'curves.png'
+    assert magcla(['plot', str(empty), str(header_only), '--out', str(out)]) == 2
+    assert 'no validation success recorded yet' in capsys.readouterr().err
+    assert not out.exists()
+    assert magcla(['plot', str(empty), str(good), '--out', str(out)]) == 0
+    assert out.read_bytes().startswith(b'\x89PNG')
+    assert f'{empty}: no validation success recorded yet; left out' in caplog.text
+    assert magcla(['plot', str(good), '--out', str(tmp_path / 'curves.txt')]) == 2
+    assert '.png, .svg, .pdf' in capsys.readouterr().err
+    assert magcla(['plot', str(good), '--out', str(tmp_path / 'curves.svg')]) == 0
+    assert b'<svg' in (tmp_path / 'curves.svg').read_bytes()[:1000]
+
+
+@pytest.mark.parametrize('action', ['info', 'report', 'render'])
+def test_bag_commands_refuse_a_file_that_is_no_mcap(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture, action: str) -> None:
+    text = tmp_path / 'notes.mcap'
+    text.write_text('not a bag\n')
+    empty = tmp_path / 'empty.mcap'
+    empty.write_bytes(b'')
+    assert magcla(['bag', action, str(text)]) == 2
+    assert 'is not an MCAP file' in capsys.readouterr().err
+    assert magcla(['bag', action, str(empty)]) == 2
+    assert 'is empty (0 bytes)' in capsys.readouterr().err
+    assert not (tmp_path / 'notes_report').exists()  # nothing written for a non-bag
+
+
+def test_train_refuses_a_file_as_run_folder_and_says_when_resume_starts_anew(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
+    a_file = tmp_path / 'afile'
+    a_file.write_text('x')
+    assert magcla(['train', '--task', 'toy', '--preset', 'smoke', '--run-dir', str(a_file),
+                   '--no-progress']) == 2
+    assert f'--run-dir {a_file} is a file, not a folder' in capsys.readouterr().err
+    fresh = tmp_path / 'fresh'
+    assert magcla(['train', '--task', 'toy', '--preset', 'smoke', '--run-dir', str(fresh),
+                   '--resume', '--no-progress']) == 0
+    assert f'nothing to resume in {fresh} (no run.json): starting a new run' \
+        in capsys.readouterr().err
+    assert magcla(['train', '--task', 'toy', '--preset', 'smoke', '--run-dir', str(fresh),
+                   '--resume', '--no-progress']) == 0
+    assert 'nothing to resume' not in capsys.readouterr().err
+
+
+def test_render_blames_the_option_not_render_yaml(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
+    model = export_untrained(tmp_path / 'model', 'toy')
+    assert magcla(['render', str(model), '--width', '0', '--out', str(tmp_path / 'x.mp4')]) == 2
+    err = capsys.readouterr().err
+    assert '--width: must be' in err and 'render.yaml' not in err
+    assert magcla(['render', str(model), '--out', str(tmp_path)]) == 2
+    assert 'is a folder' in capsys.readouterr().err
+
+
+def test_compare_graph_eval_agrees_differs_or_refuses(
+        tmp_path: pathlib.Path, load_tool, capsys: pytest.CaptureFixture) -> None:
+    tool = load_tool('compare_graph_eval')
+    result = fake_result('MAGCLA+SHER', 0.5, 0.3)
+    result['malfunctions']['none']['per_trial'] = [1, 0, 1]
+    eval_json = tmp_path / 'eval.json'
+    eval_json.write_text(json.dumps(result))
+    graph = tmp_path / 'graph.jsonl'
+    graph.write_text('{"episode": 0, "success": true}\n{"episode": 1, "success": false}\n')
+    assert tool.main([str(eval_json), 'none', str(graph)]) == 0
+    assert 'none: 2/2 episodes with the same outcome; graph sr 0.50, in-process sr 0.50' \
+        in capsys.readouterr().out
+    graph.write_text('{"episode": 1, "success": true}\n')
+    assert tool.main([str(eval_json), 'none', str(graph)]) == 1
+    assert '0/1 episodes' in capsys.readouterr().out
+    for content, message in (('', 'holds no episode'),
+                             ('{"episode": 7, "success": true}\n', 'not one of the 3')):
+        graph.write_text(content)
+        assert tool.main([str(eval_json), 'none', str(graph)]) == 2
+        assert message in capsys.readouterr().err
+    assert tool.main([str(eval_json), 'ring', str(graph)]) == 2
+    assert "has no 'ring' test" in capsys.readouterr().err
+    assert tool.main([str(eval_json), 'none', str(tmp_path / 'missing.jsonl')]) == 2
+    assert 'No such file' in capsys.readouterr().err
