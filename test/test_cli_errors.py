@@ -127,7 +127,7 @@ def test_train_refuses_a_file_as_run_folder_and_says_when_resume_starts_anew(
     fresh = tmp_path / 'fresh'
     assert magcla(['train', '--task', 'toy', '--preset', 'smoke', '--run-dir', str(fresh),
                    '--resume', '--no-progress']) == 0
-    assert f'nothing to resume in {fresh} (no run.json): starting a new run' \
+    assert f'nothing to resume in {fresh} (no checkpoint): starting a new run' \
         in capsys.readouterr().err
     assert magcla(['train', '--task', 'toy', '--preset', 'smoke', '--run-dir', str(fresh),
                    '--resume', '--no-progress']) == 0
@@ -168,3 +168,17 @@ def test_compare_graph_eval_agrees_differs_or_refuses(
     assert "has no 'ring' test" in capsys.readouterr().err
     assert tool.main([str(eval_json), 'none', str(tmp_path / 'missing.jsonl')]) == 2
     assert 'No such file' in capsys.readouterr().err
+
+
+def test_critic_bias_refuses_a_folder_without_checkpoint_before_measuring(
+        tmp_path: pathlib.Path, load_tool, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture) -> None:
+    import sys
+
+    tool = load_tool('critic_bias')
+    monkeypatch.setattr(sys, 'argv', ['critic_bias', str(tmp_path / 'missing'), '--json',
+                                      str(tmp_path)])
+    assert tool.main() == 2
+    err = capsys.readouterr().err
+    assert f'{tmp_path / "missing"}: no checkpoint.safetensors' in err
+    assert f'--json: {tmp_path} is a folder' in err

@@ -19,6 +19,8 @@ def agreement(per_trial: Sequence[int], episodes: Sequence[dict]) -> tuple[int, 
     if not episodes:
         raise ValueError('the graph file holds no episode')
     for episode in episodes:
+        if not isinstance(episode, dict) or 'success' not in episode:
+            raise ValueError(f'not a graph episode record: {str(episode)[:80]}')
         index = episode.get('episode')
         if not isinstance(index, int) or not 0 <= index < len(per_trial):
             raise ValueError(f'graph episode {index!r} is not one of the {len(per_trial)} '

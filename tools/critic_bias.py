@@ -40,10 +40,13 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from magcla_ros.core import evaluate  # noqa: E402
-from magcla_ros.core.checkpoint import CheckpointError  # noqa: E402
+from magcla_ros.core.checkpoint import atomic_write_text, CheckpointError  # noqa: E402
+from magcla_ros.core.checkpoint import output_file_problem  # noqa: E402
+from magcla_ros.core.config import ConfigError  # noqa: E402
 from magcla_ros.core.learner import MultiAgentDDPG  # noqa: E402
 from magcla_ros.core.plots import configuration_label  # noqa: E402
-from magcla_ros.core.trainer import collect_episodes, learner_from_checkpoint  # noqa: E402
+from magcla_ros.core.trainer import CHECKPOINT_FILE, collect_episodes  # noqa: E402
+from magcla_ros.core.trainer import learner_from_checkpoint  # noqa: E402
 
 
 def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
@@ -127,6 +130,14 @@ def main() -> int:
     args = parser.parse_args()
     if args.episodes < 1 or args.extra < 1:
         parser.error('--episodes and --extra must be at least 1')
+    # Every input and the output up front, not after minutes of measuring the runs before.
+    problems = [f'{run}: no {CHECKPOINT_FILE} (not a training run folder?)'
+                for run in args.runs if not (run / CHECKPOINT_FILE).is_file()]
+    if args.json and output_file_problem(args.json):
+        problems.append(f'--json: {output_file_problem(args.json)}')
+    if problems:
+        print('critic_bias: ' + '; '.join(problems), file=sys.stderr)
+        return 2
     torch.set_num_threads(1)
     rows = []
     print('| run | updates | success at T, T + extra | mean G | mean Q | bias Q - G | '
@@ -135,7 +146,7 @@ def main() -> int:
     for run in args.runs:
         try:
             row = measure(run, args.episodes, args.extra)
-        except CheckpointError as error:
+        except (CheckpointError, ConfigError) as error:
             print(f'critic_bias: {error}', file=sys.stderr)
             return 2
         rows.append(row)
@@ -147,7 +158,7 @@ def main() -> int:
               f'{row["in_episode_residual_mean"]:+.2f}, '
               f'{row["in_episode_residual_abs_mean"]:.2f} |', flush=True)
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=1) + '\n')
+        atomic_write_text(args.json, json.dumps(rows, indent=1) + '\n')
     return 0
 
 

@@ -175,6 +175,9 @@ def main() -> int:
         else:
             todo.put(run)
     failed: list[str] = []
+    # One run left to do gets both cores, whatever --parallel asks (make reproduce's default
+    # is 2): pinned to one thread it would take about 1.6x as long.
+    parallel = min(args.parallel, max(1, todo.qsize()))
 
     def slot() -> None:
         while True:
@@ -185,14 +188,14 @@ def main() -> int:
             start = time.monotonic()
             say(f'{time.strftime("%H:%M:%S")} {run.run_id}: started')
             try:
-                if args.parallel == 1:
+                if parallel == 1:
                     do_run(run, preset_of(run), epochs_of(run), args.epochs is not None, 1,
                            None)
                 else:
                     (REPO / 'runs').mkdir(exist_ok=True)
                     with open(REPO / 'runs' / f'{run.run_id}.log', 'a') as log:
                         do_run(run, preset_of(run), epochs_of(run), args.epochs is not None,
-                               args.parallel, log)
+                               parallel, log)
             except subprocess.CalledProcessError as error:
                 failed.append(run.run_id)
                 say(f'{run.run_id}: failed ({error}); see runs/{run.run_id}.log')
@@ -200,7 +203,7 @@ def main() -> int:
             hours = (time.monotonic() - start) / 3600
             say(f'{time.strftime("%H:%M:%S")} {run.run_id}: done in {hours:.2f} h')
 
-    slots = [threading.Thread(target=slot) for _ in range(args.parallel)]
+    slots = [threading.Thread(target=slot) for _ in range(parallel)]
     for thread in slots:
         thread.start()
     for thread in slots:

@@ -92,14 +92,17 @@ def main() -> int:
     """Print the table for the run folders given."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('runs', nargs='+', help='run folders (run.json + progress.csv)')
-    parser.add_argument('--window', type=int, default=100,
-                        help='epochs (or, with --x env_steps, environment steps) per window')
+    parser.add_argument('--window', type=int, default=None,
+                        help='epochs per window (default 100), or with --x env_steps '
+                             'environment steps (default 1000000)')
     parser.add_argument('--x', choices=('epoch', 'env_steps'), default='epoch',
                         help='what the windows are of (default: epoch)')
     args = parser.parse_args()
     sys.path.insert(0, str(REPO))
     try:
-        print(means_markdown(args.runs, args.window, args.x), end='')
+        window = args.window if args.window is not None else (
+            100 if args.x == 'epoch' else 1_000_000)
+        print(means_markdown(args.runs, window, args.x), end='')
     except ValueError as error:
         raise SystemExit(f'validation_means: {error}') from error
     return 0

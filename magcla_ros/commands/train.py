@@ -191,17 +191,17 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.core.checkpoint import CheckpointError
     from magcla_ros.core.config import ConfigError
     from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.core.trainer import format_profile, train
+    from magcla_ros.core.trainer import CHECKPOINT_FILE, format_profile, train
 
     run_dir = pathlib.Path(args.run_dir)
     if run_dir.exists() and not run_dir.is_dir():
         print(f'magcla train: --run-dir {run_dir} is a file, not a folder', file=sys.stderr)
         return 2
-    if args.resume and not (run_dir / 'run.json').is_file():
+    if args.resume and not (run_dir / CHECKPOINT_FILE).is_file():
         # Not an error: tools/reproduce.py starts every run with --resume. But a mistyped
         # folder should not start hours of training unnoticed.
-        print(f'magcla train: nothing to resume in {run_dir} (no run.json): starting a new run',
-              file=sys.stderr)
+        print(f'magcla train: nothing to resume in {run_dir} (no checkpoint): starting a new '
+              'run', file=sys.stderr)
     try:
         config = load_train_config(args.preset, resume_overrides(args))
         bags = recorded_bags(args.bags, args.run_dir, args.resume)

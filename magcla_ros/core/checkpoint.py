@@ -101,8 +101,12 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> pathlib.Pat
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, temp_name = tempfile.mkstemp(prefix=f'.tmp-{path.name}.', dir=path.parent)
     try:
-        # mkstemp makes the file 0600; results and plots are for others to read too.
-        os.fchmod(fd, file_mode())
+        # mkstemp makes the file 0600; results and plots are for others to read too. Best
+        # effort: some filesystems (vfat, some network mounts) refuse modes, not the write.
+        try:
+            os.fchmod(fd, file_mode())
+        except OSError:
+            pass
         with os.fdopen(fd, 'wb') as stream:
             stream.write(data)
             stream.flush()

@@ -107,7 +107,11 @@ def export_policy(learner: Any, directory: str | os.PathLike[str],
                                             dir=directory.parent))
     try:
         # mkdtemp makes the folder 0700; a model is for every user of the machine to load.
-        staging.chmod(folder_mode())
+        # Best effort: a filesystem that refuses modes must not cost the model.
+        try:
+            staging.chmod(folder_mode())
+        except OSError:
+            pass
         files = {agent_file(a): learner.agent_actor_tensors(a) for a in layout.agents}
         files[NORMALIZER_FILE] = learner.normalizer_tensors()
         for name, tensors in files.items():
