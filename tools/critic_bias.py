@@ -41,7 +41,7 @@ sys.path.insert(0, str(REPO))
 
 from magcla_ros.core import evaluate  # noqa: E402
 from magcla_ros.core.checkpoint import atomic_write_text, CheckpointError  # noqa: E402
-from magcla_ros.core.checkpoint import output_file_problem  # noqa: E402
+from magcla_ros.core.checkpoint import output_options_problem  # noqa: E402
 from magcla_ros.core.config import ConfigError  # noqa: E402
 from magcla_ros.core.learner import MultiAgentDDPG  # noqa: E402
 from magcla_ros.core.plots import configuration_label  # noqa: E402
@@ -133,8 +133,9 @@ def main() -> int:
     # Every input and the output up front, not after minutes of measuring the runs before.
     problems = [f'{run}: no {CHECKPOINT_FILE} (not a training run folder?)'
                 for run in args.runs if not (run / CHECKPOINT_FILE).is_file()]
-    if args.json and output_file_problem(args.json):
-        problems.append(f'--json: {output_file_problem(args.json)}')
+    unwritable = output_options_problem({'--json': args.json})
+    if unwritable:
+        problems.append(unwritable)
     if problems:
         print('critic_bias: ' + '; '.join(problems), file=sys.stderr)
         return 2

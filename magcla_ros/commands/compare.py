@@ -85,15 +85,14 @@ def _eval_result_problem(result: dict[str, Any]) -> str | None:
 
 def run(args: argparse.Namespace) -> int:
     """Print Table II; write the files asked for."""
-    from magcla_ros.core.checkpoint import atomic_write_text, output_file_problem
+    from magcla_ros.core.checkpoint import atomic_write_text, output_options_problem
     from magcla_ros.core.stats import pairwise_p_values, select_configurations
     from magcla_ros.core.stats import table_ii_markdown
 
-    for option, path in (('--json', args.json), ('--markdown', args.markdown)):
-        problem = path and output_file_problem(path)
-        if problem:
-            print(f'magcla compare: {option}: {problem}', file=sys.stderr)
-            return 2
+    problem = output_options_problem({'--json': args.json, '--markdown': args.markdown})
+    if problem:
+        print(f'magcla compare: {problem}', file=sys.stderr)
+        return 2
     try:
         results = load_results(args.results)
         rows = select_configurations(results, args.by)

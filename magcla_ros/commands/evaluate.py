@@ -32,15 +32,14 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate every model, print the table, write the files asked for."""
-    from magcla_ros.core.checkpoint import atomic_write_text, output_file_problem
+    from magcla_ros.core.checkpoint import atomic_write_text, output_options_problem
     from magcla_ros.core.evaluate import evaluate_model, table_markdown
     from magcla_ros.core.policy import PolicyError
 
-    for option, path in (('--json', args.json), ('--markdown', args.markdown)):
-        problem = path and output_file_problem(path)
-        if problem:  # before the trials, not after them
-            print(f'magcla eval: {option}: {problem}', file=sys.stderr)
-            return 2
+    problem = output_options_problem({'--json': args.json, '--markdown': args.markdown})
+    if problem:  # before the trials, not after them
+        print(f'magcla eval: {problem}', file=sys.stderr)
+        return 2
     if args.workers < 1:
         print(f'magcla eval: --workers must be at least 1, got {args.workers}', file=sys.stderr)
         return 2

@@ -71,6 +71,15 @@ def output_file_problem(path: str | os.PathLike[str]) -> str | None:
     return None
 
 
+def output_options_problem(options: Mapping[str, str | os.PathLike[str] | None]) -> str | None:
+    """Say which output option (``{'--json': path, ...}``, unset ones None) cannot be written."""
+    for option, path in options.items():
+        problem = path and output_file_problem(path)
+        if problem:
+            return f'{option}: {problem}'
+    return None
+
+
 def _umask() -> int:
     # Linux says it in /proc without changing it; os.umask() can only be read by setting it,
     # which would race with files other threads create meanwhile.
