@@ -13,8 +13,12 @@ experiments' long runs are resumed by newer code). ``toy-legacy`` is a run.json 
 ``random_scope`` field existed (the key removed; such runs explored per agent).
 
 Floating-point results are only reproducible on the same numerical stack (torch, numpy and
-MuJoCo versions, CPU kernels), recorded as ``platform``: elsewhere the digests are not
-compared (the test says so), the resume checks of the folders still run.
+MuJoCo versions, CPU kernels), recorded as ``platform``. Other stacks the project runs on (the
+campaign moved to an AVX2 machine on 2026-12-22) have their digests in
+``test/fixtures/trainer_equivalence_elsewhere.json``, recorded there with the trainer of that
+day (``python test/test_trainer_equivalence.py --record-here``): they guard every later change
+on those machines, from the same committed resume folders. On a stack with no digests the
+comparisons are skipped (the test says so); the resume checks of the folders still run.
 """
 from __future__ import annotations
 
@@ -39,6 +43,7 @@ from magcla_ros.core.trainer import CHECKPOINT_FILE, collect_episodes, RecordedE
 
 FIXTURES = pathlib.Path(__file__).resolve().parent / 'fixtures'
 DIGESTS = FIXTURES / 'trainer_equivalence.json'
+ELSEWHERE = FIXTURES / 'trainer_equivalence_elsewhere.json'
 RESUME_FOLDERS = FIXTURES / 'trainer_resume'
 # As test_trainer.TOY: wraps the replay ring (10 episodes, 6 stored per epoch).
 TOY = {'task': 'toy', 'epochs': 4, 'cycles_per_epoch': 3, 'batches_per_cycle': 3,
@@ -258,14 +263,24 @@ RESUMES: dict[str, Callable[[pathlib.Path, pathlib.Path], dict[str, Any]]] = {
 # --------------------------------------------------------------------------------- tests
 
 def recorded() -> dict[str, Any]:
+    """The reference recording: the trainer before the package, and its resume folders."""
     return json.loads(DIGESTS.read_text())
 
 
-def same_platform_or_skip(fixture: dict[str, Any]) -> None:
+def recorded_elsewhere() -> list[dict[str, Any]]:
+    """Recordings on other numerical stacks (``platform``, ``scenarios``, ``resumed``)."""
+    return json.loads(ELSEWHERE.read_text()) if ELSEWHERE.exists() else []
+
+
+def digests_here_or_skip() -> dict[str, Any]:
+    """The recording made on this machine's numerical stack; skip the test if there is none."""
     here = numerical_platform()
-    if fixture['platform'] != here:
-        pytest.skip(f'digests were recorded on {fixture["platform"]}, this is {here}: '
-                    'bit-exact floats are only defined on the same numerical stack')
+    for fixture in [recorded(), *recorded_elsewhere()]:
+        if fixture['platform'] == here:
+            return fixture
+    platforms = [fixture['platform'] for fixture in [recorded(), *recorded_elsewhere()]]
+    pytest.skip(f'digests were recorded on {platforms}, this is {here}: bit-exact floats are '
+                'only defined on the same numerical stack (--record-here adds this one)')
 
 
 def differences(expected: Any, actual: Any, where: str = '') -> list[str]:
@@ -287,9 +302,8 @@ def differences(expected: Any, actual: Any, where: str = '') -> list[str]:
 
 @pytest.mark.parametrize('name', sorted(SCENARIOS))
 def test_training_gives_the_recorded_results(name: str, tmp_path: pathlib.Path) -> None:
-    fixture = recorded()
-    same_platform_or_skip(fixture)
-    assert differences(fixture['scenarios'][name], SCENARIOS[name](tmp_path)) == []
+    expected = digests_here_or_skip()['scenarios'][name]
+    assert differences(expected, SCENARIOS[name](tmp_path)) == []
 
 
 @pytest.mark.parametrize('name', sorted(RESUMES))
@@ -305,22 +319,40 @@ def test_a_run_folder_written_before_resumes_as_it_did_then(
     assert digest['epochs_in_csv'] == expected['epochs_in_csv']
     assert {k for k in digest if k.startswith('replay/')} == \
         {k for k in expected if k.startswith('replay/')}
-    same_platform_or_skip(fixture)
-    assert differences(expected, digest) == []
+    assert differences(digests_here_or_skip()['resumed'][name], digest) == []
 
 
 # ------------------------------------------------------------------------------- record
 
-def record(scratch: pathlib.Path) -> None:
-    """Run every scenario with the trainer as it is, write the digests and resume folders."""
+def run_scenarios(scratch: pathlib.Path) -> dict[str, Any]:
     import magcla_ros
 
     print(f'recording with {magcla_ros.__file__}')
-    out: dict[str, Any] = {'platform': numerical_platform(), 'scenarios': {}, 'folders': {},
-                           'resumed': {}}
+    out: dict[str, Any] = {}
     for name, scenario in SCENARIOS.items():
-        out['scenarios'][name] = scenario(scratch / name)
+        out[name] = scenario(scratch / name)
         print(f'{name}: done')
+    return out
+
+
+def resume_folders(scratch: pathlib.Path) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, resume in RESUMES.items():
+        copy = scratch / f'resume-{name}'
+        shutil.copytree(RESUME_FOLDERS / name, copy)
+        out[name] = resume(copy, scratch / f'resume-{name}-model')
+        print(f'resumed {name}: done')
+    return out
+
+
+def record(scratch: pathlib.Path) -> None:
+    """Run every scenario with the trainer as it is, write the digests and resume folders.
+
+    Results that change on purpose change on every stack: the other stacks' digests are
+    dropped, to be recorded again there with ``--record-here``.
+    """
+    out: dict[str, Any] = {'platform': numerical_platform(), 'folders': {},
+                           'scenarios': run_scenarios(scratch)}
     # The resume folders: the hand killed after epoch 1 (its scenario's folder), and a toy run
     # of before random_scope existed, killed after epoch 2.
     shutil.rmtree(RESUME_FOLDERS, ignore_errors=True)
@@ -331,19 +363,32 @@ def record(scratch: pathlib.Path) -> None:
     run = json.loads((legacy / 'run.json').read_text())
     del run['config']['random_scope']
     (legacy / 'run.json').write_text(json.dumps(run, indent=2, sort_keys=True) + '\n')
-    for name, resume in RESUMES.items():
+    for name in RESUMES:
         out['folders'][name] = run_digest(RESUME_FOLDERS / name)
-        copy = scratch / f'resume-{name}'
-        shutil.copytree(RESUME_FOLDERS / name, copy)
-        out['resumed'][name] = resume(copy, scratch / f'resume-{name}-model')
-        print(f'resumed {name}: done')
+    out['resumed'] = resume_folders(scratch)
     DIGESTS.write_text(json.dumps(out, indent=1, sort_keys=True) + '\n')
+    if ELSEWHERE.exists():
+        ELSEWHERE.unlink()
+        print(f'removed {ELSEWHERE}: record the other stacks again there with --record-here')
+
+
+def record_here(scratch: pathlib.Path) -> None:
+    """Add (or replace) this stack's digests of the scenarios and of the committed folders."""
+    here = numerical_platform()
+    if recorded()['platform'] == here:
+        sys.exit(f'{DIGESTS} was recorded on this stack: there is nothing to add')
+    entry = {'platform': here, 'scenarios': run_scenarios(scratch),
+             'resumed': resume_folders(scratch)}
+    others = [fixture for fixture in recorded_elsewhere() if fixture['platform'] != here]
+    ELSEWHERE.write_text(json.dumps([*others, entry], indent=1, sort_keys=True) + '\n')
 
 
 if __name__ == '__main__':
     import tempfile
 
-    if sys.argv[1:] != ['--record']:
-        sys.exit(f'usage: {sys.argv[0]} --record   (writes {DIGESTS} and {RESUME_FOLDERS})')
+    modes = {'--record': record, '--record-here': record_here}
+    if len(sys.argv) != 2 or sys.argv[1] not in modes:
+        sys.exit(f'usage: {sys.argv[0]} --record        (writes {DIGESTS} and {RESUME_FOLDERS})\n'
+                 f'       {sys.argv[0]} --record-here   (adds this stack to {ELSEWHERE})')
     with tempfile.TemporaryDirectory() as folder:
-        record(pathlib.Path(folder))
+        modes[sys.argv[1]](pathlib.Path(folder))
