@@ -10,7 +10,9 @@ from magcla_ros.core import checkpoint
 from magcla_ros.core.checkpoint import CheckpointError
 from magcla_ros.core.policy import load_policy
 from magcla_ros.core.train_config import load_train_config
+from magcla_ros.core.torch_settings import cpu_has_amx
 from magcla_ros.core.trainer import CHECKPOINT_FILE, CSV_FIELDS, train
+from magcla_ros.core.training.run_folder import SESSION_FIELDS
 
 # Small enough for seconds, big enough to wrap the replay ring (capacity 10 episodes, 6 stored
 # per epoch), so resuming must rebuild a ring that has overwritten its oldest episodes.
@@ -93,6 +95,26 @@ def test_resume_after_a_kill_reaches_the_same_result(tmp_path: pathlib.Path) -> 
     for row_a, row_b in zip(rows_a, rows_b):
         row_a.pop('wall_time_s'), row_b.pop('wall_time_s')
         assert row_a == row_b
+
+
+def test_sessions_csv_records_how_each_start_and_resume_computed(tmp_path: pathlib.Path) -> None:
+    # A long run may be resumed on another machine, where precision 'auto' resolves otherwise.
+    run_dir = tmp_path / 'run'
+    train(toy_config(precision='fp32'), run_dir, progress_bar=False, stop_after_epoch=0)
+    # Killed before its first checkpoint: the run starts over, and so does its record.
+    train(toy_config(precision='fp32'), run_dir, resume=True, progress_bar=False,
+          stop_after_epoch=1)
+    result = train(toy_config(precision='fp32'), run_dir, resume=True, progress_bar=False)
+    rows = read_csv(run_dir / 'sessions.csv')
+    assert tuple(rows[0]) == SESSION_FIELDS
+    assert [row['from_epoch'] for row in rows] == ['0', '1']
+    assert [row['precision'] for row in rows] == ['fp32', 'fp32']
+    assert rows[1]['torch_threads'] == '1' and rows[1]['torch'] == torch.__version__
+    assert rows[1] == {key: str(value) for key, value in result.session.items()}
+    assert all(row['cpu'] and row['started_utc'] for row in rows)
+
+    auto = train(toy_config(epochs=1, precision='auto'), tmp_path / 'auto', progress_bar=False)
+    assert auto.session['precision'] == ('bf16' if cpu_has_amx() else 'fp32')
 
 
 def test_different_seeds_give_different_parameters(tmp_path: pathlib.Path) -> None:

@@ -13,7 +13,8 @@ this calls
         --json results/T-A-R-sS/eval.json --markdown results/T-A-R-sS/table1.md
 
 skipping a run whose export already holds the preset's epochs and an evaluation. The log of
-each run (``progress.csv``, run.json, TensorBoard events) is copied to ``results/T-A-R-sS/``.
+each run (``progress.csv``, run.json, sessions.csv, TensorBoard events) is copied to
+``results/T-A-R-sS/``.
 Killed at any point, it picks up where it stopped the next time (``--resume``); a run folder
 only lives on the machine that wrote it, because replay buffers are not committed.
 
@@ -138,8 +139,9 @@ def do_run(run: Run, preset: str, epochs: int, epochs_override: bool, parallel: 
             '--resume', '--export', str(run.model.relative_to(REPO)), '--no-progress',
             *extra], log)
     run.results.mkdir(parents=True, exist_ok=True)
-    for item in ('progress.csv', 'run.json'):
-        shutil.copy(REPO / 'runs' / run.run_id / item, run.results / item)
+    for item in ('progress.csv', 'run.json', 'sessions.csv'):
+        if (REPO / 'runs' / run.run_id / item).exists():  # sessions.csv: since 2026-12-22
+            shutil.copy(REPO / 'runs' / run.run_id / item, run.results / item)
     shutil.copytree(REPO / 'runs' / run.run_id / 'tb', run.results / 'tb', dirs_exist_ok=True)
     magcla(['eval', str(run.model.relative_to(REPO)), '--trials', '100',
             '--malfunction', 'all', '--workers', '1' if parallel > 1 else '2', '--no-progress',

@@ -228,6 +228,10 @@ def run(args: argparse.Namespace) -> int:
         rates.append(f'{result.env_steps_per_s:.0f} env steps/s while collecting')
     if not math.isnan(result.updates_per_s):
         rates.append(f'{result.updates_per_s:.1f} updates/s while updating')
+    if result.session:  # 'auto' precision is the machine's: say which it was
+        threads = result.session['torch_threads']
+        rates.append(f'{result.session["precision"]} on {threads} torch thread'
+                     + ('s' if threads != 1 else ''))
     if result.timings:
         print(format_profile(result.timings, result.process_time_s))
     print(f'{result.run_dir}: {result.epochs_completed} epochs, {result.env_steps} env steps, '

@@ -47,6 +47,27 @@ def resolve_precision(precision: str, device: torch.device | str) -> torch.dtype
     return torch.bfloat16 if cpu_has_amx() else None
 
 
+def precision_name(amp_dtype: torch.dtype | None) -> str:
+    """'bf16' or 'fp32': what :func:`resolve_precision`'s result computes the updates in."""
+    if amp_dtype is None:
+        return 'fp32'
+    return 'bf16' if amp_dtype == torch.bfloat16 else str(amp_dtype).removeprefix('torch.')
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; ``platform.processor()`` where there is none)."""
+    import platform
+
+    try:
+        for line in pathlib.Path('/proc/cpuinfo').read_text().splitlines():
+            if line.startswith('model name'):
+                return line.split(':', 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def configure_torch(config: TrainConfig) -> None:
     """Apply process-wide torch settings of ``config`` (intra-op threads)."""
     if config.threads is not None:

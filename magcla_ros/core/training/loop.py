@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import datetime
 import math
 import os
 import pathlib
+import socket
 import time
-from typing import Iterator
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -27,7 +29,8 @@ from magcla_ros.core.layout import ObservationLayout
 from magcla_ros.core.learner import MultiAgentDDPG
 from magcla_ros.core.replay import EpisodeBatch, EpisodeReplayBuffer, HindsightSampler
 from magcla_ros.core.replay import TransitionBatch
-from magcla_ros.core.torch_settings import denormals_flushed
+import magcla_ros
+from magcla_ros.core.torch_settings import cpu_model, denormals_flushed, precision_name
 from magcla_ros.core.train_config import TrainConfig
 from magcla_ros.core.training.collection import TrainingEpisodes, Validation
 from magcla_ros.core.training.epoch_log import EpochLog, SectionTimer
@@ -111,6 +114,8 @@ class TrainResult:
     """Seconds this process trained (``wall_time_s`` also counts a resumed run's past)."""
     learner: MultiAgentDDPG | None = dataclasses.field(default=None, repr=False)
     """The trained learner (this worker's copy)."""
+    session: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """How this process computed: its row of sessions.csv (``run_folder.SESSION_FIELDS``)."""
 
     @property
     def env_steps_per_s(self) -> float:
@@ -207,6 +212,24 @@ class TrainingRun:
                             self.collect_online, progress_bar)
         self.started = time.perf_counter()
         self.updates_at_start = self.learner.n_updates
+        self.session = self.session_record()
+        folder.append_session(self.session)
+
+    def session_record(self) -> dict[str, Any]:
+        """Where and how this process trains: precision 'auto' differs between machines."""
+        import mujoco
+
+        return {
+            'started_utc': datetime.datetime.now(datetime.timezone.utc).strftime(
+                '%Y-%m-%d %H:%M:%S'),
+            'from_epoch': self.progress.epoch,
+            'precision': precision_name(self.learner.amp_dtype),
+            'device': str(self.learner.device), 'torch_threads': torch.get_num_threads(),
+            'env_threads': getattr(self.episodes.env, 'n_threads', ''), 'cpu': cpu_model(),
+            'cpu_capability': torch.backends.cpu.get_cpu_capability(),
+            'torch': torch.__version__, 'mujoco': mujoco.__version__,
+            'package_version': magcla_ros.__version__, 'host': socket.gethostname(),
+        }
 
     def _start(self, init_path: pathlib.Path | None) -> None:
         """Start a new run: warm start, run.json, then the recorded episodes into the buffer."""
@@ -346,7 +369,7 @@ class TrainingRun:
                            progress.validation_success, exported, self.episodes.collect_time,
                            self.update_time, self.episodes.steps_collected,
                            learner.n_updates - self.updates_at_start, self.timer.seconds,
-                           time.perf_counter() - self.started, learner)
+                           time.perf_counter() - self.started, learner, self.session)
 
     def export(self, export_dir: str | os.PathLike[str], wall_time: float) -> pathlib.Path:
         """Export the policy with the manifest's ``training`` block."""

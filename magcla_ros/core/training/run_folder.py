@@ -12,6 +12,10 @@ A run folder holds::
                                    a disabled mask in the buffer also ``episodes.disabled``
     faults.csv                     fault-aware training only: every faulted training episode
                                    (:data:`~magcla_ros.core.faults.FAULTS_CSV_FIELDS`, rank 0)
+    sessions.csv                   one row per start or resume: where and how it computed
+                                   (:data:`SESSION_FIELDS`: the precision 'auto' resolved to,
+                                   threads, CPU, versions), since a long run may be resumed on
+                                   other machines (rank 0)
 
 Resuming gives bit-identical results to an uninterrupted run with the same seed: the learner
 (networks, targets, Adam, normalizers), every RNG and the replay contents are restored, and no
@@ -68,6 +72,12 @@ CSV_FIELDS = ('epoch', 'episodes', 'env_steps', 'updates', 'wall_time_s', 'train
 # Config fields a resumed run may change: how far to train, how often to log, where to run.
 RESUMABLE_CHANGES = ('epochs', 'validate_every', 'checkpoint_every', 'device', 'threads',
                      'flush_denormals')
+SESSIONS_FILE = 'sessions.csv'
+SESSION_FIELDS = ('started_utc', 'from_epoch', 'precision', 'device', 'torch_threads',
+                  'env_threads', 'cpu', 'cpu_capability', 'torch', 'mujoco', 'package_version',
+                  'host')
+"""sessions.csv columns: one row per process that trained the run, for its provenance only
+(nothing reads them back; a run resumed elsewhere continues whatever they say)."""
 # What a replay chunk keeps of each episode (EpisodeReplayBuffer arrays of the same names).
 EPISODE_FIELDS = ('obs', 'achieved_goal', 'desired_goal', 'actions')
 
@@ -113,6 +123,7 @@ class RunFolder:
         self.tensorboard_dir = self.path / TENSORBOARD_DIR
         self.replay_dir = self.path / REPLAY_DIR
         self.faults_file = self.path / FAULTS_FILE
+        self.sessions_file = self.path / SESSIONS_FILE
 
     # --------------------------------------------------------------------------- run.json
 
@@ -134,6 +145,7 @@ class RunFolder:
             if self.run_file.exists():
                 self.progress_file.unlink(missing_ok=True)
                 self.faults_file.unlink(missing_ok=True)
+                self.sessions_file.unlink(missing_ok=True)
                 shutil.rmtree(self.replay_dir, ignore_errors=True)
                 shutil.rmtree(self.tensorboard_dir, ignore_errors=True)
             atomic_write_json(self.run_file, manifest)
@@ -221,6 +233,13 @@ class RunFolder:
     def append_faults(self, rows: Sequence[Mapping[str, Any]]) -> None:
         """Append one epoch's faulted episodes (the file starts with its header)."""
         _append_rows(self.faults_file, rows, FAULTS_CSV_FIELDS)
+
+    # ------------------------------------------------------------------------ sessions.csv
+
+    def append_session(self, row: Mapping[str, Any]) -> None:
+        """Append the row of the process that starts training now (rank 0), synced to disk."""
+        if self.workers.is_main:
+            _append_rows(self.sessions_file, [row], SESSION_FIELDS)
 
     # ------------------------------------------------------------------------- checkpoints
 
