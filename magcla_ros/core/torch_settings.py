@@ -56,7 +56,7 @@ def precision_name(amp_dtype: torch.dtype | None) -> str:
 
 @functools.lru_cache(maxsize=1)
 def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``; ``platform.processor()`` where there is none)."""
+    """Return the CPU's model name (``/proc/cpuinfo``, else ``platform.processor()``)."""
     import platform
 
     try:
