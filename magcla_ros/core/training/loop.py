@@ -22,6 +22,7 @@ from typing import Any, Iterator
 import numpy as np
 import torch
 
+import magcla_ros
 from magcla_ros.core import evaluate
 from magcla_ros.core.checkpoint import CheckpointError
 from magcla_ros.core.config import ConfigError
@@ -29,7 +30,6 @@ from magcla_ros.core.layout import ObservationLayout
 from magcla_ros.core.learner import MultiAgentDDPG
 from magcla_ros.core.replay import EpisodeBatch, EpisodeReplayBuffer, HindsightSampler
 from magcla_ros.core.replay import TransitionBatch
-import magcla_ros
 from magcla_ros.core.torch_settings import cpu_model, denormals_flushed, precision_name
 from magcla_ros.core.train_config import TrainConfig
 from magcla_ros.core.training.collection import TrainingEpisodes, Validation
