@@ -134,6 +134,37 @@ def test_train_refuses_a_file_as_run_folder_and_says_when_resume_starts_anew(
     assert 'nothing to resume' not in capsys.readouterr().err
 
 
+def test_an_interrupted_train_says_which_checkpoint_it_keeps_and_resumes(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from magcla_ros.core import trainer
+
+    real_train = trainer.train
+
+    def ctrl_c_after_epoch(epoch: int):  # Ctrl-C while epoch + 1 is in progress
+        def train(config, run_dir, **options):
+            if epoch:
+                real_train(config, run_dir, **{**options, 'stop_after_epoch': epoch})
+            raise KeyboardInterrupt
+        return train
+
+    run_dir = tmp_path / 'run'
+    args = ['train', '--task', 'toy', '--preset', 'smoke', '--epochs', '3', '--run-dir',
+            str(run_dir), '--no-progress', '--threads', '1']
+    monkeypatch.setattr(trainer, 'train', ctrl_c_after_epoch(0))
+    assert magcla(args) == 130
+    assert f'interrupted; {run_dir} holds no checkpoint yet' in capsys.readouterr().err
+    monkeypatch.setattr(trainer, 'train', ctrl_c_after_epoch(2))
+    assert magcla(args) == 130
+    assert (f'interrupted; {run_dir} keeps its checkpoint of epoch 2 (the epoch in progress '
+            'is lost): the same command with --resume continues from there') \
+        in capsys.readouterr().err
+    monkeypatch.setattr(trainer, 'train', real_train)
+    assert magcla([*args, '--resume']) == 0
+    with open(run_dir / 'progress.csv') as stream:
+        assert [line.split(',')[0] for line in stream][1:] == ['1', '2', '3']
+
+
 def test_render_blames_the_option_not_render_yaml(
         tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
     model = export_untrained(tmp_path / 'model', 'toy')

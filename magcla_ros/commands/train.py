@@ -105,6 +105,19 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     return parser
 
 
+def interrupted_state(run_dir: pathlib.Path) -> str:
+    """Say what an interrupted run kept: its last checkpoint's epoch, and how to go on."""
+    from magcla_ros.core.checkpoint import CheckpointError, load_metadata
+    from magcla_ros.core.trainer import CHECKPOINT_FILE
+
+    try:
+        epoch = load_metadata(run_dir / CHECKPOINT_FILE)['epoch']
+    except (OSError, CheckpointError, KeyError, TypeError):
+        return f'{run_dir} holds no checkpoint yet: the run starts over next time'
+    return (f'{run_dir} keeps its checkpoint of epoch {epoch} (the epoch in progress is lost): '
+            'the same command with --resume continues from there')
+
+
 def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """Collect the TrainConfig overrides of the flags given (``--set`` last)."""
     overrides: dict[str, Any] = {}
@@ -220,6 +233,9 @@ def run(args: argparse.Namespace) -> int:
     except (ConfigError, CheckpointError) as error:
         print(f'magcla train: {error}', file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f'magcla train: interrupted; {interrupted_state(run_dir)}', file=sys.stderr)
+        return 130
     validation = ('-' if result.validation_success is None
                   else f'{result.validation_success:.3f}')
     # Rates describe what this process did; a resume with nothing left to train measured none.
