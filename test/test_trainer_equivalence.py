@@ -274,11 +274,11 @@ def recorded_elsewhere() -> list[dict[str, Any]]:
 
 def digests_here_or_skip() -> dict[str, Any]:
     """The recording made on this machine's numerical stack; skip the test if there is none."""
-    here = numerical_platform()
-    for fixture in [recorded(), *recorded_elsewhere()]:
+    here, fixtures = numerical_platform(), [recorded(), *recorded_elsewhere()]
+    for fixture in fixtures:
         if fixture['platform'] == here:
             return fixture
-    platforms = [fixture['platform'] for fixture in [recorded(), *recorded_elsewhere()]]
+    platforms = [fixture['platform'] for fixture in fixtures]
     pytest.skip(f'digests were recorded on {platforms}, this is {here}: bit-exact floats are '
                 'only defined on the same numerical stack (--record-here adds this one)')
 

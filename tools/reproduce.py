@@ -139,10 +139,11 @@ def do_run(run: Run, preset: str, epochs: int, epochs_override: bool, parallel: 
             '--resume', '--export', str(run.model.relative_to(REPO)), '--no-progress',
             *extra], log)
     run.results.mkdir(parents=True, exist_ok=True)
+    run_dir = REPO / 'runs' / run.run_id
     for item in ('progress.csv', 'run.json', 'sessions.csv'):
-        if (REPO / 'runs' / run.run_id / item).exists():  # sessions.csv: since 2026-12-22
-            shutil.copy(REPO / 'runs' / run.run_id / item, run.results / item)
-    shutil.copytree(REPO / 'runs' / run.run_id / 'tb', run.results / 'tb', dirs_exist_ok=True)
+        if (run_dir / item).exists():  # sessions.csv: since 2026-12-22
+            shutil.copy(run_dir / item, run.results / item)
+    shutil.copytree(run_dir / 'tb', run.results / 'tb', dirs_exist_ok=True)
     magcla(['eval', str(run.model.relative_to(REPO)), '--trials', '100',
             '--malfunction', 'all', '--workers', '1' if parallel > 1 else '2', '--no-progress',
             '--json', str(run.results / 'eval.json'),

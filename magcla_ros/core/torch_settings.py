@@ -18,15 +18,20 @@ from magcla_ros.core.train_config import TrainConfig
 
 
 @functools.lru_cache(maxsize=1)
+def _cpuinfo() -> str:
+    """Return ``/proc/cpuinfo`` ('' where there is none)."""
+    try:
+        return pathlib.Path('/proc/cpuinfo').read_text()
+    except OSError:
+        return ''
+
+
+@functools.lru_cache(maxsize=1)
 def cpu_has_amx() -> bool:
     """Whether this CPU has AMX bf16 tiles (torch's capability or ``/proc/cpuinfo`` flags)."""
     if 'AMX' in str(torch.backends.cpu.get_cpu_capability()).upper():
         return True
-    try:
-        flags = pathlib.Path('/proc/cpuinfo').read_text()
-    except OSError:
-        return False
-    return 'amx_bf16' in flags
+    return 'amx_bf16' in _cpuinfo()
 
 
 def resolve_precision(precision: str, device: torch.device | str) -> torch.dtype | None:
@@ -54,17 +59,13 @@ def precision_name(amp_dtype: torch.dtype | None) -> str:
     return 'bf16' if amp_dtype == torch.bfloat16 else str(amp_dtype).removeprefix('torch.')
 
 
-@functools.lru_cache(maxsize=1)
 def cpu_model() -> str:
     """Return the CPU's model name (``/proc/cpuinfo``, else ``platform.processor()``)."""
     import platform
 
-    try:
-        for line in pathlib.Path('/proc/cpuinfo').read_text().splitlines():
-            if line.startswith('model name'):
-                return line.split(':', 1)[1].strip()
-    except OSError:
-        pass
+    for line in _cpuinfo().splitlines():
+        if line.startswith('model name'):
+            return line.split(':', 1)[1].strip()
     return platform.processor() or platform.machine()
 
 
