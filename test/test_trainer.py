@@ -35,6 +35,19 @@ def learner_tensors(run_dir: pathlib.Path) -> dict[str, torch.Tensor]:
     return tensors
 
 
+def assert_same_run(straight: pathlib.Path, resumed: pathlib.Path, epochs: int) -> None:
+    """Both folders hold the same learner bit for bit and the same CSV rows but wall time."""
+    a, b = learner_tensors(straight), learner_tensors(resumed)
+    assert sorted(a) == sorted(b)
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+    rows_a, rows_b = read_csv(straight / 'progress.csv'), read_csv(resumed / 'progress.csv')
+    assert len(rows_a) == len(rows_b) == epochs
+    for row_a, row_b in zip(rows_a, rows_b):
+        row_a.pop('wall_time_s'), row_b.pop('wall_time_s')
+        assert row_a == row_b
+
+
 def test_smoke_run_writes_csv_tensorboard_checkpoint_and_export(tmp_path: pathlib.Path) -> None:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -86,15 +99,7 @@ def test_resume_after_a_kill_reaches_the_same_result(tmp_path: pathlib.Path) -> 
     result = train(toy_config(), resumed, resume=True, progress_bar=False)
     assert result.epochs_completed == 4
 
-    a, b = learner_tensors(straight), learner_tensors(resumed)
-    assert sorted(a) == sorted(b)
-    for name in a:
-        assert torch.equal(a[name], b[name]), name
-    rows_a, rows_b = read_csv(straight / 'progress.csv'), read_csv(resumed / 'progress.csv')
-    assert len(rows_b) == 4
-    for row_a, row_b in zip(rows_a, rows_b):
-        row_a.pop('wall_time_s'), row_b.pop('wall_time_s')
-        assert row_a == row_b
+    assert_same_run(straight, resumed, epochs=4)
 
 
 def test_sessions_csv_records_how_each_start_and_resume_computed(tmp_path: pathlib.Path) -> None:
@@ -429,15 +434,7 @@ def test_a_warm_started_run_killed_midway_resumes_exactly(tmp_path: pathlib.Path
                    progress_bar=False)
     assert result.epochs_completed == 4
 
-    a, b = learner_tensors(straight), learner_tensors(resumed)
-    assert sorted(a) == sorted(b)
-    for name in a:
-        assert torch.equal(a[name], b[name]), name
-    rows_a, rows_b = read_csv(straight / 'progress.csv'), read_csv(resumed / 'progress.csv')
-    assert len(rows_a) == len(rows_b) == 4
-    for row_a, row_b in zip(rows_a, rows_b):
-        row_a.pop('wall_time_s'), row_b.pop('wall_time_s')
-        assert row_a == row_b
+    assert_same_run(straight, resumed, epochs=4)
     init_a = json.loads((straight / 'run.json').read_text())['init']
     assert json.loads((resumed / 'run.json').read_text())['init'] == init_a
 
