@@ -43,6 +43,10 @@ ROWS: dict[str, tuple[str, dict[str, object]]] = {
     'ddpg her bf16 sequential 2 threads': ('paper', {**DEFAULT, 'algo': 'ddpg',
                                                      'replay': 'her'}),
     'magcla sher bf16 sequential 2 threads 4w': ('paper-4w', DEFAULT),
+    # For CPUs without AMX, where bf16 is emulated and about 100x slower (docs/training.md).
+    'magcla sher fp32 sequential 2 threads': ('paper', {**DEFAULT, 'precision': 'fp32'}),
+    'ddpg her fp32 sequential 2 threads': ('paper', {**DEFAULT, 'precision': 'fp32',
+                                                     'algo': 'ddpg', 'replay': 'her'}),
     'ddpg her bf16 sequential 2 threads 4w': ('paper-4w', {**DEFAULT, 'algo': 'ddpg',
                                                            'replay': 'her'}),
 }
