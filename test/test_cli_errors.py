@@ -54,6 +54,35 @@ def test_eval_refuses_an_unwritable_output_before_running_trials(
     assert '--workers must be at least 1' in capsys.readouterr().err
 
 
+def test_eval_refuses_every_bad_model_and_argument_before_the_first_trial(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import magcla_ros.core.evaluate as evaluate
+
+    good = export_untrained(tmp_path / 'good', 'toy')
+    damaged = export_untrained(tmp_path / 'damaged', 'toy')
+    actor = next(p for p in sorted(damaged.glob('*.safetensors')) if p.stem != 'normalizer')
+    actor.write_bytes(actor.read_bytes()[:-8])
+    trials_run: list[object] = []
+    real_run_trials = evaluate.run_trials
+    monkeypatch.setattr(evaluate, 'run_trials',
+                        lambda *args: trials_run.append(args) or real_run_trials(*args))
+
+    # The damaged second model is refused before the first model's 100 trials, not after.
+    assert magcla(['eval', str(good), str(damaged), '--trials', '100', '--no-progress']) == 2
+    assert str(damaged) in capsys.readouterr().err
+    for bad in (['--trials', '0'], ['--malfunction-at', '10000']):
+        assert magcla(['eval', str(good), *bad, '--no-progress']) == 2
+        assert 'must lie in' in capsys.readouterr().err
+    assert trials_run == []
+    # The progress bar is closed before the message, which gets a line of its own.
+    assert magcla(['eval', str(good), '--malfunction', 'pinky', '--trials', '1']) == 2
+    assert '\nmagcla eval: unknown finger(s) pinky' in capsys.readouterr().err
+    assert trials_run == []
+    assert magcla(['eval', str(good), '--trials', '2', '--no-progress']) == 0
+    assert len(trials_run) == 1
+
+
 def test_compare_refuses_damaged_results_naming_the_file(
         tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
     good = tmp_path / 'good.json'

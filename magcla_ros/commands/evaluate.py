@@ -33,7 +33,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     """Evaluate every model, print the table, write the files asked for."""
     from magcla_ros.core.checkpoint import atomic_write_text, output_options_problem
-    from magcla_ros.core.evaluate import evaluate_model, table_markdown
+    from magcla_ros.core.evaluate import check_request, evaluate_model, table_markdown
     from magcla_ros.core.policy import PolicyError
 
     problem = output_options_problem({'--json': args.json, '--markdown': args.markdown})
@@ -42,6 +42,12 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.workers < 1:
         print(f'magcla eval: --workers must be at least 1, got {args.workers}', file=sys.stderr)
+        return 2
+    try:  # every model, before the first one's trials
+        for model in args.models:
+            check_request(model, args.trials, args.malfunction_at)
+    except (PolicyError, ValueError) as error:
+        print(f'magcla eval: {error}', file=sys.stderr)
         return 2
     results = []
     for model in args.models:
@@ -55,11 +61,12 @@ def run(args: argparse.Namespace) -> int:
                                           progress=bar.update if bar is not None else None,
                                           malfunction_at=args.malfunction_at))
         except (PolicyError, ValueError) as error:
+            if bar is not None:  # closed first, so the message gets a line of its own
+                bar.close()
             print(f'magcla eval: {error}', file=sys.stderr)
             return 2
-        finally:
-            if bar is not None:
-                bar.close()
+        if bar is not None:
+            bar.close()
     table = table_markdown(results)
     print(table, end='')
     if args.json:

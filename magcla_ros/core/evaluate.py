@@ -343,6 +343,24 @@ def summarize(outcomes: Mapping[str, Sequence[bool]]) -> dict[str, Any]:
     return {'malfunctions': table, 'average_rd': average, 'average_rd_over': fingers}
 
 
+def check_request(model_dir: str | os.PathLike[str], trials: int, malfunction_at: int = 0
+                  ) -> dict[str, Any]:
+    """Refuse a model, a trial count or a malfunction step before any env is made.
+
+    Loads (and so checks) every file of the model, without running it; returns its manifest.
+    ``PolicyError`` for a bad model, ``ValueError`` for the rest.
+    """
+    from magcla_ros.core.policy import load_policy
+
+    manifest = dict(load_policy(model_dir).manifest)
+    _check_trials(trials)
+    task = manifest['task']
+    if not 0 <= malfunction_at < episode_steps(task):
+        raise ValueError(f'malfunction step must lie in 0..{episode_steps(task) - 1} (the '
+                         f'steps of a {task} episode), got {malfunction_at}')
+    return manifest
+
+
 def evaluate_model(model_dir: str | os.PathLike[str], trials: int = DEFAULT_TEST_TRIALS,
                    malfunctions: str = 'all', workers: int = 1,
                    progress: Callable[[int], None] | None = None,
@@ -354,17 +372,13 @@ def evaluate_model(model_dir: str | os.PathLike[str], trials: int = DEFAULT_TEST
     start. ``ValueError`` unless it is a step of the episode.
     """
     from magcla_ros.core.plots import configuration_label
-    from magcla_ros.core.policy import read_manifest
 
     model_dir = pathlib.Path(model_dir)
-    manifest = read_manifest(model_dir)
+    manifest = check_request(model_dir, trials, malfunction_at)
     task = manifest['task']
-    if not 0 <= malfunction_at < episode_steps(task):
-        raise ValueError(f'malfunction step must lie in 0..{episode_steps(task) - 1} (the '
-                         f'steps of a {task} episode), got {malfunction_at}')
+    seeds = test_seeds(trials)
     env = make_single_env(task)
     chosen = parse_malfunctions(malfunctions, env.partition)
-    seeds = test_seeds(trials)
     outcomes = run_trials(model_dir, task, chosen, seeds, workers, progress, malfunction_at)
     result = {
         'format': EVAL_FORMAT,
