@@ -104,5 +104,9 @@ def test_models_are_found_from_any_folder_and_a_missing_one_names_where_it_looke
         find_model('models/nope')
     for looked_in in (tmp_path / 'models' / 'nope', REPO / 'models' / 'nope'):
         assert str(looked_in) in str(missing.value)
+    monkeypatch.chdir(REPO)  # the working folder is the checkout: named once
+    with pytest.raises(PolicyError) as missing:
+        find_model('models/nope')
+    assert str(missing.value).count(str(REPO / 'models' / 'nope')) == 1
     with pytest.raises(PolicyError, match='no shipped policy for task egg'):
         default_model('egg')

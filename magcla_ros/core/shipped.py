@@ -57,7 +57,8 @@ def find_model(name: str | os.PathLike[str]) -> pathlib.Path:
         candidate = root / path
         if candidate.is_dir():
             return candidate
-        tried.append(candidate)
+        if candidate not in tried:  # in the source tree, the working folder is often its root
+            tried.append(candidate)
     raise PolicyError(f'no model folder {str(name)!r}: looked in '
                       + ', '.join(str(p) for p in tried))
 
