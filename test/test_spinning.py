@@ -1,4 +1,4 @@
-"""A stop signal in the middle of a spin slice is a stop, not a crash (spinning.spin_slice).
+"""A stop signal in a spin slice or while a node is built is a stop, not a crash (spinning).
 
 Once in about ten CI runs, SIGINT reached ``sim_node`` inside ``EventsExecutor.spin_once``,
 which raised pybind11's ``RuntimeError: Unable to convert call argument '0' to Python object``
@@ -66,3 +66,44 @@ def test_a_real_slice_returns_after_its_timeout(node: Node) -> None:
     finally:
         executor.shutdown()
     assert node.context.ok()
+
+
+STOPPED_WHILE_BUILDING = '''
+import os, signal, sys, time
+import rclpy
+from std_msgs.msg import String
+from magcla_ros.nodes import spinning
+
+def make_node():
+    node = rclpy.create_node('stopped_while_building')
+    if sys.argv[1] == 'stop':  # launch's SIGTERM arrives in the middle of the constructor
+        os.kill(os.getpid(), signal.SIGTERM)
+        deadline = time.monotonic() + 30
+        while rclpy.ok() and time.monotonic() < deadline:
+            time.sleep(0.01)
+    node.create_publisher(String, 'made_after_the_signal', 10)
+    if sys.argv[1] == 'fail':
+        raise RuntimeError('a real bug in the constructor')
+    return node
+
+spinning.exit_after(lambda: spinning.run_node('test_node', make_node, args=[]))
+'''
+
+
+@pytest.mark.parametrize('case', ['stop', 'fail'])
+def test_a_stop_signal_while_the_node_is_built_is_a_stop_not_a_crash(case: str) -> None:
+    import os
+    import subprocess
+    import sys
+
+    domain = free_domain_id(start=20, avoid=USED_DOMAINS)
+    USED_DOMAINS.append(domain)
+    env = {**os.environ, 'ROS_DOMAIN_ID': str(domain),
+           'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+    done = subprocess.run([sys.executable, '-c', STOPPED_WHILE_BUILDING, case], env=env,
+                          capture_output=True, text=True, timeout=120)
+    if case == 'stop':  # was: RCLError "rcl node's context is invalid", a traceback, exit 1
+        assert (done.returncode, done.stderr) == (0, '')
+    else:  # the same path still reports a real error
+        assert done.returncode == 1
+        assert 'RuntimeError: a real bug in the constructor' in done.stderr

@@ -177,7 +177,10 @@ def run_node(name: str, make_node: Callable[[], Node],
 
     Returns the process exit code: 0 after a normal stop, 2 when building the node raised one
     of ``setup_errors`` (a bad parameter or model), a parameter of the wrong type
-    (``-p faults:=3``) or DomainTaken, printed as one line without a traceback.
+    (``-p faults:=3``) or DomainTaken, printed as one line without a traceback. A stop signal
+    while the node is being built is a normal stop too: rclpy's handler shuts the context
+    down, and the next ``create_publisher`` raises RCLError ("context is invalid"), which
+    once gave a traceback and exit 1 when ``magcla launch`` was stopped during start-up.
     """
     setup_errors = (*setup_errors, ParameterException, DomainTaken)
     rclpy.init(args=args)
@@ -188,8 +191,13 @@ def run_node(name: str, make_node: Callable[[], Node],
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except setup_errors as error:
+        if not rclpy.ok():  # the error is the stop's, not the parameter's or the model's
+            return 0
         print(f'{name}: {error}', file=sys.stderr)
         return 2
+    except Exception:  # noqa: B902 - whatever rclpy raised once its context was gone
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()
