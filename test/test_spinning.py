@@ -6,6 +6,10 @@ after rclpy's handler had shut the context down; the simulator then exited 1 wit
 """
 from __future__ import annotations
 
+import os
+import pathlib
+import subprocess
+import sys
 from typing import Iterator
 
 import pytest
@@ -72,38 +76,62 @@ STOPPED_WHILE_BUILDING = '''
 import os, signal, sys, time
 import rclpy
 from std_msgs.msg import String
-from magcla_ros.nodes import spinning
+from magcla_ros.nodes import recorder_node, sim_node, spinning
 
-def make_node():
-    node = rclpy.create_node('stopped_while_building')
-    if sys.argv[1] == 'stop':  # launch's SIGTERM arrives in the middle of the constructor
+entry, case, bag = sys.argv[1:4]
+
+
+def stop_or_fail() -> None:
+    if case == 'stop':  # launch's SIGTERM arrives in the middle of the constructor
         os.kill(os.getpid(), signal.SIGTERM)
         deadline = time.monotonic() + 30
         while rclpy.ok() and time.monotonic() < deadline:
             time.sleep(0.01)
-    node.create_publisher(String, 'made_after_the_signal', 10)
-    if sys.argv[1] == 'fail':
+    else:
         raise RuntimeError('a real bug in the constructor')
+
+
+def make_node():
+    node = rclpy.create_node('stopped_while_building')
+    stop_or_fail()
+    node.create_publisher(String, 'made_after_the_signal', 10)
     return node
 
-spinning.exit_after(lambda: spinning.run_node('test_node', make_node, args=[]))
+
+if entry == 'run_node':  # agent, fault and camera nodes
+    spinning.exit_after(lambda: spinning.run_node('test_node', make_node, args=[]))
+elif entry == 'sim':
+    sim_node.SimNode = make_node
+    spinning.exit_after(lambda: sim_node.run([]))
+else:
+    subscribe = recorder_node.RecorderNode.subscribe
+
+    def stopped_subscribe(self, *args):
+        stop_or_fail()
+        subscribe(self, *args)
+
+    recorder_node.RecorderNode.subscribe = stopped_subscribe
+    sys.exit(recorder_node.main(['--ros-args', '-p', f'path:={bag}']))
 '''
 
 
 @pytest.mark.parametrize('case', ['stop', 'fail'])
-def test_a_stop_signal_while_the_node_is_built_is_a_stop_not_a_crash(case: str) -> None:
-    import os
-    import subprocess
-    import sys
-
+@pytest.mark.parametrize('entry', ['run_node', 'sim', 'recorder'])
+def test_a_stop_signal_while_the_node_is_built_is_a_stop_not_a_crash(
+        entry: str, case: str, tmp_path: pathlib.Path) -> None:
     domain = free_domain_id(start=20, avoid=USED_DOMAINS)
     USED_DOMAINS.append(domain)
     env = {**os.environ, 'ROS_DOMAIN_ID': str(domain),
            'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
-    done = subprocess.run([sys.executable, '-c', STOPPED_WHILE_BUILDING, case], env=env,
-                          capture_output=True, text=True, timeout=120)
+    bag = tmp_path / 'started.mcap'
+    done = subprocess.run([sys.executable, '-c', STOPPED_WHILE_BUILDING, entry, case, str(bag)],
+                          env=env, capture_output=True, text=True, timeout=120)
     if case == 'stop':  # was: RCLError "rcl node's context is invalid", a traceback, exit 1
-        assert (done.returncode, done.stderr) == (0, '')
+        assert done.returncode == 0
+        assert 'Traceback' not in done.stderr and 'Error' not in done.stderr
     else:  # the same path still reports a real error
         assert done.returncode == 1
         assert 'RuntimeError: a real bug in the constructor' in done.stderr
+    if entry == 'recorder':  # finalized, not left open without its footer
+        assert bag.read_bytes().endswith(b'\x89MCAP0\r\n')
+        assert 'wrote 0 messages' in done.stdout

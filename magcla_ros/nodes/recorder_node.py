@@ -114,8 +114,20 @@ class RecorderNode(Node):
         discover_period = float(self.declare_parameter('discover_period', 1.0).value)
         run_info = self.declare_parameter('run_info', '').value
         agents = tuple(a.strip() for a in agents_text.split(',') if a.strip()) or AGENT_NAMES
+        self.messages = 0
         self.writer = BagWriter(path or bag_path(bag_dir, task), compression=compression,
                                 flush_period_s=flush_period)
+        try:
+            self._start(agents, run_info, flush_period, discover_period)
+        except BaseException:
+            # A stop signal while starting makes rclpy refuse the next subscription: the bag
+            # is finalized (empty), never left open without its footer.
+            self.close()
+            raise
+
+    def _start(self, agents: tuple[str, ...], run_info: str, flush_period: float,
+               discover_period: float) -> None:
+        """Subscribe to the graph's topics and start the timers; the bag is open."""
         if run_info:
             try:
                 info = json.loads(run_info)
@@ -127,7 +139,6 @@ class RecorderNode(Node):
                 self.writer.add_metadata(RUN_INFO_RECORD, info)
         self.subscribed: dict[str, str] = {}
         self.declared_qos: dict[str, QoSProfile] = {}
-        self.messages = 0
         graph = topics.graph_topics(agents, AGENT_NAMES)
         for topic, (type_name, profile) in graph.items():
             self.subscribe(topic, type_name, profile)
@@ -250,6 +261,8 @@ def main(args: list[str] | None = None) -> int:
         try:
             node = RecorderNode()
         except (ValueError, OSError, ParameterException) as error:
+            if not rclpy.ok():  # a stop signal while the node was being built
+                return 0
             # A bad parameter, an existing path, a folder that cannot be written.
             print(f'recorder_node: {error}', file=sys.stderr)
             return 2
@@ -260,8 +273,9 @@ def main(args: list[str] | None = None) -> int:
         print(f'recorder_node: {error}', file=sys.stderr, flush=True)
         code = 1
     except Exception:  # noqa: B902 - rclpy's RCLError, among others
-        # A signal shut the context down while spin built its wait set: a stop, not an error.
-        if node is None or node.context.ok():
+        # A signal shut the context down while spin built its wait set, or while the node was
+        # being built (spinning.run_node): a stop, not an error.
+        if rclpy.ok():
             raise
     finally:
         if node is not None:

@@ -523,9 +523,15 @@ def run(args: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
     except (ValueError, ParameterException, spinning.DomainTaken) as error:
+        if not rclpy.ok():  # a stop signal while SimNode was being built (spinning.run_node)
+            return 0
         # A bad parameter (or a busy domain): say which in one line, no traceback.
         print(f'sim_node: {error}', file=sys.stderr)
         return 2
+    except Exception:  # noqa: B902 - rclpy's RCLError once a stop signal shut the context
+        if rclpy.ok():
+            raise
+        return 0
     finally:
         if node is not None:
             node.stopping.set()
