@@ -169,9 +169,23 @@ def test_compare_per_model_keeps_variants_of_one_configuration(
     for path, result in zip(files, (joint, agent)):
         path.write_text(json.dumps(result))
     out_json = tmp_path / 'p.json'
-    # Grouped by configuration (the default) the two are one row: nothing to compare.
-    assert magcla(['compare', *map(str, files)]) == 0
-    assert '| b |' not in capsys.readouterr().out
+    # Grouped by configuration (the default) the two are one row: nothing to compare, and
+    # the message says how to compare them.
+    assert magcla(['compare', *map(str, files)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ''
+    assert 'nothing to compare on block: one row only' in captured.err
+    assert '--per-model compares them' in captured.err
+    # One result alone: no hint about configurations, the same refusal.
+    assert magcla(['compare', str(files[0])]) == 2
+    err = capsys.readouterr().err
+    assert 'nothing to compare on block' in err and '--per-model' not in err
+    # A task with one row beside a task with two: the table, and a word about the lone one.
+    egg = tmp_path / 'egg.json'
+    egg.write_text(json.dumps(fake_result('DDPG+HER', 0.95, 0.5, task='egg')))
+    assert magcla(['compare', *map(str, files), str(egg), '--per-model']) == 0
+    captured = capsys.readouterr()
+    assert '**block**' in captured.out and 'nothing to compare on egg' in captured.err
     assert magcla(['compare', *map(str, files), '--per-model', '--json', str(out_json)]) == 0
     table = capsys.readouterr().out
     assert '(a) MAGCLA+SHER (models/MAGCLA+SHER): sr 0.91' in table

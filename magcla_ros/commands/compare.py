@@ -99,6 +99,15 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as error:
         print(f'magcla compare: {error}', file=sys.stderr)
         return 2
+    alone = [task for task, configurations in rows.items() if len(configurations) < 2]
+    for task in alone:
+        collapsed = sum(result['task'] == task for result in results) > 1
+        hint = (' (the results of one configuration count once, the best of them; --per-seed or '
+                '--per-model compares them)' if collapsed else '')
+        print(f'magcla compare: nothing to compare on {task}: one row only{hint}',
+              file=sys.stderr)
+    if len(alone) == len(rows):
+        return 2
     table = table_ii_markdown(rows, args.by)
     print(table, end='')
     if args.json:
