@@ -271,12 +271,50 @@ def test_plot_against_env_steps_and_refuse_to_average_different_schedules(
     # One and four workers are not two seeds of one curve, on either axis.
     for axis in ('epoch', 'env_steps'):
         with pytest.raises(ValueError, match='--label-with'):
-            mean_and_spread([read_run(one_a), read_run(four)], axis)
+            mean_and_spread([read_run(one_b), read_run(four)], axis)
     png = tmp_path / 'curves.png'
-    assert magcla(['plot', one_a, four, '--out', str(png)]) == 2
+    assert magcla(['plot', one_b, four, '--out', str(png)]) == 2
     assert 'emulated_workers' in capsys.readouterr().err
     assert magcla(['plot', one_a, one_b, four, '--out', str(png), '--x', 'env_steps',
                    '--label-with', 'emulated_workers']) == 0
     assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
     with pytest.raises(ValueError, match='x axis'):
         mean_and_spread([read_run(one_a)], 'updates')
+
+
+def test_plot_draws_runs_of_one_seed_apart_and_says_what_a_mean_leaves_out(
+        tmp_path: pathlib.Path, caplog: pytest.LogCaptureFixture) -> None:
+    from magcla_ros.core.plots import group_curves, mean_and_spread, read_run
+
+    def run_folder(path: pathlib.Path, seed: int, values: list[float]) -> pathlib.Path:
+        path.mkdir(parents=True)
+        (path / 'run.json').write_text(json.dumps(
+            {'task': 'block', 'algo': 'magcla', 'replay': 'sher', 'seed': seed, 'config': {}}))
+        (path / 'progress.csv').write_text('epoch,env_steps,validation_success\n' + ''.join(
+            f'{e},{e * 100},{v}\n' for e, v in enumerate(values, start=1)))
+        return path
+
+    first = run_folder(tmp_path / 'first-attempt', 0, [0.1, 0.3, 0.5, 0.7])
+    restart = run_folder(tmp_path / 'restart', 0, [0.2, 0.2])
+    other_seed = run_folder(tmp_path / 'seed1', 1, [0.3, 0.4, 0.5])
+    # A restart of seed 0 beside its first attempt: two curves, each whole, not a mean.
+    with caplog.at_level('WARNING', logger='magcla_ros.core.plots'):
+        groups = group_curves(read_run(r) for r in (first, restart))['block']
+    assert {label: [run.run_dir for run in runs] for label, runs in groups.items()} == {
+        'MAGCLA+SHER (first-attempt)': [first], 'MAGCLA+SHER (restart)': [restart]}
+    assert 'share a seed' in caplog.text
+    x, mean, _, _ = mean_and_spread(groups['MAGCLA+SHER (first-attempt)'])
+    assert x.tolist() == [1, 2, 3, 4] and mean.tolist() == [0.1, 0.3, 0.5, 0.7]
+    # The same folder name in two places: labelled with the whole path.
+    copy = run_folder(tmp_path / 'elsewhere' / 'restart', 0, [0.2, 0.2])
+    labels = list(group_curves(read_run(r) for r in (restart, copy))['block'])
+    assert labels == [f'MAGCLA+SHER ({restart})', f'MAGCLA+SHER ({copy})']
+    # Two seeds of different lengths are one mean, over the epochs both have, said aloud.
+    caplog.clear()
+    with caplog.at_level('WARNING', logger='magcla_ros.core.plots'):
+        seeds = group_curves(read_run(r) for r in (first, other_seed))['block']
+        x, mean, _, _ = mean_and_spread(seeds['MAGCLA+SHER'])
+    assert x.tolist() == [1, 2, 3]
+    np.testing.assert_allclose(mean, [0.2, 0.35, 0.5])
+    assert f'{first}: 1 of its validations (epochs 4-4) are not drawn' in caplog.text
+    assert 'share a seed' not in caplog.text

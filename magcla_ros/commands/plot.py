@@ -11,7 +11,10 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
         name, help='plot validation success vs epoch of training runs',
         description='One panel per task, one color per configuration (algorithm + replay), '
-                    'the mean over seeds with a min-max band.')
+                    'the mean over seeds with a min-max band (over the epochs every seed '
+                    'has). Runs of one configuration that share a seed, such as a restart '
+                    'beside its first attempt, are drawn one by one, labelled with their '
+                    'folders.')
     parser.add_argument('runs', nargs='+', help='run folders (runs/*)')
     parser.add_argument('--out', default='curves.png',
                         help='figure to write: .png (default curves.png), .svg or .pdf')

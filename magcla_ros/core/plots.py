@@ -6,7 +6,8 @@ schedules apart by the data they used (a four-worker epoch collects four times t
 A run folder (written by :mod:`magcla_ros.core.trainer`) holds ``run.json`` (task, algorithm,
 replay, seed) and ``progress.csv`` (one row per epoch). Runs with the same task, algorithm and
 replay are one configuration; its curve is the mean over seeds with a min-max band, one color
-per configuration (the paper's colors for its four), one panel per task.
+per configuration (the paper's colors for its four), one panel per task. Runs of one
+configuration and seed are not averaged: each is a curve of its own (:func:`group_curves`).
 """
 from __future__ import annotations
 
@@ -95,10 +96,30 @@ def read_run(run_dir: str | os.PathLike[str], label_fields: Sequence[str] = ()) 
 
 
 def group_curves(curves: Iterable[RunCurve]) -> dict[str, dict[str, list[RunCurve]]]:
-    """Group runs by task, then by configuration label (insertion order kept)."""
-    groups: dict[str, dict[str, list[RunCurve]]] = {}
+    """Group runs by task, then by configuration label (insertion order kept).
+
+    A group's runs are its seeds. Where two of them have the same seed (a run restarted from
+    scratch beside its first attempt, say), they are not seeds of one curve: each run of that
+    group becomes a curve of its own, labelled with its folder.
+    """
+    grouped: dict[str, dict[str, list[RunCurve]]] = {}
     for curve in curves:
-        groups.setdefault(curve.task, {}).setdefault(curve.label, []).append(curve)
+        grouped.setdefault(curve.task, {}).setdefault(curve.label, []).append(curve)
+    groups: dict[str, dict[str, list[RunCurve]]] = {}
+    for task, by_label in grouped.items():
+        groups[task] = {}
+        for label, runs in by_label.items():
+            seeds = [run.seed for run in runs]
+            if len(set(seeds)) == len(seeds):
+                groups[task][label] = runs
+                continue
+            names = [run.run_dir.name for run in runs]
+            unique = len(set(names)) == len(names)
+            logger.warning('%s: %s share a seed, so they are drawn one by one, not averaged',
+                           label, ', '.join(str(run.run_dir) for run in runs))
+            for run, name in zip(runs, names):
+                groups[task].setdefault(f'{label} ({name if unique else run.run_dir})',
+                                        []).append(run)
     return groups
 
 
@@ -132,6 +153,12 @@ def mean_and_spread(curves: Sequence[RunCurve], x_axis: str = 'epoch',
         raise ValueError(f'{curves[0].run_dir}: progress.csv has no env_steps column')
     values = np.stack([curve.success[mask] for curve, mask in zip(curves, at_common)]) \
         if len(epochs) else np.zeros((len(curves), 0))
+    for curve, mask in zip(curves, at_common):
+        if not mask.all():  # seeds of different lengths: the mean stops with the shortest
+            logger.warning('%s: %d of its validations (epochs %d-%d) are not drawn: the '
+                           'curve of %s is the mean over the epochs all its runs have',
+                           curve.run_dir, int((~mask).sum()), int(curve.epochs[~mask].min()),
+                           int(curve.epochs[~mask].max()), curves[0].label)
     x = epochs if x_axis == 'epoch' else steps[0]
     return x, values.mean(axis=0), values.min(axis=0), values.max(axis=0)
 
