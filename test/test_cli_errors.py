@@ -160,7 +160,10 @@ def test_train_refuses_a_file_as_run_folder_and_says_when_resume_starts_anew(
         in capsys.readouterr().err
     assert magcla(['train', '--task', 'toy', '--preset', 'smoke', '--run-dir', str(fresh),
                    '--resume', '--no-progress']) == 0
-    assert 'nothing to resume' not in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert 'nothing to resume' not in err
+    epochs = len((fresh / 'progress.csv').read_text().splitlines()) - 1
+    assert f'magcla train: resuming {fresh} from its checkpoint of epoch {epochs}' in err
 
 
 def test_an_interrupted_train_says_which_checkpoint_it_keeps_and_resumes(

@@ -105,14 +105,21 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     return parser
 
 
-def interrupted_state(run_dir: pathlib.Path) -> str:
-    """Say what an interrupted run kept: its last checkpoint's epoch, and how to go on."""
+def checkpoint_epoch(run_dir: pathlib.Path) -> int | None:
+    """The epoch of the run's checkpoint (from its header only), None without a readable one."""
     from magcla_ros.core.checkpoint import CheckpointError, load_metadata
     from magcla_ros.core.trainer import CHECKPOINT_FILE
 
     try:
-        epoch = load_metadata(run_dir / CHECKPOINT_FILE)['epoch']
-    except (OSError, CheckpointError, KeyError, TypeError):
+        return int(load_metadata(run_dir / CHECKPOINT_FILE)['epoch'])
+    except (OSError, CheckpointError, KeyError, TypeError, ValueError):
+        return None
+
+
+def interrupted_state(run_dir: pathlib.Path) -> str:
+    """Say what an interrupted run kept: its last checkpoint's epoch, and how to go on."""
+    epoch = checkpoint_epoch(run_dir)
+    if epoch is None:
         return f'{run_dir} holds no checkpoint yet: the run starts over next time'
     return (f'{run_dir} keeps its checkpoint of epoch {epoch} (the epoch in progress is lost): '
             'the same command with --resume continues from there')
@@ -215,6 +222,10 @@ def run(args: argparse.Namespace) -> int:
         # folder should not start hours of training unnoticed.
         print(f'magcla train: nothing to resume in {run_dir} (no checkpoint): starting a new '
               'run', file=sys.stderr)
+    elif args.resume and (epoch := checkpoint_epoch(run_dir)) is not None:
+        # Said before the replay buffer loads (a minute for millions of transitions).
+        print(f'magcla train: resuming {run_dir} from its checkpoint of epoch {epoch}',
+              file=sys.stderr)
     try:
         config = load_train_config(args.preset, resume_overrides(args))
         bags = recorded_bags(args.bags, args.run_dir, args.resume)
