@@ -18,6 +18,7 @@ COMMANDS: dict[str, str] = {
     'eval': 'evaluate',
     'compare': 'compare',
     'plot': 'plot',
+    'runs': 'runs',
     'launch': 'launch',
     'fault': 'fault',
     'collect': 'collect',

@@ -106,7 +106,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
 
 
 def checkpoint_epoch(run_dir: pathlib.Path) -> int | None:
-    """The epoch of the run's checkpoint (from its header only), None without a readable one."""
+    """Return the epoch of the run's checkpoint (from its header), None without one."""
     from magcla_ros.core.checkpoint import CheckpointError, load_metadata
     from magcla_ros.core.trainer import CHECKPOINT_FILE
 
