@@ -214,7 +214,9 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]],
                       marker='o' if len(x) < 30 else None, markersize=3)
             if len(runs) > 1:
                 axis.fill_between(x, low, high, color=color, alpha=0.2, linewidth=0)
-        axis.set_title(f'{task}: validation success (mean, min-max over seeds)')
+        spread = any(len(runs) > 1 for runs in by_label.values())
+        axis.set_title(f'{task}: validation success'
+                       + (' (mean, min-max over seeds)' if spread else ''))
         axis.set_xlabel(X_AXES[x_axis])
         axis.set_ylabel('success rate')
         axis.set_ylim(-0.02, 1.02)
