@@ -318,3 +318,10 @@ def test_plot_draws_runs_of_one_seed_apart_and_says_what_a_mean_leaves_out(
     np.testing.assert_allclose(mean, [0.2, 0.35, 0.5])
     assert f'{first}: 1 of its validations (epochs 4-4) are not drawn' in caplog.text
     assert 'share a seed' not in caplog.text
+
+
+def test_env_step_ticks_read_as_thousands_and_millions() -> None:
+    from magcla_ros.core.plots import steps_label
+
+    assert [steps_label(v) for v in (0, 250, 500_000, 1_000_000, 2_500_000, 7e6)] == [
+        '0', '250', '500k', '1M', '2.5M', '7M']

@@ -163,6 +163,15 @@ def mean_and_spread(curves: Sequence[RunCurve], x_axis: str = 'epoch',
     return x, values.mean(axis=0), values.min(axis=0), values.max(axis=0)
 
 
+def steps_label(value: float, _position: object = None) -> str:
+    """Write a number of environment steps for an axis: ``0``, ``500k``, ``2M``, ``2.5M``."""
+    if abs(value) >= 1e6:
+        return f'{value / 1e6:g}M'
+    if abs(value) >= 1e3:
+        return f'{value / 1e3:g}k'
+    return f'{value:g}'
+
+
 def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]],
                          out_path: str | os.PathLike[str], title: str | None = None,
                          label_fields: Sequence[str] = (),
@@ -197,6 +206,7 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]],
     import matplotlib
     matplotlib.use('Agg')  # files only; never needs a display
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
     groups = group_curves(curves)
     figure, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 4.0),
@@ -218,6 +228,8 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]],
         axis.set_title(f'{task}: validation success'
                        + (' (mean, min-max over seeds)' if spread else ''))
         axis.set_xlabel(X_AXES[x_axis])
+        if x_axis == 'env_steps':  # 2M, not 2 with a 1e6 in the corner
+            axis.xaxis.set_major_formatter(FuncFormatter(steps_label))
         axis.set_ylabel('success rate')
         axis.set_ylim(-0.02, 1.02)
         axis.grid(True, alpha=0.3)
