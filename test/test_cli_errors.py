@@ -245,3 +245,11 @@ def test_critic_bias_refuses_a_folder_without_checkpoint_before_measuring(
     err = capsys.readouterr().err
     assert f'{tmp_path / "missing"}: no checkpoint.safetensors' in err
     assert f'--json: {tmp_path} is a folder' in err
+
+
+def test_loop_of_no_round_is_refused_before_its_work_dir_is_written(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
+    work = tmp_path / 'loop'
+    assert magcla(['loop', '--rounds', '0', '--work-dir', str(work)]) == 2
+    assert '--rounds must be at least 1, got 0' in capsys.readouterr().err
+    assert not work.exists()  # was: a loop.json of a loop that did nothing, exit 0

@@ -266,6 +266,9 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.core.trainer import (check_init_source, CHECKPOINT_FILE,
                                          export_checkpoint_policy, read_init_source, train)
 
+    if args.rounds < 1:  # before anything is written: a loop of no round is no loop
+        print(f'magcla loop: --rounds must be at least 1, got {args.rounds}', file=sys.stderr)
+        return 2
     work = pathlib.Path(args.work_dir)
     bags, runs, models = work / 'bags', work / 'runs', work / 'models'
     table, state_path = work / 'loop.csv', work / LOOP_STATE
