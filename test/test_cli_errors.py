@@ -143,6 +143,8 @@ def test_bag_commands_refuse_a_file_that_is_no_mcap(
     assert 'is not an MCAP file' in capsys.readouterr().err
     assert magcla(['bag', action, str(empty)]) == 2
     assert 'is empty (0 bytes)' in capsys.readouterr().err
+    assert magcla(['bag', action, str(tmp_path)]) == 2
+    assert f'{tmp_path} is a folder; name a bag file in it' in capsys.readouterr().err
     assert not (tmp_path / 'notes_report').exists()  # nothing written for a non-bag
 
 

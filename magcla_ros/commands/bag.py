@@ -70,6 +70,8 @@ MCAP_MAGIC = b'\x89MCAP0\r\n'
 def _not_a_bag(bag: str) -> str | None:
     """Say why ``bag`` is no MCAP file at all, or None; a cut-off MCAP file is still a bag."""
     path = pathlib.Path(bag)
+    if path.is_dir():
+        return f'{bag} is a folder; name a bag file in it ({bag}/*.mcap)'
     if not path.is_file():
         return f'no such file: {bag}'
     with open(path, 'rb') as stream:
