@@ -155,6 +155,10 @@ def test_train_refuses_a_file_as_run_folder_and_says_when_resume_starts_anew(
     assert magcla(['train', '--task', 'toy', '--preset', 'smoke', '--run-dir', str(a_file),
                    '--no-progress']) == 2
     assert f'--run-dir {a_file} is a file, not a folder' in capsys.readouterr().err
+    assert magcla(['train', '--task', 'toy', '--preset', 'smoke', '--run-dir',
+                   str(tmp_path / 'none'), '--env-threads', '0', '--no-progress']) == 2
+    assert '--env-threads must be at least 1, got 0' in capsys.readouterr().err
+    assert not (tmp_path / 'none').exists()
     fresh = tmp_path / 'fresh'
     assert magcla(['train', '--task', 'toy', '--preset', 'smoke', '--run-dir', str(fresh),
                    '--resume', '--no-progress']) == 0

@@ -213,6 +213,10 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.core.train_config import load_train_config
     from magcla_ros.core.trainer import CHECKPOINT_FILE, format_profile, train
 
+    if args.env_threads is not None and args.env_threads < 1:
+        print(f'magcla train: --env-threads must be at least 1, got {args.env_threads}',
+              file=sys.stderr)
+        return 2
     run_dir = pathlib.Path(args.run_dir)
     if run_dir.exists() and not run_dir.is_dir():
         print(f'magcla train: --run-dir {run_dir} is a file, not a folder', file=sys.stderr)
