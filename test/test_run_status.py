@@ -74,3 +74,16 @@ def test_magcla_runs_lists_the_folders_under_runs_or_refuses_with_one_line(
     assert [line.split()[0] for line in lines] == ['run', 'runs/a', 'runs/b']
     assert magcla(['runs', str(tmp_path / 'runs' / 'not-a-run')]) == 2
     assert 'not-a-run: not a training run folder' in capsys.readouterr().err
+
+
+def test_a_damaged_progress_file_is_named(tmp_path: pathlib.Path) -> None:
+    run = run_folder(tmp_path / 'cut', 400, [10.0, 20.0], {})
+    with open(run / 'progress.csv', 'a') as stream:
+        stream.write('bits,of,garbage\n')
+    with pytest.raises(ValueError, match="progress.csv: a row that is not a training epoch's"):
+        read_status(run)
+    # A last row cut short (its wall time '3' of '30.0'): no negative pace from it.
+    (run / 'progress.csv').write_text('epoch,wall_time_s,validation_success\n'
+                                      '1,10.0\n2,20.0\n3,3')
+    status = read_status(run)
+    assert status.epochs_done == 3 and status.seconds_per_epoch == 10.0

@@ -72,17 +72,23 @@ def read_status(run_dir: str | os.PathLike[str], now: float | None = None) -> Ru
         label += f' {workers}w'
     progress = run_dir / 'progress.csv'
     rows = _rows(progress)
-    validations = [(int(row['epoch']), float(row['validation_success'])) for row in rows
-                   if row.get('validation_success')]
-    walls = [float(row['wall_time_s']) for row in rows if row.get('wall_time_s')]
-    durations = [later - earlier for earlier, later in zip(walls, walls[1:])]
+    try:
+        validations = [(int(row['epoch']), float(row['validation_success'])) for row in rows
+                       if row.get('validation_success')]
+        walls = [float(row['wall_time_s']) for row in rows if row.get('wall_time_s')]
+        epochs_done = int(rows[-1]['epoch']) if rows else 0
+    except (KeyError, TypeError, ValueError) as error:
+        raise ValueError(f'{progress}: a row that is not a training epoch\'s ({error})') from None
+    # Positive only: a row cut short by a kill may hold part of its wall time.
+    durations = [later - earlier for earlier, later in zip(walls, walls[1:])
+                 if later > earlier]
     if walls and not durations:
         durations = walls[:1]  # the first epoch's duration is its wall time
     sessions = _rows(run_dir / 'sessions.csv')
     modified = (progress if progress.exists() else run_dir / 'run.json').stat().st_mtime
     return RunStatus(
         run_dir=run_dir, label=label,
-        epochs_done=int(rows[-1]['epoch']) if rows else 0, epochs_total=epochs_total,
+        epochs_done=epochs_done, epochs_total=epochs_total,
         last_validation=validations[-1] if validations else None,
         best_validation=max(validations, key=lambda v: (v[1], -v[0])) if validations else None,
         seconds_per_epoch=(statistics.median(durations[-PACE_EPOCHS:]) if durations
