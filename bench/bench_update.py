@@ -18,6 +18,7 @@ import platform
 import shlex
 import sys
 import time
+from typing import Callable
 
 import numpy as np
 import torch
@@ -52,7 +53,8 @@ def filled_buffer(n_episodes: int, seed: int = 0) -> EpisodeReplayBuffer:
     return buffer
 
 
-def time_per_call(function, seconds: float, warmup: int = 3) -> float:
+def time_per_call(function: Callable[[], object], seconds: float, warmup: int = 3
+                  ) -> float:
     """Return calls per second: 1 / the median time of one call, over at least ``seconds``.
 
     The median, because other work on shared cores makes single calls 10x slower at times.

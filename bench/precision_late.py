@@ -40,7 +40,8 @@ sys.path.insert(0, str(REPO))
 
 from magcla_ros.core import evaluate  # noqa: E402
 from magcla_ros.core.learner import MultiAgentDDPG  # noqa: E402
-from magcla_ros.core.replay import EpisodeReplayBuffer, HindsightSampler  # noqa: E402
+from magcla_ros.core.replay import (  # noqa: E402
+    EpisodeReplayBuffer, HindsightSampler, TransitionBatch)
 from magcla_ros.core.stats import generalizability_p  # noqa: E402
 from magcla_ros.core.trainer import collect_episodes, learner_from_checkpoint  # noqa: E402
 from magcla_ros.core.trainer import read_init_source  # noqa: E402
@@ -89,7 +90,8 @@ def train_both(out: pathlib.Path, start_epoch: int, epochs: int) -> None:
             raise SystemExit(f'a training run failed; see {out}/*.log')
 
 
-def fixed_batches(learner: MultiAgentDDPG, task: str):
+def fixed_batches(learner: MultiAgentDDPG, task: str
+                  ) -> tuple[TransitionBatch, TransitionBatch]:
     """Two hindsight batches from ``EPISODES`` exploring episodes of ``learner`` (fixed seeds).
 
     The second one is the yardstick: how far apart the fp32 gradients of two minibatches are,
@@ -118,7 +120,7 @@ def use_precision(learner: MultiAgentDDPG, precision: str) -> None:
     learner._target_cache = None        # the cast copies of the targets are per dtype
 
 
-def losses_and_grads(learner: MultiAgentDDPG, batch, precision: str
+def losses_and_grads(learner: MultiAgentDDPG, batch: TransitionBatch, precision: str
                      ) -> tuple[float, float, torch.Tensor, torch.Tensor]:
     """Critic loss, mean Q and the per-agent critic / actor gradients in ``precision``."""
     use_precision(learner, precision)
@@ -137,7 +139,7 @@ def per_agent_flat(grads: list[torch.Tensor]) -> torch.Tensor:
     return torch.cat([g.reshape(g.shape[0], -1).float() for g in grads], 1)
 
 
-def td_targets(learner: MultiAgentDDPG, batch, precision: str) -> torch.Tensor:
+def td_targets(learner: MultiAgentDDPG, batch: TransitionBatch, precision: str) -> torch.Tensor:
     """The critics' clipped TD targets ``(G, B)`` on ``batch`` in ``precision``."""
     use_precision(learner, precision)
     target_actor, target_critic = learner._bound_targets()
@@ -161,7 +163,8 @@ def cosine(a: torch.Tensor, b: torch.Tensor) -> float:
     return float(torch.nn.functional.cosine_similarity(a.reshape(1, -1), b.reshape(1, -1)))
 
 
-def measure(learner: MultiAgentDDPG, batch, other_batch) -> dict[str, float]:
+def measure(learner: MultiAgentDDPG, batch: TransitionBatch,
+            other_batch: TransitionBatch) -> dict[str, float]:
     """Every fixed-batch figure of one learner."""
     _, _, critic16, actor16 = losses_and_grads(learner, batch, 'bf16')
     critic_loss, q_mean, critic32, actor32 = losses_and_grads(learner, batch, 'fp32')
