@@ -19,6 +19,7 @@ COMMANDS: dict[str, str] = {
     'compare': 'compare',
     'plot': 'plot',
     'runs': 'runs',
+    'export': 'export',
     'launch': 'launch',
     'fault': 'fault',
     'collect': 'collect',

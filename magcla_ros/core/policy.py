@@ -60,6 +60,41 @@ def agent_file(agent: str) -> str:
 
 # ------------------------------------------------------------------------------------- export
 
+def export_target_problem(directory: str | os.PathLike[str]) -> str | None:
+    """Say why exporting a model to ``directory`` would destroy something else; None if not.
+
+    An export replaces the folder whole, so it may only go where nothing else would be lost:
+    a path that does not exist yet, an empty folder, or a model folder holding nothing but
+    its own files (an earlier export). A typo such as ``--export models`` would otherwise
+    delete every model beside the new one.
+    """
+    directory = pathlib.Path(directory)
+    if not directory.exists():
+        return None
+    if not directory.is_dir():
+        return f'{directory} is a file, not a model folder'
+    entries = sorted(directory.iterdir())
+    if not entries:
+        return None
+    try:
+        manifest = read_manifest(directory)
+        own = {MANIFEST_FILE, manifest.get('normalizer_file', NORMALIZER_FILE),
+               *manifest['actor'].get('files', {}).values()}
+    except (PolicyError, AttributeError):
+        own = set()
+    others = [e.name + ('/' if e.is_dir() else '') for e in entries
+              if e.name not in own or not e.is_file()]
+    if not others:
+        return None
+    shown = ', '.join(others[:3]) + (f' and {len(others) - 3} more' if len(others) > 3 else '')
+    if own:
+        return (f'{directory} holds a model and other things ({shown}); an export replaces '
+                'the folder whole, deleting them: move them out or name another folder')
+    return (f'{directory} is not empty and holds no exported model ({shown}); an export '
+            'replaces the folder whole, deleting what is there: name a new folder, for example '
+            f'{directory / "NAME"}')
+
+
 def export_policy(learner: Any, directory: str | os.PathLike[str],
                   manifest_extra: Mapping[str, Any]) -> pathlib.Path:
     """Write ``learner``'s actors, normalizer and manifest to ``directory``, atomically.
@@ -75,6 +110,9 @@ def export_policy(learner: Any, directory: str | os.PathLike[str],
     from safetensors.torch import save as save_safetensors_bytes
 
     directory = pathlib.Path(directory)
+    problem = export_target_problem(directory)
+    if problem:
+        raise PolicyError(f'cannot export: {problem}')
     layout = learner.layout
     partition = layout.partition
     manifest: dict[str, Any] = {

@@ -35,7 +35,7 @@ from magcla_ros.core.train_config import TrainConfig
 from magcla_ros.core.training.collection import TrainingEpisodes, Validation
 from magcla_ros.core.training.epoch_log import EpochLog, SectionTimer
 from magcla_ros.core.training.recorded import normalize_recorded, RecordedEpisodes
-from magcla_ros.core.training.run_folder import Progress, run_manifest, RunFolder
+from magcla_ros.core.training.run_folder import export_manifest, Progress, run_manifest, RunFolder
 from magcla_ros.core.training.warm_start import (init_checkpoint_path, read_init_source,
                                                  warm_start)
 from magcla_ros.core.training.workers import start_workers
@@ -61,6 +61,12 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
     its checkpoint file) warm-starts a new run from that learner (:mod:`~.warm_start`); on
     resume it may be left out.
     """
+    if export_dir is not None:
+        from magcla_ros.core.policy import export_target_problem
+
+        # Before hours of training, not after them.
+        if problem := export_target_problem(export_dir):
+            raise ConfigError(f'cannot export there: {problem}')
     last_epoch = config.epochs if stop_after_epoch is None else min(config.epochs,
                                                                     stop_after_epoch)
     run = TrainingRun(config, run_dir, preset, env_threads, recorded, collect)
@@ -375,25 +381,10 @@ class TrainingRun:
         """Export the policy with the manifest's ``training`` block."""
         from magcla_ros.core.policy import export_policy
 
-        config, progress, recorded = self.config, self.progress, self.recorded
-        faults = {} if self.episodes.fault_agents is None else {'train_faults': {
-            'rate': config.train_faults, 'agents': list(self.episodes.fault_agents)}}
-        return export_policy(self.learner, export_dir, {
-            'task': config.task, 'replay': config.replay, 'seed': config.seed,
-            'preset': self.preset, 'validation_success': progress.validation_success,
-            'run_dir': str(self.folder.path),
-            'training': {
-                'epochs': progress.epoch, 'cycles_per_epoch': config.cycles_per_epoch,
-                'batches_per_cycle': config.batches_per_cycle,
-                'episodes_per_cycle': self.episodes.n_episodes * self.workers.world_size,
-                'episodes': progress.episodes, 'env_steps': progress.env_steps,
-                'updates': self.learner.n_updates, 'wall_time_s': round(wall_time, 3),
-                'workers': self.workers.world_size,
-                'emulated_workers': config.emulated_workers,
-                'batch_size': config.total_batch_size,
-                'collect': self.collect_online,
-                'recorded': recorded.manifest() if recorded is not None else None,
-                'init': self.manifest['init'],
-                **faults,
-            },
-        })
+        progress = self.progress
+        return export_policy(self.learner, export_dir, export_manifest(
+            self.config, self.manifest, run_dir=str(self.folder.path),
+            validation_success=progress.validation_success, epochs=progress.epoch,
+            episodes=progress.episodes, env_steps=progress.env_steps,
+            updates=self.learner.n_updates, wall_time_s=wall_time,
+            world_size=self.workers.world_size, fault_agents=self.episodes.fault_agents))

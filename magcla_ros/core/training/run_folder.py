@@ -111,6 +111,44 @@ def run_manifest(config: TrainConfig, preset: str | None, workers: Workers,
     }
 
 
+def export_manifest(config: TrainConfig, run: Mapping[str, Any], *, run_dir: str,
+                    validation_success: float | None, epochs: int, episodes: int | None,
+                    env_steps: int | None, updates: int, wall_time_s: float | None,
+                    world_size: int, fault_agents: Sequence[str] | None,
+                    **training: Any) -> dict[str, Any]:
+    """Return the fields an exported policy's manifest adds about the run that trained it.
+
+    One function for both exports, the trainer's at the end of a run and
+    :func:`~.warm_start.export_checkpoint_policy`'s from any checkpoint, so that a model
+    exported mid-run says everything a finished one says. ``run`` is the run's run.json
+    (preset, collect, recorded, init); ``training`` adds entries to the ``training`` block.
+    """
+    faults = {} if fault_agents is None else {'train_faults': {
+        'rate': config.train_faults, 'agents': list(fault_agents)}}
+    return {
+        'task': config.task, 'replay': config.replay, 'seed': config.seed,
+        'preset': run.get('preset'), 'validation_success': validation_success,
+        'run_dir': run_dir,
+        'training': {
+            'epochs': epochs, 'cycles_per_epoch': config.cycles_per_epoch,
+            'batches_per_cycle': config.batches_per_cycle,
+            'episodes_per_cycle': (config.total_episodes_per_cycle * world_size
+                                   if run.get('collect', True) else 0),
+            'episodes': episodes, 'env_steps': env_steps,
+            'updates': updates,
+            'wall_time_s': None if wall_time_s is None else round(wall_time_s, 3),
+            'workers': world_size,
+            'emulated_workers': config.emulated_workers,
+            'batch_size': config.total_batch_size,
+            'collect': run.get('collect', True),
+            'recorded': run.get('recorded'),
+            'init': run.get('init'),
+            **faults,
+            **training,
+        },
+    }
+
+
 class RunFolder:
     """One worker's view of a run folder: every path in it, and every read and write."""
 

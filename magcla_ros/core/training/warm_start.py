@@ -31,7 +31,8 @@ from magcla_ros.core.config import from_mapping
 from magcla_ros.core.layout import ObservationLayout
 from magcla_ros.core.learner import MultiAgentDDPG
 from magcla_ros.core.train_config import TrainConfig
-from magcla_ros.core.training.run_folder import CHECKPOINT_FILE, CHECKPOINT_FORMAT, RUN_FILE
+from magcla_ros.core.training.run_folder import (CHECKPOINT_FILE, CHECKPOINT_FORMAT,
+                                                 export_manifest, RUN_FILE)
 
 # Config fields a warm-started run must share with its source: what the networks' weights and
 # the normalizers' sums mean (task, actor inputs, widths, how observations are normalized).
@@ -198,27 +199,28 @@ def learner_from_checkpoint(path: str | os.PathLike[str] | InitSource,
 
 def export_checkpoint_policy(path: str | os.PathLike[str] | InitSource,
                              export_dir: str | os.PathLike[str]) -> pathlib.Path:
-    """Export the policy of a run's checkpoint as the trainer would have exported it there."""
+    """Export the policy of a run's checkpoint as the trainer would have exported it there.
+
+    The manifest is the trainer's (:func:`~.run_folder.export_manifest`), with the
+    checkpoint's epoch and counters, plus ``training.exported_from_checkpoint``: the file's
+    path, size, SHA-256 and epoch. The run folder is only read, so a run that is training can
+    be exported between two of its checkpoints.
+    """
+    from magcla_ros.core.faults import fault_candidates
     from magcla_ros.core.policy import export_policy
 
     init = path if isinstance(path, InitSource) else read_init_source(path)
     learner = learner_from_checkpoint(init)
     config = learner.config
     meta = init.metadata
-    return export_policy(learner, export_dir, {
-        'task': config.task, 'replay': config.replay, 'seed': config.seed,
-        'preset': init.run.get('preset'),
-        'validation_success': meta.get('validation_success'),
-        'run_dir': str(init.checkpoint.parent),
-        'training': {
-            'epochs': init.epoch, 'cycles_per_epoch': config.cycles_per_epoch,
-            'batches_per_cycle': config.batches_per_cycle,
-            'episodes': meta.get('episodes'), 'env_steps': meta.get('env_steps'),
-            'updates': init.updates, 'wall_time_s': meta.get('wall_time_s'),
-            'collect': init.run.get('collect', True),
-            'recorded': init.run.get('recorded'),
-            'init': init.run.get('init'),
-            'exported_from_checkpoint': {k: v for k, v in init.manifest().items()
-                                         if k in ('path', 'bytes', 'sha256', 'epoch')},
-        },
-    })
+    fault_agents = (fault_candidates(config.train_fault_agents, learner.layout.partition)
+                    if config.train_faults > 0 else None)
+    return export_policy(learner, export_dir, export_manifest(
+        config, init.run, run_dir=str(init.checkpoint.parent),
+        validation_success=meta.get('validation_success'), epochs=init.epoch,
+        episodes=meta.get('episodes'), env_steps=meta.get('env_steps'), updates=init.updates,
+        wall_time_s=meta.get('wall_time_s'),
+        world_size=int(meta.get('world_size', init.run.get('world_size', 1))),
+        fault_agents=fault_agents,
+        exported_from_checkpoint={k: v for k, v in init.manifest().items()
+                                  if k in ('path', 'bytes', 'sha256', 'epoch')}))
