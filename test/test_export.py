@@ -79,7 +79,8 @@ def test_magcla_export_writes_what_the_trainer_exports_at_the_same_epoch(
     capsys.readouterr()
     assert magcla(['export', str(tmp_path / 'run'), str(tmp_path / 'by-export')]) == 0
     out = capsys.readouterr().out
-    assert f'at epoch 2 of 2 ({result.updates} updates; latest validation success' in out
+    assert (f'at epoch 2 of 2 ({result.updates} updates; latest validation success '
+            f'{result.validation_success:.2f}') in out
     assert f'magcla eval {tmp_path / "by-export"} --trials 100' in out
 
     by_trainer = files_of(tmp_path / 'by-trainer')

@@ -53,8 +53,9 @@ def run(args: argparse.Namespace) -> int:
     validation = source.metadata.get('validation_success')
     print(f'{model}: the policy of {source.checkpoint} at epoch {source.epoch}'
           + (f' of {epochs}' if epochs else '')
-          + f' ({source.updates} updates; latest validation success '
-          + ('-' if validation is None else f'{validation:.2f}')
+          + f' ({source.updates} updates; '
+          + ('no validation yet' if validation is None
+             else f'latest validation success {validation:.2f}')
           + f'; checkpoint sha256 {source.sha256[:12]})')
     print(f'evaluate it: magcla eval {model} --trials 100 --malfunction all')
     return 0
