@@ -28,3 +28,68 @@ def test_unknown_run_is_refused_with_the_known_names(load_tool) -> None:
     tool = load_tool('reproduce')
     with pytest.raises(SystemExit, match=r"unknown run\(s\) \['egg-magcla-shr'\].*egg-ddpg-her"):
         tool.selected_runs(['egg-magcla-shr'], [0])
+
+
+HEADER = b'epoch,episodes,wall_time_s,validation_success\n'
+
+
+def write_run(folder: pathlib.Path, rows: list[bytes], tail: bytes = b'') -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / 'progress.csv').write_bytes(HEADER + b''.join(rows) + tail)
+    (folder / 'run.json').write_text('{"task": "block"}\n')
+
+
+def test_the_mirror_copies_whole_rows_and_only_what_changed(load_tool,
+                                                            tmp_path: pathlib.Path) -> None:
+    tool = load_tool('reproduce')
+    run_dir, partial = tmp_path / 'runs' / 'r-s0', tmp_path / 'results' / 'r-s0-partial'
+    write_run(run_dir, [b'1,200,116.912,\n'], tail=b'2,400,23')  # row 2 half appended
+    assert tool.mirror_logs(run_dir, partial) == ['progress.csv', 'run.json']
+    assert (partial / 'progress.csv').read_bytes() == HEADER + b'1,200,116.912,\n'
+    assert tool.mirror_logs(run_dir, partial) == []  # nothing changed: nothing written
+    write_run(run_dir, [b'1,200,116.912,\n', b'2,400,233.1,0.04\n'])
+    (run_dir / 'sessions.csv').write_bytes(b'started_utc\n2026-12-22 08:43:04\n')
+    assert tool.mirror_logs(run_dir, partial) == ['progress.csv', 'sessions.csv']
+    assert (partial / 'progress.csv').read_bytes().endswith(b'2,400,233.1,0.04\n')
+    assert sorted(p.name for p in partial.iterdir()) == ['progress.csv', 'run.json',
+                                                         'sessions.csv']  # no temporaries
+
+
+def test_a_partial_folder_of_a_lost_attempt_is_kept_under_its_last_epoch(
+        load_tool, tmp_path: pathlib.Path) -> None:
+    tool = load_tool('reproduce')
+    run_dir, partial = tmp_path / 'runs' / 'r-s0', tmp_path / 'results' / 'r-s0-partial'
+    write_run(partial, [b'1,200,101.204,\n', b'2,400,207.5,\n', b'81,16200,9444.03,\n'])
+    # This attempt's own mirror, one epoch behind its run folder: not set aside.
+    write_run(run_dir, [b'1,200,101.204,\n', b'2,400,207.5,\n', b'81,16200,9444.03,\n',
+                        b'82,16400,9560.1,\n'])
+    assert tool.set_aside_lost_partial(run_dir, partial) is None and partial.is_dir()
+
+    # A new machine: the run folder starts over; the old mirror is renamed, not overwritten.
+    write_run(run_dir, [b'1,200,116.912,\n'])
+    moved = tool.set_aside_lost_partial(run_dir, partial)
+    assert moved == tmp_path / 'results' / 'r-s0-lost-e81' and not partial.exists()
+    assert (moved / 'progress.csv').read_bytes().endswith(b'81,16200,9444.03,\n')
+    with tool.LogMirror(run_dir, partial, every_s=3600):
+        pass  # the copy on leaving is the last epoch's
+    assert (partial / 'progress.csv').read_bytes() == HEADER + b'1,200,116.912,\n'
+    # And again, on yet another machine: a second lost attempt at the same epoch.
+    write_run(partial, [b'1,200,99.0,\n', b'81,16200,9000.0,\n'])
+    assert tool.set_aside_lost_partial(run_dir, partial).name == 'r-s0-lost-e81-2'
+    assert tool.set_aside_lost_partial(run_dir, partial) is None  # nothing left to set aside
+
+
+def test_the_mirror_follows_a_run_while_it_trains(load_tool, tmp_path: pathlib.Path) -> None:
+    import time
+
+    tool = load_tool('reproduce')
+    run_dir, partial = tmp_path / 'runs' / 'r-s0', tmp_path / 'results' / 'r-s0-partial'
+    write_run(run_dir, [b'1,200,116.912,\n'])
+    with tool.LogMirror(run_dir, partial, every_s=0.05):
+        write_run(run_dir, [b'1,200,116.912,\n', b'2,400,233.1,0.04\n'])
+        mirrored = partial / 'progress.csv'
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not (
+                mirrored.exists() and mirrored.read_bytes().endswith(b'2,400,233.1,0.04\n')):
+            time.sleep(0.05)
+        assert mirrored.read_bytes().endswith(b'2,400,233.1,0.04\n')  # within the block

@@ -14,9 +14,14 @@ this calls
 
 skipping a run whose export already holds the preset's epochs and an evaluation. The log of
 each run (``progress.csv``, run.json, sessions.csv, TensorBoard events) is copied to
-``results/T-A-R-sS/``.
+``results/T-A-R-sS/``. While a run trains, its text logs (progress.csv, run.json, sessions.csv,
+faults.csv; whole rows only) are mirrored every minute into ``results/T-A-R-sS-partial/``, in
+the working tree: a session cut off before it could copy them by hand keeps them there
+(removed when the run ends and its results are written).
 Killed at any point, it picks up where it stopped the next time (``--resume``); a run folder
-only lives on the machine that wrote it, because replay buffers are not committed.
+only lives on the machine that wrote it, because replay buffers are not committed. A partial
+folder left by an attempt whose run folder is gone (a new machine) is not overwritten: it is
+renamed ``results/T-A-R-sS-lost-eN/`` (N: its last epoch) before the new attempt mirrors.
 
 ``--parallel N`` keeps N runs going side by side, each on one torch thread and one env thread
 (``--threads 1 --env-threads 1``), starting the next run of the list when one ends. On the
@@ -34,6 +39,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import pathlib
 import queue
 import shutil
@@ -50,6 +56,9 @@ TASKS = ('block', 'egg')
 EXTRA_RUNS = (('block', 'magcla', 'sher', 'agent', None),
               ('block', 'magcla', 'sher', None, 'paper-4w'))
 PRINT_LOCK = threading.Lock()
+MIRRORED = ('progress.csv', 'run.json', 'sessions.csv', 'faults.csv')
+"""A run folder's text logs, mirrored into results/<run>-partial/ while it trains."""
+MIRROR_EVERY_S = 60.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +94,105 @@ class Run:
     def results(self) -> pathlib.Path:
         """Results folder: ``results/task-algo-replay-sS``."""
         return REPO / 'results' / self.run_id
+
+    @property
+    def partial(self) -> pathlib.Path:
+        """Where the logs of the run in progress are mirrored: ``results/<run>-partial``."""
+        return REPO / 'results' / f'{self.run_id}-partial'
+
+
+def _complete_rows(data: bytes) -> bytes:
+    """``data`` up to its last newline: a row being appended waits for the next copy."""
+    return data[:data.rfind(b'\n') + 1]
+
+
+def _first_row(path: pathlib.Path) -> bytes | None:
+    """The first data row of a CSV file (its header left out), None if it has none."""
+    try:
+        lines = path.read_bytes().split(b'\n')
+    except FileNotFoundError:
+        return None
+    return lines[1] if len(lines) > 2 else None
+
+
+def mirror_logs(run_dir: pathlib.Path, partial: pathlib.Path) -> list[str]:
+    """Copy the run's text logs that changed into ``partial``, atomically; return their names.
+
+    CSV files are copied up to their last complete row. Each file lands under a temporary name
+    and is renamed into place, so a reader (or a commit) never sees half a file.
+    """
+    copied = []
+    for name in MIRRORED:
+        try:
+            data = (run_dir / name).read_bytes()
+        except FileNotFoundError:
+            continue
+        if name.endswith('.csv'):
+            data = _complete_rows(data)
+        target = partial / name
+        if target.exists() and target.read_bytes() == data:
+            continue
+        partial.mkdir(parents=True, exist_ok=True)
+        temporary = partial / f'.{name}.tmp'
+        temporary.write_bytes(data)
+        os.replace(temporary, target)
+        copied.append(name)
+    return copied
+
+
+def set_aside_lost_partial(run_dir: pathlib.Path, partial: pathlib.Path) -> pathlib.Path | None:
+    """Rename a partial folder that belongs to another attempt of the run; return where to.
+
+    The mirror of this attempt has the same first progress row (epoch 1, with its wall time
+    to the millisecond) as the run folder; an attempt whose run folder was lost (a new
+    machine) does not. Its folder becomes ``<run>-lost-e<last epoch>`` (``-2``, ... if taken).
+    """
+    mine = _first_row(partial / 'progress.csv')
+    if mine is None or mine == _first_row(run_dir / 'progress.csv'):
+        return None
+    rows = _complete_rows((partial / 'progress.csv').read_bytes()).split(b'\n')
+    last_epoch = rows[-2].split(b',')[0].decode()
+    base = partial.with_name(partial.name.removesuffix('-partial') + f'-lost-e{last_epoch}')
+    target, n = base, 1
+    while target.exists():
+        n += 1
+        target = base.with_name(f'{base.name}-{n}')
+    partial.rename(target)
+    return target
+
+
+class LogMirror:
+    """While the block runs, mirror ``run_dir``'s logs into ``partial`` every ``every_s``."""
+
+    def __init__(self, run_dir: pathlib.Path, partial: pathlib.Path,
+                 every_s: float = MIRROR_EVERY_S) -> None:
+        self.run_dir, self.partial, self.every_s = run_dir, partial, every_s
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._loop, daemon=True)
+
+    def _copy(self) -> None:
+        try:
+            mirror_logs(self.run_dir, self.partial)
+        except OSError as error:  # a full disk must not stop the training it reports on
+            say(f'reproduce: could not mirror {self.run_dir} to {self.partial}: {error}')
+
+    def _loop(self) -> None:
+        while not self.stop.wait(self.every_s):
+            self._copy()
+
+    def __enter__(self) -> LogMirror:
+        moved = set_aside_lost_partial(self.run_dir, self.partial)
+        if moved is not None:
+            where = moved.relative_to(REPO) if moved.is_relative_to(REPO) else moved
+            say(f'reproduce: {self.partial.name} held an earlier attempt whose run folder is '
+                f'gone; kept as {where}')
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.thread.join()
+        self._copy()  # the last epoch, also when training failed or was interrupted
 
 
 def say(*words: object) -> None:
@@ -134,16 +242,18 @@ def do_run(run: Run, preset: str, epochs: int, epochs_override: bool, parallel: 
         # Side by side, each run gets one core: two OpenMP threads per run on two shared cores
         # stall at barriers (train_config.TrainConfig.threads).
         extra += ['--threads', '1', '--env-threads', '1']
-    magcla(['train', '--task', run.task, '--algo', run.algo, '--replay', run.replay,
-            '--seed', str(run.seed), '--preset', preset, '--run-dir', f'runs/{run.run_id}',
-            '--resume', '--export', str(run.model.relative_to(REPO)), '--no-progress',
-            *extra], log)
-    run.results.mkdir(parents=True, exist_ok=True)
     run_dir = REPO / 'runs' / run.run_id
-    for item in ('progress.csv', 'run.json', 'sessions.csv'):
-        if (run_dir / item).exists():  # sessions.csv: since 2026-12-22
+    with LogMirror(run_dir, run.partial):
+        magcla(['train', '--task', run.task, '--algo', run.algo, '--replay', run.replay,
+                '--seed', str(run.seed), '--preset', preset, '--run-dir', f'runs/{run.run_id}',
+                '--resume', '--export', str(run.model.relative_to(REPO)), '--no-progress',
+                *extra], log)
+    run.results.mkdir(parents=True, exist_ok=True)
+    for item in MIRRORED:
+        if (run_dir / item).exists():  # sessions.csv: since 2026-12-22; faults.csv: if any
             shutil.copy(run_dir / item, run.results / item)
     shutil.copytree(run_dir / 'tb', run.results / 'tb', dirs_exist_ok=True)
+    shutil.rmtree(run.partial, ignore_errors=True)  # the whole log is in results/ now
     magcla(['eval', str(run.model.relative_to(REPO)), '--trials', '100',
             '--malfunction', 'all', '--workers', '1' if parallel > 1 else '2', '--no-progress',
             '--json', str(run.results / 'eval.json'),
@@ -202,7 +312,8 @@ def main() -> int:
                                parallel, log)
             except subprocess.CalledProcessError as error:
                 failed.append(run.run_id)
-                say(f'{run.run_id}: failed ({error}); see runs/{run.run_id}.log')
+                where = f'runs/{run.run_id}.log' if parallel > 1 else 'its output above'
+                say(f'{run.run_id}: failed ({error}); see {where}')
                 continue
             hours = (time.monotonic() - start) / 3600
             say(f'{time.strftime("%H:%M:%S")} {run.run_id}: done in {hours:.2f} h')
