@@ -259,3 +259,30 @@ def test_loop_of_no_round_is_refused_before_its_work_dir_is_written(
     assert magcla(['loop', '--rounds', '0', '--work-dir', str(work)]) == 2
     assert '--rounds must be at least 1, got 0' in capsys.readouterr().err
     assert not work.exists()  # was: a loop.json of a loop that did nothing, exit 0
+
+
+def test_a_terminated_train_says_which_checkpoint_it_keeps(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """SIGTERM (kill, a scheduler's preemption) goes the Ctrl-C way, exit code 143."""
+    import signal
+    import time
+
+    from magcla_ros.core import trainer
+
+    real_train = trainer.train
+
+    def terminated_after_epoch_2(config, run_dir, **options):
+        real_train(config, run_dir, **{**options, 'stop_after_epoch': 2})
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(10)  # the handler raises in here
+        raise AssertionError('SIGTERM was not handled')
+
+    before = signal.getsignal(signal.SIGTERM)
+    run_dir = tmp_path / 'run'
+    monkeypatch.setattr(trainer, 'train', terminated_after_epoch_2)
+    assert magcla(['train', '--task', 'toy', '--preset', 'smoke', '--epochs', '3',
+                   '--run-dir', str(run_dir), '--no-progress', '--threads', '1']) == 143
+    assert (f'terminated (SIGTERM); {run_dir} keeps its checkpoint of epoch 2'
+            in capsys.readouterr().err)
+    assert signal.getsignal(signal.SIGTERM) == before  # the handler goes with the training

@@ -21,11 +21,14 @@ malfunction tests do; faulted bags (``/fault`` recorded) train the same way.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import pathlib
+import signal
 import sys
-from typing import Any
+import threading
+from typing import Any, Iterator
 
 # Command-line flag -> TrainConfig field, for the common overrides.
 OVERRIDE_FLAGS: dict[str, str] = {
@@ -114,6 +117,32 @@ def checkpoint_epoch(run_dir: pathlib.Path) -> int | None:
         return int(load_metadata(run_dir / CHECKPOINT_FILE)['epoch'])
     except (OSError, CheckpointError, KeyError, TypeError, ValueError):
         return None
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill``, a batch scheduler's preemption): handled as Ctrl-C is."""
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Turn SIGTERM into :class:`Terminated` while training, in the main thread only.
+
+    Without it SIGTERM kills the process at once: nothing that was flushed is lost either way
+    (checkpoints are renamed into place), but the user learns nothing; handled, it goes
+    through the Ctrl-C path, which says which checkpoint the run keeps.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def interrupted_state(run_dir: pathlib.Path) -> str:
@@ -241,16 +270,19 @@ def run(args: argparse.Namespace) -> int:
             # Resuming from run.json's bag list: continue the run the way it was started.
             saved = json.loads((pathlib.Path(args.run_dir) / 'run.json').read_text())
             collect = bool(saved.get('collect', collect)) if args.online is None else collect
-        result = train(config, args.run_dir, resume=args.resume, export_dir=args.export,
-                       preset=args.preset, progress_bar=not args.no_progress,
-                       env_threads=args.env_threads, recorded=recorded, collect=collect,
-                       init_from=args.init_from)
+        with sigterm_as_interrupt():
+            result = train(config, args.run_dir, resume=args.resume, export_dir=args.export,
+                           preset=args.preset, progress_bar=not args.no_progress,
+                           env_threads=args.env_threads, recorded=recorded, collect=collect,
+                           init_from=args.init_from)
     except (ConfigError, CheckpointError) as error:
         print(f'magcla train: {error}', file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f'magcla train: interrupted; {interrupted_state(run_dir)}', file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as interrupt:
+        terminated = isinstance(interrupt, Terminated)
+        print(f'magcla train: {"terminated (SIGTERM)" if terminated else "interrupted"}; '
+              f'{interrupted_state(run_dir)}', file=sys.stderr)
+        return 128 + signal.SIGTERM if terminated else 130
     validation = ('-' if result.validation_success is None
                   else f'{result.validation_success:.3f}')
     # Rates describe what this process did; a resume with nothing left to train measured none.
