@@ -77,8 +77,33 @@ class Graph:
         deadline = time.monotonic() + timeout
         while not condition():
             self.launcher.poll()
-            assert time.monotonic() < deadline, f'timed out waiting for {what}:\n{self.text()}'
+            assert time.monotonic() < deadline, \
+                f'timed out waiting for {what}:\n{self.text()}\n{self.processes()}'
             time.sleep(0.1)
+
+    def processes(self) -> str:
+        """Each child's state, policy, CPU seconds and kernel wait channel: why a wait timed out.
+
+        (A realtime graph under SCHED_FIFO once sat 240 s without its simulator printing a
+        line, 2026-12-22; this tells the next such time whether it ran or slept, and on what.)
+        """
+        lines = []
+        for name, child in self.launcher.children.items():
+            pid = child.process.pid
+            try:
+                fields = pathlib.Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+                wchan = pathlib.Path(f'/proc/{pid}/wchan').read_text()
+                tasks = len(list(pathlib.Path(f'/proc/{pid}/task').iterdir()))
+                policy = {os.SCHED_OTHER: 'other', os.SCHED_FIFO: 'fifo'}.get(
+                    os.sched_getscheduler(pid), '?')
+            except (OSError, IndexError):
+                lines.append(f'  {name} (pid {pid}): gone, exit code {child.process.poll()}')
+                continue
+            cpu = (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+            lines.append(f'  {name} (pid {pid}): state {fields[0]}, {policy}, {cpu:.1f} s CPU, '
+                         f'{tasks} threads, '
+                         + ('on a CPU' if wchan in ('', '0') else f'waiting in {wchan}'))
+        return 'processes:\n' + '\n'.join(lines)
 
     def pid(self, name: str) -> int:
         return self.launcher.children[name].process.pid
