@@ -71,12 +71,13 @@ def test_export_policy_itself_refuses_a_folder_that_filled_up_meanwhile(
     assert files_of(target) == {'results.csv': b'1,2,3\n'}
 
 
-@pytest.mark.parametrize('faults', [{}, {'train_faults': 0.5, 'train_fault_agents': 'all'}],
-                         ids=['healthy', 'fault-aware'])
+@pytest.mark.parametrize('variant', [{}, {'train_faults': 0.5, 'train_fault_agents': 'all'},
+                                    {'algo': 'ddpg'}],
+                         ids=['healthy', 'fault-aware', 'ddpg'])
 def test_magcla_export_writes_what_the_trainer_exports_at_the_same_epoch(
-        faults: dict[str, object], tmp_path: pathlib.Path,
+        variant: dict[str, object], tmp_path: pathlib.Path,
         capsys: pytest.CaptureFixture[str]) -> None:
-    config = toy_config(epochs=2, **faults)
+    config = toy_config(epochs=2, **variant)
     result = train(config, tmp_path / 'run', export_dir=tmp_path / 'by-trainer',
                    progress_bar=False, env_threads=1)
     capsys.readouterr()
@@ -101,7 +102,7 @@ def test_magcla_export_writes_what_the_trainer_exports_at_the_same_epoch(
     for manifest in (trainer_manifest, export_manifest):
         assert manifest['training'].pop('wall_time_s') > 0
     assert export_manifest == trainer_manifest
-    assert ('train_faults' in export_manifest['training']) == bool(faults)
+    assert ('train_faults' in export_manifest['training']) == ('train_faults' in variant)
 
 
 def test_magcla_export_of_a_run_that_trains_on_gives_its_checkpoint_of_then(
