@@ -71,9 +71,11 @@ def test_export_policy_itself_refuses_a_folder_that_filled_up_meanwhile(
     assert files_of(target) == {'results.csv': b'1,2,3\n'}
 
 
-@pytest.mark.parametrize('variant', [{}, {'train_faults': 0.5, 'train_fault_agents': 'all'},
-                                    {'algo': 'ddpg'}],
-                         ids=['healthy', 'fault-aware', 'ddpg'])
+VARIANTS = {'healthy': {}, 'fault-aware': {'train_faults': 0.5, 'train_fault_agents': 'all'},
+            'ddpg': {'algo': 'ddpg'}}
+
+
+@pytest.mark.parametrize('variant', VARIANTS.values(), ids=VARIANTS.keys())
 def test_magcla_export_writes_what_the_trainer_exports_at_the_same_epoch(
         variant: dict[str, object], tmp_path: pathlib.Path,
         capsys: pytest.CaptureFixture[str]) -> None:
