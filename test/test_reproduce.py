@@ -93,3 +93,36 @@ def test_the_mirror_follows_a_run_while_it_trains(load_tool, tmp_path: pathlib.P
                 mirrored.exists() and mirrored.read_bytes().endswith(b'2,400,233.1,0.04\n')):
             time.sleep(0.05)
         assert mirrored.read_bytes().endswith(b'2,400,233.1,0.04\n')  # within the block
+
+
+@pytest.mark.parametrize('returncode, stopped', [
+    (143, True), (130, True), (-15, True), (-2, True),  # magcla train's stop; a bare signal
+    (1, False), (2, False), (-9, False), (137, False)])  # an error; SIGKILL (OOM killer)
+def test_a_signal_stop_is_told_apart_from_a_failure(load_tool, returncode: int,
+                                                    stopped: bool) -> None:
+    assert load_tool('reproduce').stopped_by_signal(returncode) is stopped
+
+
+@pytest.mark.parametrize('returncode, exit_code, runs_started', [(143, 143, 1), (1, 1, 2)])
+def test_a_stopped_run_stops_the_campaign_and_a_failed_one_does_not(
+        load_tool, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+        returncode: int, exit_code: int, runs_started: int) -> None:
+    tool = load_tool('reproduce')
+    started = []
+
+    def do_run(run, *args) -> None:
+        started.append(run.run_id)
+        raise tool.subprocess.CalledProcessError(returncode, ['magcla', 'train'])
+
+    monkeypatch.setattr(tool, 'do_run', do_run)
+    # Seeds no model in models/ was exported for, so both runs are still to do.
+    monkeypatch.setattr(tool.sys, 'argv', ['reproduce.py', '--only', 'egg-ddpg-her',
+                                           '--seeds', '97', '98'])
+    assert tool.main() == exit_code
+    assert started == ['egg-ddpg-her-s97', 'egg-ddpg-her-s98'][:runs_started]
+    out = capsys.readouterr().out
+    if exit_code == 143:
+        assert 'egg-ddpg-her-s97: stopped at its last checkpoint' in out
+        assert 'failed' not in out
+    else:
+        assert 'reproduce: failed: egg-ddpg-her-s97, egg-ddpg-her-s98' in out

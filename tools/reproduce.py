@@ -18,6 +18,8 @@ each run (``progress.csv``, run.json, sessions.csv, TensorBoard events) is copie
 faults.csv; whole rows only) are mirrored every minute into ``results/T-A-R-sS-partial/``, in
 the working tree: a session cut off before it could copy them by hand keeps them there
 (removed when the run ends and its results are written).
+A training run stopped by SIGTERM or Ctrl-C (``pkill -TERM -f 'magcla train'``) keeps its last
+checkpoint; reproduce.py then says so, starts no further run and exits with 143.
 Killed at any point, it picks up where it stopped the next time (``--resume``); a run folder
 only lives on the machine that wrote it, because replay buffers are not committed. A partial
 folder left by an attempt whose run folder is gone (a new machine) is not overwritten: it is
@@ -43,6 +45,7 @@ import os
 import pathlib
 import queue
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -195,6 +198,17 @@ class LogMirror:
         self._copy()  # the last epoch, also when training failed or was interrupted
 
 
+def stopped_by_signal(returncode: int) -> bool:
+    """Whether a training process ended because it was told to stop, not because it failed.
+
+    ``magcla train`` turns SIGINT and SIGTERM into a normal stop at its last checkpoint and exits
+    with 128 + the signal's number; a process without that handler dies with the signal itself
+    (a negative return code from subprocess).
+    """
+    stops = (signal.SIGINT, signal.SIGTERM)
+    return returncode in {-stop for stop in stops} | {128 + stop for stop in stops}
+
+
 def say(*words: object) -> None:
     """Print one whole line (the run slots print from their own threads)."""
     with PRINT_LOCK:
@@ -293,8 +307,10 @@ def main() -> int:
     # is 2): pinned to one thread it would take about 1.6x as long.
     parallel = min(args.parallel, max(1, todo.qsize()))
 
+    stopping = threading.Event()
+
     def slot() -> None:
-        while True:
+        while not stopping.is_set():
             try:
                 run = todo.get_nowait()
             except queue.Empty:
@@ -311,6 +327,12 @@ def main() -> int:
                         do_run(run, preset_of(run), epochs_of(run), args.epochs is not None,
                                parallel, log)
             except subprocess.CalledProcessError as error:
+                if stopped_by_signal(error.returncode):
+                    # A stop is for the whole campaign: the other slots start nothing new.
+                    stopping.set()
+                    say(f'{time.strftime("%H:%M:%S")} {run.run_id}: stopped at its last '
+                        'checkpoint; the same command resumes it')
+                    return
                 failed.append(run.run_id)
                 where = f'runs/{run.run_id}.log' if parallel > 1 else 'its output above'
                 say(f'{run.run_id}: failed ({error}); see {where}')
@@ -325,7 +347,8 @@ def main() -> int:
         thread.join()
     if failed:
         say(f'reproduce: failed: {", ".join(failed)}')
-    return 1 if failed else 0
+        return 1
+    return 128 + signal.SIGTERM if stopping.is_set() else 0
 
 
 if __name__ == '__main__':
