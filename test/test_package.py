@@ -18,10 +18,13 @@ def test_colcon_build_installs_node_executables_and_ament_index(tmp_path: pathli
     colcon = pathlib.Path(sys.executable).with_name('colcon')
     if not colcon.exists():
         colcon = pathlib.Path(shutil.which('colcon') or 'colcon')
-    # Build from a copy so the test never writes build/ or install/ into the checkout.
+    # Build from a copy so the test never writes build/ or install/ into the checkout. Not
+    # results/: the package installs nothing from it, and a campaign running beside the test
+    # renames files in results/<run>-partial/ every minute, which a copy can trip over.
     source = tmp_path / 'src' / 'magcla_ros'
     shutil.copytree(REPO, source, ignore=shutil.ignore_patterns(
-        '.venv', '.git', 'build', 'install', 'log', 'bags', 'runs', '__pycache__', '*.egg-info'))
+        '.venv', '.git', 'build', 'install', 'log', 'bags', 'runs', 'results', '__pycache__',
+        '*.egg-info'))
     result = subprocess.run(
         [str(colcon), 'build', '--base-paths', str(tmp_path / 'src'),
          '--build-base', str(tmp_path / 'build'), '--install-base', str(tmp_path / 'install')],

@@ -53,13 +53,16 @@ import time
 from typing import IO
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+from magcla_ros.core.run_files import (  # noqa: E402 (after the path it is found on)
+    FAULTS_FILE, PROGRESS_FILE, RUN_FILE, SESSIONS_FILE)
 CONFIGS = (('magcla', 'sher'), ('ddpg', 'her'), ('magcla', 'her'), ('maddpg', 'sher'))
 TASKS = ('block', 'egg')
 # (task, algo, replay, random_scope, preset): runs beyond the paper's eight, after them.
 EXTRA_RUNS = (('block', 'magcla', 'sher', 'agent', None),
               ('block', 'magcla', 'sher', None, 'paper-4w'))
 PRINT_LOCK = threading.Lock()
-MIRRORED = ('progress.csv', 'run.json', 'sessions.csv', 'faults.csv')
+MIRRORED = (PROGRESS_FILE, RUN_FILE, SESSIONS_FILE, FAULTS_FILE)
 """A run folder's text logs, mirrored into results/<run>-partial/ while it trains."""
 MIRROR_EVERY_S = 60.0
 
@@ -150,10 +153,10 @@ def set_aside_lost_partial(run_dir: pathlib.Path, partial: pathlib.Path) -> path
     to the millisecond) as the run folder; an attempt whose run folder was lost (a new
     machine) does not. Its folder becomes ``<run>-lost-e<last epoch>`` (``-2``, ... if taken).
     """
-    mine = _first_row(partial / 'progress.csv')
-    if mine is None or mine == _first_row(run_dir / 'progress.csv'):
+    mine = _first_row(partial / PROGRESS_FILE)
+    if mine is None or mine == _first_row(run_dir / PROGRESS_FILE):
         return None
-    rows = _complete_rows((partial / 'progress.csv').read_bytes()).split(b'\n')
+    rows = _complete_rows((partial / PROGRESS_FILE).read_bytes()).split(b'\n')
     last_epoch = rows[-2].split(b',')[0].decode()
     base = partial.with_name(partial.name.removesuffix('-partial') + f'-lost-e{last_epoch}')
     target, n = base, 1
@@ -287,7 +290,6 @@ def main() -> int:
     args = parser.parse_args()
     if args.parallel < 1:
         parser.error('--parallel must be at least 1')
-    sys.path.insert(0, str(REPO))
     from magcla_ros.core.train_config import load_train_config
 
     def preset_of(run: Run) -> str:

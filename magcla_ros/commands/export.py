@@ -28,6 +28,7 @@ def run(args: argparse.Namespace) -> int:
     """Export, then say what was exported and how to evaluate it."""
     from magcla_ros.core.checkpoint import CheckpointError
     from magcla_ros.core.policy import export_target_problem, PolicyError
+    from magcla_ros.core.run_files import RUN_FILE
     from magcla_ros.core.trainer import (export_checkpoint_policy, init_checkpoint_path,
                                          read_init_source)
 
@@ -35,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     if not checkpoint.is_file():
         print(f'magcla export: {args.run_dir}: '
               + ('no checkpoint yet (a run writes its first at the end of epoch 1)'
-                 if (checkpoint.parent / 'run.json').is_file()
+                 if (checkpoint.parent / RUN_FILE).is_file()
                  else 'not a run folder (no run.json, no checkpoint.safetensors)'),
               file=sys.stderr)
         return 2

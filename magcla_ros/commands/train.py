@@ -30,6 +30,8 @@ import sys
 import threading
 from typing import Any, Iterator
 
+from magcla_ros.core.run_files import RUN_FILE
+
 # Command-line flag -> TrainConfig field, for the common overrides.
 OVERRIDE_FLAGS: dict[str, str] = {
     'task': 'task', 'algo': 'algo', 'replay': 'replay', 'seed': 'seed',
@@ -175,7 +177,7 @@ def resume_overrides(args: argparse.Namespace) -> dict[str, Any]:
     from magcla_ros.core.train_config import LEGACY_DEFAULTS
 
     overrides = overrides_from_args(args)
-    run_file = pathlib.Path(args.run_dir) / 'run.json'
+    run_file = pathlib.Path(args.run_dir) / RUN_FILE
     if args.resume and run_file.is_file():
         saved = {**LEGACY_DEFAULTS, **(json.loads(run_file.read_text()).get('config') or {})}
         for key in LEGACY_DEFAULTS:
@@ -207,7 +209,7 @@ def recorded_bags(patterns: list[str], run_dir: str, resume: bool
 
     if patterns:
         return expand_bag_paths(patterns)
-    run_file = pathlib.Path(run_dir) / 'run.json'
+    run_file = pathlib.Path(run_dir) / RUN_FILE
     if resume and run_file.is_file():
         recorded = json.loads(run_file.read_text()).get('recorded')
         if recorded:
@@ -268,7 +270,7 @@ def run(args: argparse.Namespace) -> int:
         collect = recorded is None or bool(args.online)
         if args.resume and not args.bags and recorded is not None:
             # Resuming from run.json's bag list: continue the run the way it was started.
-            saved = json.loads((pathlib.Path(args.run_dir) / 'run.json').read_text())
+            saved = json.loads((pathlib.Path(args.run_dir) / RUN_FILE).read_text())
             collect = bool(saved.get('collect', collect)) if args.online is None else collect
         with sigterm_as_interrupt():
             result = train(config, args.run_dir, resume=args.resume, export_dir=args.export,

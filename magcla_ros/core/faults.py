@@ -29,6 +29,7 @@ import numpy as np
 
 from magcla_ros.core.evaluate import EXCLUDED_FROM_AVERAGE
 from magcla_ros.core.hand import HandPartition
+from magcla_ros.core.run_files import FAULTS_FILE  # noqa: F401 (re-exported)
 
 FAULT_STREAM = 13
 """Last entry of the per-cycle SeedSequence of the fault draws (its own stream)."""
@@ -36,8 +37,6 @@ FINGERS = 'fingers'
 """``train_fault_agents`` value: every agent but the wrist (the paper's finger malfunctions)."""
 ALL_AGENTS = 'all'
 """``train_fault_agents`` value: every agent, the wrist included."""
-FAULTS_FILE = 'faults.csv'
-"""The run folder's record of the faulted training episodes."""
 FAULTS_CSV_FIELDS = ('epoch', 'cycle', 'rank', 'episode', 'env_seed', 'agent', 'from_step')
 """One row per faulted episode: epoch and cycle (0-based, the epoch as the trainer counts its
 loop), worker, episode index in the cycle, its env seed, the disabled agent and its first

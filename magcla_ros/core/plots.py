@@ -22,6 +22,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from magcla_ros.core.run_files import PROGRESS_FILE, RUN_FILE
+
 logger = logging.getLogger(__name__)
 
 IMAGE_FORMATS = ('png', 'svg', 'pdf')
@@ -29,9 +31,6 @@ IMAGE_FORMATS = ('png', 'svg', 'pdf')
 
 X_AXES: dict[str, str] = {'epoch': 'epoch', 'env_steps': 'environment steps'}
 """The x axes :func:`plot_learning_curves` can draw against, with their axis titles."""
-
-RUN_FILE = 'run.json'
-PROGRESS_FILE = 'progress.csv'
 
 # The paper's Fig. 5 colors, so our curves read like it.
 CONFIGURATION_COLORS: dict[str, str] = {

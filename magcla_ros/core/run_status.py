@@ -17,6 +17,7 @@ import time
 from typing import Sequence
 
 from magcla_ros.core.plots import configuration_label
+from magcla_ros.core.run_files import PROGRESS_FILE, RUN_FILE, SESSIONS_FILE
 
 PACE_EPOCHS = 20
 """How many of the latest epochs the pace (seconds per epoch) is the median of."""
@@ -60,7 +61,7 @@ def read_status(run_dir: str | os.PathLike[str], now: float | None = None) -> Ru
     """Read one run folder; ValueError naming the folder if it is not one."""
     run_dir = pathlib.Path(run_dir)
     try:
-        run = json.loads((run_dir / 'run.json').read_text())
+        run = json.loads((run_dir / RUN_FILE).read_text())
         config = run['config']
         label = (f'{configuration_label(run["algo"], run["replay"])} {run["task"]} '
                  f's{run["seed"]}')
@@ -70,7 +71,7 @@ def read_status(run_dir: str | os.PathLike[str], now: float | None = None) -> Ru
     workers = config.get('emulated_workers', 1)
     if workers != 1:
         label += f' {workers}w'
-    progress = run_dir / 'progress.csv'
+    progress = run_dir / PROGRESS_FILE
     rows = _rows(progress)
     try:
         validations = [(int(row['epoch']), float(row['validation_success'])) for row in rows
@@ -84,8 +85,8 @@ def read_status(run_dir: str | os.PathLike[str], now: float | None = None) -> Ru
                  if later > earlier]
     if walls and not durations:
         durations = walls[:1]  # the first epoch's duration is its wall time
-    sessions = _rows(run_dir / 'sessions.csv')
-    modified = (progress if progress.exists() else run_dir / 'run.json').stat().st_mtime
+    sessions = _rows(run_dir / SESSIONS_FILE)
+    modified = (progress if progress.exists() else run_dir / RUN_FILE).stat().st_mtime
     return RunStatus(
         run_dir=run_dir, label=label,
         epochs_done=epochs_done, epochs_total=epochs_total,
@@ -109,7 +110,7 @@ def find_runs(root: str | os.PathLike[str]) -> list[pathlib.Path]:
     root = pathlib.Path(root)
     if not root.is_dir():
         return []
-    return sorted(path for path in root.iterdir() if (path / 'run.json').is_file())
+    return sorted(path for path in root.iterdir() if (path / RUN_FILE).is_file())
 
 
 def _ago(seconds: float) -> str:

@@ -55,16 +55,13 @@ from magcla_ros.core.checkpoint import (
 )
 from magcla_ros.core.faults import FAULTS_CSV_FIELDS, FAULTS_FILE
 from magcla_ros.core.layout import ObservationLayout
+from magcla_ros.core.run_files import (  # noqa: F401 (re-exported)
+    CHECKPOINT_FILE, PROGRESS_FILE, REPLAY_DIR, RUN_FILE, SESSIONS_FILE, TENSORBOARD_DIR)
 from magcla_ros.core.learner import MultiAgentDDPG
 from magcla_ros.core.replay import EpisodeBatch, EpisodeReplayBuffer
 from magcla_ros.core.train_config import LEGACY_DEFAULTS, TrainConfig
 from magcla_ros.core.training.workers import Workers
 
-RUN_FILE = 'run.json'
-PROGRESS_FILE = 'progress.csv'
-CHECKPOINT_FILE = 'checkpoint.safetensors'
-TENSORBOARD_DIR = 'tb'
-REPLAY_DIR = 'replay'
 CHECKPOINT_FORMAT = 'magcla-checkpoint/1'
 CSV_FIELDS = ('epoch', 'episodes', 'env_steps', 'updates', 'wall_time_s', 'train_success',
               'validation_success', 'critic_loss', 'actor_loss', 'q_mean')
@@ -72,7 +69,6 @@ CSV_FIELDS = ('epoch', 'episodes', 'env_steps', 'updates', 'wall_time_s', 'train
 # Config fields a resumed run may change: how far to train, how often to log, where to run.
 RESUMABLE_CHANGES = ('epochs', 'validate_every', 'checkpoint_every', 'device', 'threads',
                      'flush_denormals')
-SESSIONS_FILE = 'sessions.csv'
 SESSION_FIELDS = ('started_utc', 'from_epoch', 'precision', 'device', 'torch_threads',
                   'env_threads', 'cpu', 'cpu_capability', 'torch', 'mujoco', 'package_version',
                   'host')
