@@ -261,6 +261,20 @@ def test_loop_of_no_round_is_refused_before_its_work_dir_is_written(
     assert not work.exists()  # was: a loop.json of a loop that did nothing, exit 0
 
 
+def test_loop_has_no_bag_dir_option_that_it_would_ignore(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
+    # Its bags always go to <work-dir>/bags; --bag-dir (shared with collect) was silently ignored.
+    work = tmp_path / 'loop'
+    with pytest.raises(SystemExit) as stop:
+        magcla(['loop', '--bag-dir', str(tmp_path / 'elsewhere'), '--work-dir', str(work)])
+    assert stop.value.code == 2
+    assert 'unrecognized arguments: --bag-dir' in capsys.readouterr().err
+    assert not work.exists()
+    with pytest.raises(SystemExit):
+        magcla(['collect', '--help'])
+    assert '--bag-dir BAG_DIR' in capsys.readouterr().out
+
+
 def test_a_terminated_train_says_which_checkpoint_it_keeps(
         tmp_path: pathlib.Path, capsys: pytest.CaptureFixture,
         monkeypatch: pytest.MonkeyPatch) -> None:

@@ -2,12 +2,13 @@
 
     .venv/bin/python tools/compare_fault_training.py \\
         results/block-magcla-sher-faultaware/eval-faultaware-at0.json \\
-        results/block-magcla-sher-faultaware/eval-control-at0.json
+        results/block-magcla-sher-faultaware/eval-control-at0.json [LABEL_A LABEL_B]
 
-Prints a Markdown table: for the healthy test and each malfunction, both success rates and the
-N-1 chi-squared p of their difference (the paper's test, :mod:`magcla_ros.core.stats`), then
-both average finger rd and the p of that difference (the paper's adaptability test). Both files
-must be evaluations of the same test seeds with the malfunctions starting at the same step.
+The optional labels name the two columns (default ``a`` and ``b``). Prints a Markdown table:
+for the healthy test and each malfunction, both success rates and the N-1 chi-squared p of their
+difference (the paper's test, :mod:`magcla_ros.core.stats`), then both average finger rd and the
+p of that difference (the paper's adaptability test). Both files must be evaluations of the same
+test seeds with the malfunctions starting at the same step.
 """
 from __future__ import annotations
 
@@ -52,6 +53,9 @@ def comparison_markdown(a: dict[str, Any], b: dict[str, Any], label_a: str,
 
 def main(argv: list[str]) -> int:
     """Print the comparison of the two files named in ``argv``."""
+    if argv[:1] in (['-h'], ['--help']):
+        print(__doc__)
+        return 0
     if len(argv) not in (2, 4):
         print(__doc__, file=sys.stderr)
         return 2

@@ -1,7 +1,7 @@
 """Compare a graph run's episodes (``magcla launch --results``) with ``magcla eval``'s trials.
 
-    .venv/bin/python tools/compare_graph_eval.py results/run/eval.json none \\
-        results/run/graph_healthy.jsonl
+    .venv/bin/python tools/compare_graph_eval.py results/block-magcla-sher-s0/eval.json none \\
+        results/block-magcla-sher-s0/graph_healthy.jsonl
 
 Prints how many of the graph's episodes had the same outcome as the in-process trial of the
 same test seed, and both success rates.

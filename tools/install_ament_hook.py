@@ -9,6 +9,7 @@ does. The .pth hook prepends the venv root to AMENT_PREFIX_PATH at
 interpreter start. Its name sorts before ``ros_wheels_bootstrapper.pth``, which re-executes
 Python with LD_LIBRARY_PATH set, so the variable is already there for the re-executed process.
 """
+import argparse
 import pathlib
 import sys
 import sysconfig
@@ -34,6 +35,8 @@ def _link(target: pathlib.Path, link: pathlib.Path) -> None:
 
 def main() -> None:
     """Link the package into the venv's ament index and write the .pth hook."""
+    # No options; a parser so that --help explains rather than installs.
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()
     if sys.prefix == sys.base_prefix:
         sys.exit('install_ament_hook.py must run inside the virtual environment')
     share = pathlib.Path(sys.prefix) / 'share'

@@ -27,10 +27,11 @@ renamed ``results/T-A-R-sS-lost-eN/`` (N: its last epoch) before the new attempt
 
 ``--parallel N`` keeps N runs going side by side, each on one torch thread and one env thread
 (``--threads 1 --env-threads 1``), starting the next run of the list when one ends. On the
-2-core machine two side by side gave 1.7x the throughput of one at a time on both cores
-(docs/training.md). Each run's output then goes to ``runs/T-A-R-sS.log``. When one run is
-all that is left to do at the start, it runs alone on both cores whatever ``--parallel`` says;
-a run left alone when its neighbour finishes keeps its one thread until the next start.
+2-core machines two side by side gave 1.7x (2026-12-14) and 1.24x (2026-12-15) the throughput
+of one at a time on both cores (docs/training.md). Each run's output then goes to
+``runs/T-A-R-sS.log``. When one run is all that is left to do at the start, it runs alone on
+both cores whatever ``--parallel`` says; a run left alone when its neighbour finishes keeps its
+one thread until the next start.
 
     .venv/bin/python tools/reproduce.py                 # everything, seed 0, paper schedule
     .venv/bin/python tools/reproduce.py --only block-magcla-sher --epochs 200

@@ -7,7 +7,7 @@ and one panel per agent with its commands (``/agents/<agent>/command``: what the
 for) and, dashed, what the hand executed (``/agents/<finger>/effective``), and last which
 agents' links touch the object in each recorded state (the contacts MuJoCo finds there,
 ``PosedHand``). Faults (from ``/episode/status``) shade every
-panel. ``report.md`` summarizes the bag and every episode.
+panel. ``<bag>_report.md`` summarizes the bag and every episode.
 Only whole episodes are plotted; skipped ones are listed with their reason.
 """
 from __future__ import annotations
@@ -160,7 +160,7 @@ def summary_markdown(report: BagReport, images: dict[str, str]) -> str:
 def write_report(bag: str | os.PathLike[str], out_dir: str | os.PathLike[str],
                  episodes: Sequence[int] | None = None, task: str = 'block'
                  ) -> tuple[pathlib.Path, list[pathlib.Path]]:
-    """Write ``report.md`` and one PNG per whole episode (or the chosen ones) to ``out_dir``.
+    """Write ``<bag>_report.md`` and one PNG per whole episode (or the chosen ones) to ``out_dir``.
 
     Returns the markdown file and the images.
     """

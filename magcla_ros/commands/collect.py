@@ -42,6 +42,8 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
                     'recorder_node in lockstep for --episodes episodes on training seeds; '
                     'print what the bag holds for training.')
     add_collect_arguments(parser)
+    # Not shared with `magcla loop`, whose bags always go to <work-dir>/bags.
+    parser.add_argument('--bag-dir', default='bags', help='where the bag goes')
     parser.add_argument('--domain-id', type=int,
                         help='ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else a free one)')
     parser.set_defaults(run=run)
@@ -58,7 +60,6 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--episodes', type=int, default=10, help='episodes to record')
     parser.add_argument('--noise', type=float, default=0.2,
                         help='std of the Gaussian exploration noise of every agent')
-    parser.add_argument('--bag-dir', default='bags', help='where the bag goes')
     parser.add_argument('--seed', type=int,
                         help='env seed of the first episode, in [0, 2**30) (default: random)')
     parser.add_argument('--faults', help='fingers disabled from the start, e.g. thumb')
@@ -229,9 +230,9 @@ def options_from_args(args: argparse.Namespace) -> CollectOptions:
     """Build :class:`CollectOptions` from the shared command-line options."""
     return CollectOptions(
         episodes=args.episodes, noise=args.noise, model=args.model, task=args.task,
-        algo=args.algo, bag_dir=args.bag_dir, seed=args.seed, faults=args.faults,
-        fault_schedule=args.fault_schedule, mode=args.mode, agent_timeout=args.agent_timeout,
-        domain_id=getattr(args, 'domain_id', None))
+        algo=args.algo, bag_dir=getattr(args, 'bag_dir', 'bags'), seed=args.seed,
+        faults=args.faults, fault_schedule=args.fault_schedule, mode=args.mode,
+        agent_timeout=args.agent_timeout, domain_id=getattr(args, 'domain_id', None))
 
 
 def run(args: argparse.Namespace) -> int:
