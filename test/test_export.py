@@ -4,6 +4,7 @@ An export replaces its folder whole. Until 2026-12-22 ``magcla train --export mo
 typo for ``models/NAME``) deleted every model in ``models/`` after training; these tests pin
 that an export only replaces an empty folder or an earlier export.
 """
+import csv
 import json
 import pathlib
 import shutil
@@ -13,7 +14,8 @@ import pytest
 from magcla_ros.cli import main as magcla
 from magcla_ros.core.config import ConfigError
 from magcla_ros.core.policy import export_target_problem, MANIFEST_FILE, PolicyError
-from magcla_ros.core.trainer import CHECKPOINT_FILE, learner_from_checkpoint, train
+from magcla_ros.core.trainer import (CHECKPOINT_FILE, learner_from_checkpoint, PROGRESS_FILE,
+                                     train)
 
 from test_trainer import toy_config
 
@@ -100,11 +102,22 @@ def test_magcla_export_writes_what_the_trainer_exports_at_the_same_epoch(
     source = export_manifest['training'].pop('exported_from_checkpoint')
     assert source['epoch'] == 2
     assert source['path'] == str((tmp_path / 'run' / CHECKPOINT_FILE).resolve())
-    # The checkpoint's wall time is taken a moment before the end of the run's.
-    for manifest in (trainer_manifest, export_manifest):
-        assert manifest['training'].pop('wall_time_s') > 0
-    assert export_manifest == trainer_manifest
+    assert export_manifest == trainer_manifest  # the wall time too: the last epoch's
+    with open(tmp_path / 'run' / PROGRESS_FILE, newline='') as stream:
+        last_row = list(csv.DictReader(stream))[-1]
+    assert trainer_manifest['training']['wall_time_s'] == float(last_row['wall_time_s']) > 0
     assert ('train_faults' in export_manifest['training']) == ('train_faults' in variant)
+
+
+def test_a_finished_run_resumed_exports_the_same_model_again(tmp_path: pathlib.Path) -> None:
+    # tools/reproduce.py resumes a finished run whose evaluation a stopped session never wrote.
+    run, model = tmp_path / 'run', tmp_path / 'model'
+    train(toy_config(epochs=2), run, export_dir=model, progress_bar=False, env_threads=1)
+    first = files_of(model)
+    again = train(toy_config(epochs=2), run, resume=True, export_dir=model, progress_bar=False,
+                  env_threads=1)
+    assert again.epochs_completed == 2 and again.export_dir == model
+    assert files_of(model) == first  # the manifest's wall time is still the last epoch's
 
 
 def test_magcla_export_of_a_run_that_trains_on_gives_its_checkpoint_of_then(

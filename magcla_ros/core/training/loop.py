@@ -217,6 +217,10 @@ class TrainingRun:
                             None if self.recorded is None else self.recorded.episodes.n_episodes,
                             self.collect_online, progress_bar)
         self.started = time.perf_counter()
+        # The export reports the wall time of the last logged epoch (progress.csv's last row,
+        # the checkpoint's), so a finished run exported again, or by `magcla export`, says the
+        # same; the time this process took to load a finished run is no training.
+        self.logged_wall_time = self.progress.wall_time_s
         self.updates_at_start = self.learner.n_updates
         self.session = self.session_record()
         folder.append_session(self.session)
@@ -331,7 +335,7 @@ class TrainingRun:
                                                      len(self._successes)])
         # Offline there are no training episodes, so no training success.
         train_success = train_total / train_count if train_count else math.nan
-        wall_time = self.wall_time()
+        wall_time = self.logged_wall_time = self.wall_time()
         self.log.epoch_done(self.progress, self.learner.n_updates, wall_time, train_success,
                             validation, self._losses, bool(self.episodes.collect_time),
                             bool(self.update_time))
@@ -368,7 +372,7 @@ class TrainingRun:
         wall_time = self.wall_time()
         exported = None
         if export_dir is not None and progress.epoch == config.epochs and workers.is_main:
-            exported = self.export(export_dir, wall_time)
+            exported = self.export(export_dir, self.logged_wall_time)
         workers.barrier()
         return TrainResult(self.folder.path, progress.epoch, progress.episodes,
                            progress.env_steps, learner.n_updates, wall_time,
