@@ -11,7 +11,6 @@
 """
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import pathlib
@@ -305,15 +304,21 @@ def test_episode_status_values_decode_or_raise_message_error(
     got = conv.episode_status_values(message)
     for key, value in dict(items).items():
         try:
-            assert got[key] == json.loads(value) or got[key] != got[key]  # NaN
+            expected = json.loads(value)
         except ValueError:
-            assert got[key] == value
+            assert got[key] == value  # not JSON: kept as text
+            continue
+        if expected != expected:  # 'NaN' decodes to a NaN, which equals nothing
+            assert got[key] != got[key]
+        else:
+            assert got[key] == expected
 
 
-def test_deeply_nested_status_value_is_a_message_error() -> None:
-    status = DiagnosticStatus(name='episode', values=[KeyValue(key='seed', value='[' * 10 ** 5)])
-    with contextlib.suppress(MessageError):  # refused, or kept as text: both are right
-        conv.episode_status_values(DiagnosticArray(status=[status]))
+def test_deeply_nested_status_value_is_kept_as_text() -> None:
+    # Deeper than the JSON parser goes (RecursionError) and unterminated: text, not a crash.
+    for text in ('[' * 10 ** 5, '[' * 10 ** 5 + ']' * 10 ** 5):
+        status = DiagnosticStatus(name='episode', values=[KeyValue(key='seed', value=text)])
+        assert conv.episode_status_values(DiagnosticArray(status=[status])) == {'seed': text}
 
 
 # ---------------------------------------------------------------- /fault requests
@@ -417,10 +422,14 @@ def test_garbage_on_the_graph_topics_is_rejected_never_a_crash(
     from magcla_ros.bag.report import info_text
     from magcla_ros.nodes import topics
 
+    # One message that no decoder can take, whatever hypothesis draws beside it.
+    empty = (topics.JOINT_STATES, b'')
     path = graph_bag(tmp_path_factory.mktemp('garbage') / 'garbage.mcap',
-                     [*garbage, (topics.EPISODE_STATUS, status_bytes(status))])
+                     [*garbage, empty, (topics.EPISODE_STATUS, status_bytes(status))])
     report = read_bag(path, with_commands=True)
-    assert report.read_error is None and report.messages == len(garbage) + 1
+    assert report.read_error is None and report.messages == len(garbage) + 2
+    assert report.rejected.get(topics.JOINT_STATES, 0) >= 1
+    assert sum(report.rejected.values()) <= report.messages
     assert report.used == []  # nothing of this is a whole episode
     assert 'garbage.mcap' in info_text(report)
 
@@ -575,8 +584,10 @@ def test_agent_refuses_a_model_of_another_task(tmp_path: pathlib.Path) -> None:
                                           'task': 'block'})
     process = subprocess.Popen(command, env=graph_environment(free_domain_id(start=60)),
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
     try:
         for line in process.stdout:
+            lines.append(line)
             if 'actor of' in line:  # it loaded the egg actor and runs
                 break
         process.wait(timeout=1.0)
@@ -586,7 +597,8 @@ def test_agent_refuses_a_model_of_another_task(tmp_path: pathlib.Path) -> None:
         if process.poll() is None:
             process.kill()
         process.wait()
-    assert process.returncode == 2
+    assert process.returncode == 2, ''.join(lines)
+    assert "model task is 'egg', expected 'block'" in ''.join(lines)
 
 
 def test_the_graph_domain_is_the_option_else_ros_domain_id_else_free(

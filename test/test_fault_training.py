@@ -414,6 +414,7 @@ def test_faulted_exploration_stores_the_open_pose_and_the_schedule(
     partition = make_toy_partition()
     disabled, actions = stored['disabled'], stored['actions']
     assert disabled.shape == (len(stored['numbers']), 20, 3)
+    checked = 0
     for row in rows:
         # Episode i of cycle c of epoch e was stored as number (e * 3 + c) * 2 + i.
         number = (int(row['epoch']) * 3 + int(row['cycle'])) * 2 + int(row['episode'])
@@ -431,6 +432,9 @@ def test_faulted_exploration_stores_the_open_pose_and_the_schedule(
         assert not np.any(actions[k, :start][:, held] == np.float32(0.2))
         assert int(row['env_seed']) == evaluate.training_seeds(
             config.seed, 0, int(row['epoch']), int(row['cycle']), 2)[int(row['episode'])]
+        checked += 1
+    # Every episode was faulted (train_faults 1.0): each one the ring kept has its row.
+    assert checked == len(stored['numbers']) >= 8
 
 
 def test_without_faults_the_run_folder_keeps_its_layout(tmp_path: pathlib.Path) -> None:

@@ -6,6 +6,7 @@ hand moves, so the executed actions are a sharp check of bit-exactness).
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -424,13 +425,20 @@ def test_a_refused_fifo_priority_starts_nothing() -> None:
     from magcla_ros.launcher import ProcessSpec, SchedulingError
 
     # Priority 150 is outside SCHED_FIFO's 1..99 for root and not allowed for anyone else.
+    marker = f'refused-fifo-{os.getpid()}-{time.monotonic_ns()}'
     launcher = Launcher([ProcessSpec('sleeper', [sys.executable, '-c', 'import time; '
-                                                 'time.sleep(60)'], fifo_priority=150)],
+                                                 'time.sleep(60)', marker], fifo_priority=150)],
                         dict(os.environ), output=io.StringIO())
     with pytest.raises(SchedulingError, match='150'):
         launcher.start()
-    child = launcher.children.get('sleeper')
-    assert child is None or child.process.poll() is not None
+    assert 'sleeper' not in launcher.children
+    # The process it had spawned is gone (killed and reaped), not left sleeping.
+    alive = []
+    for cmdline in pathlib.Path('/proc').glob('[0-9]*/cmdline'):
+        with contextlib.suppress(OSError):
+            if marker.encode() in cmdline.read_bytes():
+                alive.append(cmdline.parent.name)
+    assert alive == []
 
 
 def test_realtime_counts_the_steps_a_paused_agent_answers_late(

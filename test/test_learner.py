@@ -308,13 +308,32 @@ def test_all_reduce_hook_averages_gradients_and_sums_statistics(hand: HandPartit
     alone.update(batch)
     reduced.update(batch, all_reduce=two_identical_workers)
     assert len(calls) == 1     # one call for every gradient
-    for p, q in zip(alone.actor.parameters(), reduced.actor.parameters()):
-        torch.testing.assert_close(p, q)
+    for net in ('actor', 'critic'):
+        for p, q in zip(getattr(alone, net).parameters(), getattr(reduced, net).parameters()):
+            torch.testing.assert_close(p.grad, q.grad)  # summed over two, divided by two
+            torch.testing.assert_close(p, q)
     count = reduced.obs_norm.count.item()
     episodes = EpisodeBatch(np.ones((2, 11, OBS_DIM)), np.zeros((2, 11, GOAL_DIM)),
                             np.zeros((2, 10, GOAL_DIM)), np.zeros((2, 10, N_ACT)))
     reduced.update_normalizers(episodes, all_reduce=two_identical_workers)
     assert reduced.obs_norm.count.item() == count + 2 * 2 * 10
+
+
+def test_all_reduce_hook_gives_every_worker_the_mean_of_different_gradients(
+        hand: HandPartition) -> None:
+    def flat_grads(learner) -> torch.Tensor:
+        return torch.cat([p.grad.reshape(-1) for net in (learner.critic, learner.actor)
+                          for p in net.parameters()])
+
+    first, second, reduced = make_learner(hand), make_learner(hand), make_learner(hand)
+    sent: list[torch.Tensor] = []
+    first.update(random_batch(1))
+    second.update(random_batch(1, seed=1), all_reduce=lambda flat: sent.append(flat.clone()))
+    # The second worker's gradients (and its count of 1) arrive in the first one's all_reduce.
+    reduced.update(random_batch(1), all_reduce=lambda flat: flat.add_(sent[0]))
+    expected = (flat_grads(first) + flat_grads(second)) / 2
+    assert not torch.allclose(flat_grads(first), flat_grads(second))
+    torch.testing.assert_close(flat_grads(reduced), expected)
 
 
 def test_normalizer_statistics_clip_and_eps(hand: HandPartition) -> None:
@@ -451,6 +470,25 @@ def test_bf16_update_runs_and_fp32_is_the_reference(hand: HandPartition) -> None
     assert bf16.actor.weights[0].dtype == torch.float32   # fp32 master weights
     auto = resolve_precision('auto', 'cpu')
     assert auto == (torch.bfloat16 if cpu_has_amx() else None)
+
+
+@pytest.mark.parametrize('capability, flags, amx', [
+    ('AVX2', 'flags\t: fpu sse avx2 fma', False),
+    ('AVX512', 'flags\t: avx512f avx512_bf16', False),     # bf16 instructions, no AMX tiles
+    ('AVX512', 'flags\t: avx512f amx_bf16 amx_tile', True),  # torch built without AMX kernels
+    ('AMX_BF16', '', True)])                                # no /proc/cpuinfo
+def test_auto_precision_is_bf16_only_with_amx(monkeypatch: pytest.MonkeyPatch, capability: str,
+                                              flags: str, amx: bool) -> None:
+    from magcla_ros.core import torch_settings
+
+    monkeypatch.setattr(torch.backends.cpu, 'get_cpu_capability', lambda: capability)
+    monkeypatch.setattr(torch_settings, '_cpuinfo', lambda: flags)
+    cpu_has_amx.cache_clear()
+    try:
+        assert cpu_has_amx() is amx
+        assert resolve_precision('auto', 'cpu') == (torch.bfloat16 if amx else None)
+    finally:
+        cpu_has_amx.cache_clear()  # the real CPU's answer for the other tests
 
 
 @pytest.mark.parametrize('groups', [1, 6])

@@ -10,6 +10,7 @@ import os
 import pathlib
 import subprocess
 import sys
+import time
 from typing import Iterator
 
 import pytest
@@ -65,11 +66,18 @@ def test_an_error_after_the_context_shut_down_is_the_stop(node: Node) -> None:
 
 def test_a_real_slice_returns_after_its_timeout(node: Node) -> None:
     executor = spinning.events_executor(node)
+    durations = []
     try:
-        spinning.spin_slice(executor, node, 0.01)
+        for _ in range(5):
+            start = time.monotonic()
+            spinning.spin_slice(executor, node, 0.05)  # nothing to do: it waits it out
+            durations.append(time.monotonic() - start)
     finally:
         executor.shutdown()
     assert node.context.ok()
+    # Waited (not a busy return) and came back (not blocked); the upper bound is loose for
+    # a loaded machine.
+    assert min(durations) >= 0.04 and max(durations) < 5.0, durations
 
 
 STOPPED_WHILE_BUILDING = '''

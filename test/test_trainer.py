@@ -1,5 +1,6 @@
 """The training loop on the toy task: files it writes, checkpoints, exact resume."""
 import csv
+import math
 import pathlib
 import shutil
 
@@ -60,7 +61,8 @@ def test_smoke_run_writes_csv_tensorboard_checkpoint_and_export(tmp_path: pathli
     assert [int(r['env_steps']) for r in rows] == [120, 240, 360, 480]  # 3 x 2 x 20 per epoch
     assert [int(r['updates']) for r in rows] == [9, 18, 27, 36]
     assert [r['validation_success'] != '' for r in rows] == [False, True, False, True]
-    assert all(float(r['critic_loss']) >= 0 for r in rows)
+    assert all(math.isfinite(float(r['critic_loss'])) and float(r['critic_loss']) > 0
+               for r in rows)  # a squared TD error: finite and, on random data, not zero
 
     events = EventAccumulator(str(run_dir / 'tb'))
     events.Reload()
