@@ -431,7 +431,7 @@ def test_a_stopped_recorder_holds_the_lockstep_graph_and_its_bag_loses_no_step(
     """SIGSTOP the recorder mid-run: the simulator waits for it, then every episode is whole."""
     from magcla_ros.bag.episodes import read_bag
 
-    episodes, lag = 4, 50
+    episodes, lag = 5, 50
     running = Graph(GraphOptions(model=str(model), episodes=episodes, record=True,
                                  bag_dir=str(tmp_path / 'bags'), agent_timeout=5.0,
                                  sim_overrides={'recorder_lag_steps': lag,
@@ -447,8 +447,15 @@ def test_a_stopped_recorder_holds_the_lockstep_graph_and_its_bag_loses_no_step(
             during = len(running.episodes())
         finally:
             os.kill(recorder, signal.SIGCONT)
+        released = time.monotonic()
         # Held within lag steps (plus the step in progress) of where the recorder stopped.
         assert during - before <= 1, running.text()
+        running.wait_until(lambda: len(running.episodes()) >= episodes, 180, 'every episode')
+        # The baseline that makes the hold a hold: released, the same graph ran at least two
+        # episodes per 4 s (measured 4-7 unheld), not the one at most while the recorder slept.
+        assert during < episodes, running.text()  # the hold began in the first episodes
+        seconds_per_episode = (time.monotonic() - released) / (episodes - during)
+        assert seconds_per_episode < 2.0, (seconds_per_episode, running.text())
         running.wait_until(lambda: running.launcher.exit_codes.get('sim') is not None, 180,
                            'the run to end')
         assert running.launcher.exit_codes['sim'] == 0, running.text()
