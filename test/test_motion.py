@@ -14,7 +14,7 @@ import pytest
 
 from magcla_ros.cli import main
 from magcla_ros.core.motion import (
-    episode_motion, plot_trajectories, summarize, yaw_degrees, yaw_speed)
+    contact_panel, episode_motion, plot_trajectories, summarize, yaw_degrees, yaw_speed)
 from magcla_ros.core.posed_hand import PosedHand
 from magcla_ros.core.tasks import CONTROL_DT
 
@@ -52,6 +52,32 @@ def test_yaw_is_unwrapped_across_half_a_turn() -> None:
     assert np.allclose(yaw_degrees(about_z(angles)), angles)
     assert np.allclose(yaw_degrees(about_z(-angles)), -angles)
     assert np.allclose(yaw_speed(yaw_degrees(about_z(angles))), 10.0 / CONTROL_DT)
+
+
+def test_the_contact_panel_fills_each_agents_row_where_it_touches() -> None:
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    time_s = np.arange(6.0)
+    touching = [frozenset(), frozenset({'thumb'}), frozenset({'thumb', 'wrist'}),
+                frozenset({'thumb'}), frozenset(), frozenset({'wrist'})]
+    figure, axis = plt.subplots()
+    try:
+        contact_panel(axis, time_s, touching, ('wrist', 'thumb', 'index'), 'C0')
+        spans = []
+        for collection in axis.collections:  # one fill per agent, in row order
+            vertices = [path.vertices for path in collection.get_paths() if len(path.vertices)]
+            spans.append(sorted((float(v[:, 0].min()), float(v[:, 0].max()))
+                                for v in vertices))
+        rows = [[(float(v.get_paths()[0].vertices[:, 1].min()) if v.get_paths() else None)]
+                for v in axis.collections]
+    finally:
+        plt.close(figure)
+    # step='mid': a state's bar reaches halfway to its neighbours (clipped at the ends).
+    assert spans == [[(1.5, 2.5), (4.5, 5.0)], [(0.5, 3.5)], []]
+    assert rows[0][0] == pytest.approx(-0.35) and rows[1][0] == pytest.approx(0.65)
 
 
 def test_every_link_belongs_to_the_agent_that_moves_it(hand: PosedHand) -> None:

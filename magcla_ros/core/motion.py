@@ -220,10 +220,16 @@ def contact_panel(axis: object, time_s: np.ndarray, touching: Iterable[frozenset
                   agents: Sequence[str], color: str, label: str = '') -> None:
     """Draw one bar per agent over the states in which its links touch the object."""
     touching = list(touching)
+    # Each state's bar reaches halfway to its neighbours, clipped to the time axis. (Not
+    # fill_between(where=..., step='mid'): it drew a run half a step short at both ends and a
+    # single touching state with no width at all.)
+    edges = np.concatenate([time_s[:1], (time_s[1:] + time_s[:-1]) / 2, time_s[-1:]])
     for row, agent in enumerate(agents):
-        on = np.array([agent in t for t in touching])
-        axis.fill_between(time_s, row - 0.35, row + 0.35, where=on, color=color, step='mid',
-                          linewidth=0)
+        on = np.array([agent in t for t in touching] + [False])
+        starts = np.flatnonzero(on & ~np.roll(on, 1))
+        ends = np.flatnonzero(on & ~np.roll(on, -1))  # the last touching state of each run
+        axis.broken_barh([(edges[a], edges[b + 1] - edges[a]) for a, b in zip(starts, ends)],
+                         (row - 0.35, 0.7), color=color, linewidth=0)
     axis.set_yticks(range(len(agents)), agents, fontsize=6)
     axis.set_ylim(-0.6, len(agents) - 0.4)
     axis.invert_yaxis()
