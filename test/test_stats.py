@@ -199,7 +199,9 @@ def test_critic_bias_returns_and_a_toy_run(tmp_path, load_tool) -> None:
     returns = tool.discounted_returns(np.array([[-1.0, -1.0, 0.0], [0.0, -1.0, -1.0]]), 0.5)
     np.testing.assert_allclose(returns, [[-1.5, -1.0, 0.0], [-0.75, -1.5, -1.0]])
     run_dir = tmp_path / 'run'
-    train(load_train_config('smoke', {'task': 'toy', 'epochs': 1, 'threads': 1}), run_dir,
+    # fp32: the loss graph below computes in the run's precision, critic_values in fp32 always.
+    train(load_train_config('smoke', {'task': 'toy', 'epochs': 1, 'threads': 1,
+                                      'precision': 'fp32'}), run_dir,
           progress_bar=False)
     row = tool.measure(run_dir, episodes=3, extra=4)
     assert row['configuration'] == 'MAGCLA+SHER' and len(row['bias_per_agent']) == 3
@@ -208,3 +210,27 @@ def test_critic_bias_returns_and_a_toy_run(tmp_path, load_tool) -> None:
     assert row['bias_mean'] == pytest.approx(np.mean(row['bias_per_agent']))
     assert row['tail_bound'] == pytest.approx(row['gamma'] ** 4 / (1.0 - row['gamma']))
     assert 0.0 <= row['success_at_T'] <= 1.0
+    assert len(set(row['bias_per_agent'])) == 3  # three critics, three biases
+
+    # The tool's Q is the one the trainer regresses: the learner's own loss graph, on the
+    # same (normalized) states, goals and actions, gives the same mean.
+    import torch
+
+    from magcla_ros.core.replay import TransitionBatch
+    from magcla_ros.core.trainer import learner_from_checkpoint
+
+    learner = learner_from_checkpoint(run_dir)
+    layout, rng, size = learner.layout, np.random.default_rng(0), 16
+    obs = rng.normal(size=(size, layout.obs_dim)).astype(np.float32)
+    goal = rng.normal(size=(size, layout.goal_dim)).astype(np.float32)
+    actions = rng.uniform(-1, 1, size=(size, layout.n_actuators)).astype(np.float32)
+    zeros = np.zeros((1, size), dtype=np.int64)
+    batch = TransitionBatch(obs=obs[None], goal=goal[None], actions=actions[None],
+                            prev_actions=np.zeros_like(actions)[None], next_obs=obs[None],
+                            rewards=np.zeros((1, size), dtype=np.float32), episode=zeros,
+                            t=zeros, future_t=zeros + 1, relabelled=zeros.astype(bool))
+    values = tool.critic_values(learner, obs, goal, actions)
+    assert values.shape == (3, size)
+    with torch.no_grad():
+        q_mean = learner._losses(batch)[2].item()
+    assert values.mean() == pytest.approx(q_mean, rel=1e-5)
