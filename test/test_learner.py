@@ -539,8 +539,12 @@ def test_cuda_learner_updates_and_acts(hand: HandPartition) -> None:
     actions = learner.act(np.zeros((3, OBS_DIM)), np.zeros((3, GOAL_DIM)),
                           np.zeros((3, N_ACT)), True, np.random.default_rng(0))
     assert actions.shape == (3, 20)
-    restored = make_learner(hand, 'magcla')
+    restored = make_learner(hand, 'magcla')  # on the CPU
     restored.load_state_dict(learner.state_dict())
+    obs, goal = np.random.default_rng(1).normal(size=(2, 3, OBS_DIM)), np.zeros((3, GOAL_DIM))
+    on_gpu, on_cpu = (net.act(obs[0], goal, np.zeros((3, N_ACT)), False, None)
+                      for net in (learner, restored))
+    np.testing.assert_allclose(on_cpu, on_gpu, atol=1e-4)  # the same actor, moved
 
 
 # --------------------------------------------------------------------------------------------
