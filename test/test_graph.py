@@ -86,7 +86,9 @@ class Graph:
         """Each child's state, policy, CPU seconds and kernel wait channel: why a wait timed out.
 
         (A realtime graph under SCHED_FIFO once sat 240 s without its simulator printing a
-        line, 2026-12-22; this tells the next such time whether it ran or slept, and on what.)
+        line, 2026-12-22; this tells the next such time whether it ran or slept, and on what.
+        The next time, the same day, two agents had used 226 s of CPU each, the two cores,
+        while the simulator had 0.6 s: a process that busy, the threads it spins in.)
         """
         lines = []
         for name, child in self.launcher.children.items():
@@ -104,10 +106,90 @@ class Graph:
             lines.append(f'  {name} (pid {pid}): state {fields[0]}, {policy}, {cpu:.1f} s CPU, '
                          f'{tasks} threads, '
                          + ('on a CPU' if wchan in ('', '0') else f'waiting in {wchan}'))
+            if cpu > 20.0:  # far more than a node's start-up: say which threads, where
+                lines.extend(f'    {line}' for line in busy_threads(pid))
         return 'processes:\n' + '\n'.join(lines)
 
     def pid(self, name: str) -> int:
         return self.launcher.children[name].process.pid
+
+
+def thread_pc(tid: int) -> int | None:
+    """The user-space pc of thread ``tid`` now: stopped for a moment with ptrace (x86-64, root).
+
+    PTRACE_SEIZE and PTRACE_INTERRUPT stop that one thread without a signal; it runs on after
+    PTRACE_DETACH. None where that is not possible.
+    """
+    import ctypes
+    import platform
+
+    if platform.machine() != 'x86_64':
+        return None
+    seize, interrupt, getregs, detach, all_threads = 0x4206, 0x4207, 12, 17, 0x40000000
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.ptrace.restype = ctypes.c_long
+    libc.ptrace.argtypes = (ctypes.c_long, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p)
+    regs = (ctypes.c_ulonglong * 27)()  # user_regs_struct; rip is its 17th field
+    if libc.ptrace(seize, tid, None, None) != 0:
+        return None
+    try:
+        if libc.ptrace(interrupt, tid, None, None) != 0:
+            return None
+        status = ctypes.c_int()
+        if libc.waitpid(tid, ctypes.byref(status), all_threads) != tid:
+            return None
+        if libc.ptrace(getregs, tid, None, ctypes.byref(regs)) != 0:
+            return None
+        return int(regs[16])
+    finally:
+        libc.ptrace(detach, tid, None, None)
+
+
+def busy_threads(pid: int, count: int = 3, samples: int = 20) -> list[str]:
+    """The ``count`` threads of ``pid`` with the most CPU, and the code each was seen in.
+
+    Each is sampled ``samples`` times (:func:`thread_pc`); a pc is named by the mapped file it
+    lies in (/proc/PID/maps), so a spinning thread shows in which library it spins.
+    """
+    ticks = os.sysconf('SC_CLK_TCK')
+    threads = []
+    for task in pathlib.Path(f'/proc/{pid}/task').iterdir():
+        try:
+            name = (task / 'comm').read_text().strip()
+            fields = (task / 'stat').read_text().rsplit(')', 1)[1].split()
+        except OSError:
+            continue
+        threads.append(((int(fields[11]) + int(fields[12])) / ticks, int(task.name), name,
+                        fields[0]))
+    try:
+        maps = []
+        for line in pathlib.Path(f'/proc/{pid}/maps').read_text().splitlines():
+            parts = line.split(maxsplit=5)
+            low, high = (int(x, 16) for x in parts[0].split('-'))
+            maps.append((low, high, int(parts[2], 16),
+                         parts[5] if len(parts) > 5 else '[anonymous]'))
+    except OSError:
+        maps = []
+
+    def where(pc: int) -> str:
+        for low, high, offset, path in maps:
+            if low <= pc < high:
+                return f'{pathlib.Path(path).name}+{pc - low + offset:#x}'
+        return f'{pc:#x}'
+
+    lines = []
+    for cpu, tid, name, state in sorted(threads, reverse=True)[:count]:
+        seen: dict[str, int] = {}
+        for _ in range(samples):
+            pc = thread_pc(tid)
+            if pc is not None:
+                seen[where(pc)] = seen.get(where(pc), 0) + 1
+            time.sleep(0.01)
+        top = ', '.join(f'{place} x{n}' for place, n in
+                        sorted(seen.items(), key=lambda item: -item[1])[:4])
+        lines.append(f'thread {tid} {name!r}: {cpu:.1f} s CPU, state {state}; '
+                     f'pc in {top or "(not sampled)"}')
+    return lines
 
 
 @pytest.fixture
