@@ -523,13 +523,50 @@ def test_a_refused_fifo_priority_starts_nothing() -> None:
     assert alive == []
 
 
+@pytest.mark.skipif(os.geteuid() != 0, reason='SCHED_FIFO needs root here')
+def test_a_fifo_agent_runs_every_thread_under_fifo(tmp_path: pathlib.Path,
+                                                   model: pathlib.Path) -> None:
+    """One real agent node under SCHED_FIFO: its DDS and executor threads inherit the policy.
+
+    One FIFO process only, so it cannot take every core (see the realtime test below).
+    """
+    specs, _ = graph_specs(GraphOptions(model=str(model), fifo_priority=30))
+    agent = next(spec for spec in specs if spec.name == 'thumb')
+    assert agent.fifo_priority == 30
+    domain = free_domain_id(start=20, avoid=USED_DOMAINS)
+    USED_DOMAINS.append(domain)
+    output = io.StringIO()
+    launcher = Launcher([agent], graph_environment(domain), stop_timeout=5.0, output=output)
+    launcher.start()
+    try:
+        pid = launcher.children['thumb'].process.pid
+        deadline = time.monotonic() + 120
+        while 'thumb: magcla actor of' not in output.getvalue():
+            assert 'thumb' not in launcher.poll(), output.getvalue()
+            assert time.monotonic() < deadline, output.getvalue()
+            time.sleep(0.1)
+        tasks = [int(t.name) for t in pathlib.Path(f'/proc/{pid}/task').iterdir()]
+        # rclpy's node: the interpreter plus Fast DDS's event, receive and discovery threads.
+        assert len(tasks) > 3
+        assert {tid: os.sched_getscheduler(tid) for tid in tasks} == dict.fromkeys(
+            tasks, os.SCHED_FIFO)
+        assert {tid: os.sched_getparam(tid).sched_priority for tid in tasks} == dict.fromkeys(
+            tasks, 30)
+    finally:
+        launcher.stop()
+
+
 def test_realtime_counts_the_steps_a_paused_agent_answers_late(
         graph: Callable[[GraphOptions], Graph], model: pathlib.Path) -> None:
     """A paused agent (shorter than agent_timeout): late commands, no timeout, steps on time.
 
-    As root, the graph runs under SCHED_FIFO (the benchmark's setting), checked per process.
+    As root with a core for each of its seven SCHED_FIFO processes, the graph runs under
+    SCHED_FIFO (the benchmark's setting), checked per process. With fewer cores it runs under
+    ordinary scheduling, as docs/graph.md advises: on this 2-core machine the FIFO graph twice
+    sat with two agents spinning on both cores (226 s of CPU each) before they had started.
+    test_a_fifo_agent_runs_every_thread_under_fifo checks the priority's inheritance here.
     """
-    fifo = 30 if os.geteuid() == 0 else 0
+    fifo = 30 if os.geteuid() == 0 and len(os.sched_getaffinity(0)) >= 1 + len(FINGERS) else 0
     running = graph(GraphOptions(model=str(model), episodes=3, mode='realtime', record=False,
                                  agent_timeout=0.5, fifo_priority=fifo))
     # Generous waits: seven processes importing torch under SCHED_FIFO leave the test process
