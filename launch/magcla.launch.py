@@ -16,12 +16,13 @@ import yaml
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
 from launch.actions import (
-    DeclareLaunchArgument, EmitEvent, OpaqueFunction, RegisterEventHandler)
+    DeclareLaunchArgument, EmitEvent, LogInfo, OpaqueFunction, RegisterEventHandler)
 from launch.event_handlers import OnProcessExit
 from launch.events import Shutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from magcla_ros.core.shipped import default_model, find_model
+from magcla_ros.launcher import fifo_core_warning
 
 PACKAGE = 'magcla_ros'
 ARGUMENTS = {
@@ -88,6 +89,10 @@ def _nodes(context, *args, **kwargs):
     if value['record'].lower() in ('true', '1', 'yes'):
         actions.append(Node(package=PACKAGE, executable='recorder_node', name='recorder_node',
                             parameters=[recorder], output='screen'))
+    crowded = fifo_core_warning(['sim', *agents] if fifo > 0 else [],
+                                len(os.sched_getaffinity(0)))
+    if crowded:
+        actions.insert(0, LogInfo(msg=crowded))
     return actions
 
 

@@ -165,6 +165,19 @@ def set_fifo_priority(pid: int, priority: int) -> None:
         raise SchedulingError(f'cannot set SCHED_FIFO priority {priority}: {error}') from None
 
 
+def fifo_core_warning(fifo_names: Sequence[str], cores: int) -> str | None:
+    """Say so when SCHED_FIFO processes outnumber the cores they may run on (else None).
+
+    Processes at one FIFO priority never preempt each other: on a 2-core machine two busy
+    agents held both cores for minutes while the rest of the graph waited (docs/graph.md).
+    """
+    if len(fifo_names) <= cores:
+        return None
+    return (f'warning: {len(fifo_names)} processes under SCHED_FIFO ({", ".join(fifo_names)}) '
+            f'on {cores} core{"s" if cores != 1 else ""}: two that spin can hold every core; '
+            'give each a core (docs/graph.md, scheduling)')
+
+
 @dataclasses.dataclass
 class Child:
     """A running (or finished) child process."""

@@ -523,6 +523,20 @@ def test_a_refused_fifo_priority_starts_nothing() -> None:
     assert alive == []
 
 
+def test_launch_warns_when_fifo_processes_outnumber_the_cores(model: pathlib.Path) -> None:
+    from magcla_ros.launcher import fifo_core_warning
+
+    def fifo_names(specs: list) -> list[str]:  # what magcla launch passes
+        return [spec.name for spec in specs if spec.fifo_priority > 0]
+
+    specs, _ = graph_specs(GraphOptions(model=str(model), fifo_priority=40))
+    warning = fifo_core_warning(fifo_names(specs), 2)
+    assert warning is not None and '7 processes' in warning and '2 cores' in warning
+    assert 'sim' in warning and 'fault' not in warning and 'recorder' not in warning
+    assert fifo_core_warning(fifo_names(specs), 7) is None
+    assert fifo_core_warning(fifo_names(graph_specs(GraphOptions(model=str(model)))[0]), 1) is None
+
+
 @pytest.mark.skipif(os.geteuid() != 0, reason='SCHED_FIFO needs root here')
 def test_a_fifo_agent_runs_every_thread_under_fifo(tmp_path: pathlib.Path,
                                                    model: pathlib.Path) -> None:

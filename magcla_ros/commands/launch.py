@@ -27,8 +27,8 @@ from typing import Any, Mapping
 import magcla_ros
 
 from magcla_ros.launcher import (
-    describe_exit, domain_is_free, free_domain_id, graph_environment, Launcher, node_command,
-    ProcessSpec, SchedulingError, stop_signals, StopRequested)
+    describe_exit, domain_is_free, fifo_core_warning, free_domain_id, graph_environment, Launcher,
+    node_command, ProcessSpec, SchedulingError, stop_signals, StopRequested)
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -318,6 +318,10 @@ def run(args: argparse.Namespace) -> int:
             return 2
         print(f'magcla launch: model {about["model"]} ({about["algo"]}, task {about["task"]}), '
               f'ROS_DOMAIN_ID={domain}, processes: {", ".join(s.name for s in specs)}')
+        crowded = fifo_core_warning([s.name for s in specs if s.fifo_priority > 0],
+                                    len(os.sched_getaffinity(0)))
+        if crowded:
+            print(f'magcla launch: {crowded}', file=sys.stderr)
         launcher = Launcher(specs, graph_environment(domain),
                             stop_timeout=float(about['stop_timeout']))
         interrupted: int | None = None
