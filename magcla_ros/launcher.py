@@ -14,13 +14,16 @@ SIGKILL, or SIGTERM for the recorder, whose clean stop still writes its bag's fo
 execs the node. A node started by hand
 (``ros2 run``, ``sim_node`` from a shell) has none of this. The supervisor itself takes
 SIGINT, SIGTERM and SIGHUP with its own handlers (:func:`stop_signals`), whatever it inherited:
-a background job of a non-interactive shell starts with SIGINT ignored.
+a background job of a non-interactive shell starts with SIGINT ignored. Once they are all
+stopped, it removes what killed ones left in ``/dev/shm`` (:func:`remove_abandoned_shm`).
 """
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import fcntl
 import os
+import pathlib
 import signal
 import socket
 import subprocess
@@ -178,6 +181,57 @@ def fifo_core_warning(fifo_names: Sequence[str], cores: int) -> str | None:
             'give each a core (docs/graph.md, scheduling)')
 
 
+SHM_DIR = pathlib.Path('/dev/shm')
+"""Where Fast DDS's shared-memory transport keeps its segments and ports (Linux)."""
+
+
+def shm_file_names(directory: pathlib.Path = SHM_DIR) -> set[str]:
+    """The Fast DDS files in ``directory`` now (none where it does not exist)."""
+    try:
+        return {path.name for path in directory.iterdir() if 'fastrtps_' in path.name}
+    except OSError:
+        return set()
+
+
+def remove_abandoned_shm(before: set[str], directory: pathlib.Path = SHM_DIR,
+                         min_age: float = 1.0) -> list[str]:
+    """Remove the Fast DDS files new since ``before`` whose owner is gone; their names.
+
+    A node's segment or port ``fastrtps_<x>`` has a companion ``fastrtps_<x>_el`` that Fast DDS
+    keeps locked (flock) while the owner lives, which is how its own clean-up tells a zombie.
+    A node that exits cleanly removes both; a killed one leaves them (a segment takes 0.5 MB
+    of tmpfs, that is of memory, until the next boot). Only files that appeared since
+    ``before`` (this launcher's) and are older than ``min_age`` seconds (not being created)
+    are touched; one whose lock is held, or that has no lock file, is left alone.
+    """
+    removed = []
+    now = time.time()
+    for name in sorted(shm_file_names(directory) - before):
+        if not name.endswith('_el'):
+            continue
+        lock_path = directory / name
+        owner = name[:-len('_el')]
+        try:
+            if now - lock_path.stat().st_mtime < min_age:
+                continue
+            descriptor = os.open(lock_path, os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:  # held: its owner lives
+            continue
+        finally:
+            os.close(descriptor)  # also lets the lock go
+        for leftover in (owner, name, f'sem.{owner}_mutex'):
+            if leftover in before:
+                continue
+            with contextlib.suppress(FileNotFoundError):
+                (directory / leftover).unlink()
+                removed.append(leftover)
+    return removed
+
+
 @dataclasses.dataclass
 class Child:
     """A running (or finished) child process."""
@@ -204,6 +258,7 @@ class Launcher:
         self._print_lock = threading.Lock()
         self._width = max((len(s.name) for s in specs), default=4)
         self._stopping = False
+        self._shm_before: set[str] | None = None
 
     def say(self, name: str, line: str) -> None:
         """Print one line with a ``[name]`` prefix (whole lines, never interleaved)."""
@@ -213,6 +268,8 @@ class Launcher:
 
     def start(self) -> None:
         """Start every child."""
+        if self._shm_before is None:
+            self._shm_before = shm_file_names()
         for spec in self.specs:
             self._spawn(spec)
 
@@ -307,6 +364,11 @@ class Launcher:
         self.poll()
         for name, child in self.children.items():
             self.exit_codes.setdefault(name, child.process.poll())
+        if self._shm_before is not None:
+            left = [n for n in remove_abandoned_shm(self._shm_before) if not n.endswith('_el')]
+            if left:
+                self.say('launch', f'removed {len(left)} shared-memory files of killed nodes '
+                                   f'from {SHM_DIR}')
         return dict(self.exit_codes)
 
 

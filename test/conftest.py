@@ -4,7 +4,7 @@ import importlib.util
 import pathlib
 import sys
 from types import ModuleType
-from typing import Callable
+from typing import Callable, Iterator
 
 import pytest
 
@@ -22,3 +22,17 @@ def load_tool() -> Callable[[str], ModuleType]:
         spec.loader.exec_module(tool)
         return tool
     return load
+
+
+@pytest.fixture(scope='session', autouse=True)
+def no_abandoned_shared_memory() -> Iterator[None]:
+    """Remove the Fast DDS files that nodes killed by the tests left in /dev/shm.
+
+    Graphs started by the Launcher clean up after their killed nodes themselves; this is for
+    the nodes tests start and kill -9 on their own (recorder_node, the supervision tests).
+    """
+    from magcla_ros.launcher import remove_abandoned_shm, shm_file_names
+
+    before = shm_file_names()
+    yield
+    remove_abandoned_shm(before)

@@ -523,6 +523,59 @@ def test_a_refused_fifo_priority_starts_nothing() -> None:
     assert alive == []
 
 
+def shm_files_owned_by(pid: int) -> set[str]:
+    """The /dev/shm Fast DDS files of process ``pid``: those whose ``_el`` lock it holds.
+
+    (Not the files it maps: a participant maps the segments of the others it talks to.)
+    """
+    inodes = set()
+    for line in pathlib.Path('/proc/locks').read_text().splitlines():
+        fields = line.split()
+        if 'FLOCK' in fields and fields[fields.index('FLOCK') + 3] == str(pid):
+            inodes.add(int(fields[fields.index('FLOCK') + 4].rsplit(':', 1)[1]))
+    owned = set()
+    for path in pathlib.Path('/dev/shm').glob('fastrtps_*_el'):
+        with contextlib.suppress(OSError):
+            if path.stat().st_ino in inodes:
+                owned |= {path.name, path.name[:-len('_el')]}
+    return owned
+
+
+def test_the_launcher_removes_what_a_killed_node_left_in_dev_shm(model: pathlib.Path) -> None:
+    """A kill -9'd agent's segment and port go; a live agent's stay until it stops itself."""
+    from magcla_ros.launcher import remove_abandoned_shm, shm_file_names
+
+    specs, _ = graph_specs(GraphOptions(model=str(model)))
+    agents = [spec for spec in specs if spec.name in ('thumb', 'index')]
+    domain = free_domain_id(start=20, avoid=USED_DOMAINS)
+    USED_DOMAINS.append(domain)
+    output = io.StringIO()
+    launcher = Launcher(agents, graph_environment(domain), stop_timeout=5.0, output=output)
+    before = shm_file_names()
+    launcher.start()
+    try:
+        deadline = time.monotonic() + 120
+        while output.getvalue().count(': magcla actor of') < 2:
+            assert not launcher.poll(), output.getvalue()
+            assert time.monotonic() < deadline, output.getvalue()
+            time.sleep(0.1)
+        killed = shm_files_owned_by(launcher.children['index'].process.pid)
+        alive = shm_files_owned_by(launcher.children['thumb'].process.pid)
+        # Each has its segment and ports (stale port files of the domain may be older).
+        assert killed - before and alive - before, (killed, alive)
+        os.kill(launcher.children['index'].process.pid, signal.SIGKILL)
+        launcher.wait_for('index', timeout=10)
+        time.sleep(1.5)  # older than remove_abandoned_shm's min_age
+        assert killed <= shm_file_names()  # Fast DDS left them behind
+        removed = remove_abandoned_shm(before)
+        assert set(removed) >= killed - before and not set(removed) & alive, (removed, alive)
+        assert not (killed - before) & shm_file_names() and alive <= shm_file_names()
+    finally:
+        launcher.stop()
+    # The live one, stopped cleanly, removed its own new files itself.
+    assert not (alive - before) & shm_file_names()
+
+
 def test_launch_warns_when_fifo_processes_outnumber_the_cores(model: pathlib.Path) -> None:
     from magcla_ros.launcher import fifo_core_warning
 
