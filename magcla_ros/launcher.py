@@ -256,7 +256,9 @@ class Launcher:
         self.children: dict[str, Child] = {}
         self.exit_codes: dict[str, int | None] = {}
         self._print_lock = threading.Lock()
-        self._width = max((len(s.name) for s in specs), default=4)
+        # The launcher's own lines ('[launch] ...') line up with its children's too.
+        self._width = max((len(s.name) for s in specs), default=0)
+        self._width = max(self._width, len('launch'))
         self._stopping = False
         self._shm_before: set[str] | None = None
 
@@ -365,10 +367,11 @@ class Launcher:
         for name, child in self.children.items():
             self.exit_codes.setdefault(name, child.process.poll())
         if self._shm_before is not None:
-            left = [n for n in remove_abandoned_shm(self._shm_before) if not n.endswith('_el')]
+            left = [n for n in remove_abandoned_shm(self._shm_before)
+                    if not n.endswith('_el') and not n.startswith('sem.')]
             if left:
-                self.say('launch', f'removed {len(left)} shared-memory files of killed nodes '
-                                   f'from {SHM_DIR}')
+                self.say('launch', f'removed {len(left)} shared-memory segments and ports that '
+                                   f'killed nodes left in {SHM_DIR}')
         return dict(self.exit_codes)
 
 

@@ -503,6 +503,19 @@ def test_fifo_priority_goes_to_the_step_path_only_and_is_checked(model: pathlib.
             graph_specs(GraphOptions(model=str(model), fifo_priority=bad))
 
 
+def test_launcher_lines_line_up_after_their_labels() -> None:
+    from magcla_ros.launcher import ProcessSpec
+
+    output = io.StringIO()
+    launcher = Launcher([ProcessSpec('a', [sys.executable, '-c', 'print("hello")'])],
+                        dict(os.environ), output=output)
+    launcher.start()
+    assert launcher.wait_for('a', timeout=30) == 0
+    lines = output.getvalue().splitlines()
+    assert '[a]      hello' in lines, lines  # '[launch] ' is as wide
+    assert lines[0].startswith('[launch] started a (pid ')
+
+
 def test_a_refused_fifo_priority_starts_nothing() -> None:
     from magcla_ros.launcher import ProcessSpec, SchedulingError
 
@@ -521,6 +534,28 @@ def test_a_refused_fifo_priority_starts_nothing() -> None:
             if marker.encode() in cmdline.read_bytes():
                 alive.append(cmdline.parent.name)
     assert alive == []
+
+
+@contextlib.contextmanager
+def started_agents(model: pathlib.Path, fingers: tuple[str, ...],
+                   fifo_priority: int = 0) -> Iterator[Launcher]:
+    """Agent nodes of ``fingers`` alone on a fresh domain, each up (its start line printed)."""
+    specs, _ = graph_specs(GraphOptions(model=str(model), fifo_priority=fifo_priority))
+    domain = free_domain_id(start=20, avoid=USED_DOMAINS)
+    USED_DOMAINS.append(domain)
+    output = io.StringIO()
+    launcher = Launcher([spec for spec in specs if spec.name in fingers],
+                        graph_environment(domain), stop_timeout=5.0, output=output)
+    launcher.start()
+    try:
+        deadline = time.monotonic() + 120
+        while output.getvalue().count(': magcla actor of') < len(fingers):
+            assert not launcher.poll(), output.getvalue()
+            assert time.monotonic() < deadline, output.getvalue()
+            time.sleep(0.1)
+        yield launcher
+    finally:
+        launcher.stop()
 
 
 def shm_files_owned_by(pid: int) -> set[str]:
@@ -542,38 +577,28 @@ def shm_files_owned_by(pid: int) -> set[str]:
 
 
 def test_the_launcher_removes_what_a_killed_node_left_in_dev_shm(model: pathlib.Path) -> None:
-    """A kill -9'd agent's segment and port go; a live agent's stay until it stops itself."""
+    """A kill -9'd agent's segment and ports go, a live agent's stay; the stop says so."""
     from magcla_ros.launcher import remove_abandoned_shm, shm_file_names
 
-    specs, _ = graph_specs(GraphOptions(model=str(model)))
-    agents = [spec for spec in specs if spec.name in ('thumb', 'index')]
-    domain = free_domain_id(start=20, avoid=USED_DOMAINS)
-    USED_DOMAINS.append(domain)
-    output = io.StringIO()
-    launcher = Launcher(agents, graph_environment(domain), stop_timeout=5.0, output=output)
     before = shm_file_names()
-    launcher.start()
-    try:
-        deadline = time.monotonic() + 120
-        while output.getvalue().count(': magcla actor of') < 2:
-            assert not launcher.poll(), output.getvalue()
-            assert time.monotonic() < deadline, output.getvalue()
-            time.sleep(0.1)
-        killed = shm_files_owned_by(launcher.children['index'].process.pid)
-        alive = shm_files_owned_by(launcher.children['thumb'].process.pid)
-        # Each has its segment and ports (stale port files of the domain may be older).
-        assert killed - before and alive - before, (killed, alive)
+    with started_agents(model, ('thumb', 'index')) as launcher:
+        index = shm_files_owned_by(launcher.children['index'].process.pid) - before
+        thumb = shm_files_owned_by(launcher.children['thumb'].process.pid) - before
+        assert index and thumb, (index, thumb)  # each one's segment and ports
         os.kill(launcher.children['index'].process.pid, signal.SIGKILL)
         launcher.wait_for('index', timeout=10)
         time.sleep(1.5)  # older than remove_abandoned_shm's min_age
-        assert killed <= shm_file_names()  # Fast DDS left them behind
-        removed = remove_abandoned_shm(before)
-        assert set(removed) >= killed - before and not set(removed) & alive, (removed, alive)
-        assert not (killed - before) & shm_file_names() and alive <= shm_file_names()
-    finally:
-        launcher.stop()
-    # The live one, stopped cleanly, removed its own new files itself.
-    assert not (alive - before) & shm_file_names()
+        # (A live peer's Fast DDS sometimes removes a dead one's segment itself.)
+        remove_abandoned_shm(before)
+        assert not index & shm_file_names() and thumb <= shm_file_names()
+        # The last one of the domain killed: nobody is left to tidy up but the launcher.
+        os.kill(launcher.children['thumb'].process.pid, signal.SIGKILL)
+        launcher.wait_for('thumb', timeout=10)
+        time.sleep(1.5)
+        assert thumb <= shm_file_names()
+    assert not thumb & shm_file_names()
+    removed = int(launcher.output.getvalue().split('[launch] removed ')[1].split()[0])
+    assert removed == len([name for name in thumb if not name.endswith('_el')])
 
 
 def test_launch_warns_when_fifo_processes_outnumber_the_cores(model: pathlib.Path) -> None:
@@ -591,27 +616,14 @@ def test_launch_warns_when_fifo_processes_outnumber_the_cores(model: pathlib.Pat
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason='SCHED_FIFO needs root here')
-def test_a_fifo_agent_runs_every_thread_under_fifo(tmp_path: pathlib.Path,
-                                                   model: pathlib.Path) -> None:
+def test_a_fifo_agent_runs_every_thread_under_fifo(model: pathlib.Path) -> None:
     """One real agent node under SCHED_FIFO: its DDS and executor threads inherit the policy.
 
     One FIFO process only, so it cannot take every core (see the realtime test below).
     """
-    specs, _ = graph_specs(GraphOptions(model=str(model), fifo_priority=30))
-    agent = next(spec for spec in specs if spec.name == 'thumb')
-    assert agent.fifo_priority == 30
-    domain = free_domain_id(start=20, avoid=USED_DOMAINS)
-    USED_DOMAINS.append(domain)
-    output = io.StringIO()
-    launcher = Launcher([agent], graph_environment(domain), stop_timeout=5.0, output=output)
-    launcher.start()
-    try:
+    with started_agents(model, ('thumb',), fifo_priority=30) as launcher:
+        assert launcher.children['thumb'].spec.fifo_priority == 30
         pid = launcher.children['thumb'].process.pid
-        deadline = time.monotonic() + 120
-        while 'thumb: magcla actor of' not in output.getvalue():
-            assert 'thumb' not in launcher.poll(), output.getvalue()
-            assert time.monotonic() < deadline, output.getvalue()
-            time.sleep(0.1)
         tasks = [int(t.name) for t in pathlib.Path(f'/proc/{pid}/task').iterdir()]
         # rclpy's node: the interpreter plus Fast DDS's event, receive and discovery threads.
         assert len(tasks) > 3
@@ -619,8 +631,6 @@ def test_a_fifo_agent_runs_every_thread_under_fifo(tmp_path: pathlib.Path,
             tasks, os.SCHED_FIFO)
         assert {tid: os.sched_getparam(tid).sched_priority for tid in tasks} == dict.fromkeys(
             tasks, 30)
-    finally:
-        launcher.stop()
 
 
 def test_realtime_counts_the_steps_a_paused_agent_answers_late(
