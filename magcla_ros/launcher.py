@@ -24,6 +24,7 @@ import dataclasses
 import fcntl
 import os
 import pathlib
+import re
 import signal
 import socket
 import subprocess
@@ -186,35 +187,40 @@ SHM_DIR = pathlib.Path('/dev/shm')
 
 
 def shm_file_names(directory: pathlib.Path = SHM_DIR) -> set[str]:
-    """The Fast DDS files in ``directory`` now (none where it does not exist)."""
+    """Return the names of the Fast DDS files in ``directory`` (none if it does not exist)."""
     try:
         return {path.name for path in directory.iterdir() if 'fastrtps_' in path.name}
     except OSError:
         return set()
 
 
+SHM_SEGMENT = re.compile(r'fastrtps_[0-9a-f]{16}')
+"""A participant's segment: a random name, never opened again once its owner is gone."""
+
+
 def remove_abandoned_shm(before: set[str], directory: pathlib.Path = SHM_DIR,
                          min_age: float = 1.0) -> list[str]:
-    """Remove the Fast DDS files new since ``before`` whose owner is gone; their names.
+    """Remove the Fast DDS segments new since ``before`` whose owner is gone; their names.
 
-    A node's segment or port ``fastrtps_<x>`` has a companion ``fastrtps_<x>_el`` that Fast DDS
-    keeps locked (flock) while the owner lives, which is how its own clean-up tells a zombie.
-    A node that exits cleanly removes both; a killed one leaves them (a segment takes 0.5 MB
-    of tmpfs, that is of memory, until the next boot). Only files that appeared since
-    ``before`` (this launcher's) and are older than ``min_age`` seconds (not being created)
-    are touched; one whose lock is held, or that has no lock file, is left alone.
+    A participant's segment ``fastrtps_<16 hex digits>`` (0.5 MB of tmpfs, that is of memory)
+    has a companion ``<segment>_el`` that Fast DDS keeps locked (flock) while the owner lives,
+    which is how its own clean-up tells a zombie. A node that exits cleanly removes both; a
+    killed one leaves them until the next boot. Only segments that appeared since ``before``
+    (this launcher's) and are older than ``min_age`` seconds (not being created) are touched;
+    one whose lock is held, or that has no lock file, is left alone. Ports
+    (``fastrtps_port<n>``, 52 kB) are left too: a node started again on the same domain opens
+    its port by the same name, which its peers may still have open; their number is bounded.
     """
     removed = []
     now = time.time()
-    for name in sorted(shm_file_names(directory) - before):
-        if not name.endswith('_el'):
+    for owner in sorted(shm_file_names(directory) - before):
+        lock_name = f'{owner}_el'
+        if not SHM_SEGMENT.fullmatch(owner) or lock_name in before:
             continue
-        lock_path = directory / name
-        owner = name[:-len('_el')]
         try:
-            if now - lock_path.stat().st_mtime < min_age:
+            if now - (directory / lock_name).stat().st_mtime < min_age:
                 continue
-            descriptor = os.open(lock_path, os.O_RDONLY)
+            descriptor = os.open(directory / lock_name, os.O_RDONLY)
         except OSError:
             continue
         try:
@@ -223,9 +229,7 @@ def remove_abandoned_shm(before: set[str], directory: pathlib.Path = SHM_DIR,
             continue
         finally:
             os.close(descriptor)  # also lets the lock go
-        for leftover in (owner, name, f'sem.{owner}_mutex'):
-            if leftover in before:
-                continue
+        for leftover in (owner, lock_name):
             with contextlib.suppress(FileNotFoundError):
                 (directory / leftover).unlink()
                 removed.append(leftover)
@@ -367,11 +371,11 @@ class Launcher:
         for name, child in self.children.items():
             self.exit_codes.setdefault(name, child.process.poll())
         if self._shm_before is not None:
-            left = [n for n in remove_abandoned_shm(self._shm_before)
-                    if not n.endswith('_el') and not n.startswith('sem.')]
+            left = [n for n in remove_abandoned_shm(self._shm_before) if not n.endswith('_el')]
             if left:
-                self.say('launch', f'removed {len(left)} shared-memory segments and ports that '
-                                   f'killed nodes left in {SHM_DIR}')
+                self.say('launch', f'removed {len(left)} shared-memory segment'
+                                   f'{"s" if len(left) != 1 else ""} that killed nodes left in '
+                                   f'{SHM_DIR}')
         return dict(self.exit_codes)
 
 

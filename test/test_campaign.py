@@ -573,7 +573,8 @@ def test_killed_fault_node_keeps_the_last_set_and_bad_requests_change_nothing(
     late: list[Any] = []
     listener.node.create_subscription(DiagnosticStatus, topics.FAULT_STATE, late.append,
                                       topics.LATCHED_QOS)
-    running.wait_until(lambda: bool(late), 10, 'the latched state for a late subscriber')
+    # 30 s: once, in a clean-clone CI run beside training, 10 s went by without it.
+    running.wait_until(lambda: bool(late), 30, 'the latched state for a late subscriber')
     assert late[-1].message == 'none'
     assert {kv.key: kv.value for kv in late[-1].values}['requested'] == 'none'
 

@@ -577,28 +577,33 @@ def shm_files_owned_by(pid: int) -> set[str]:
 
 
 def test_the_launcher_removes_what_a_killed_node_left_in_dev_shm(model: pathlib.Path) -> None:
-    """A kill -9'd agent's segment and ports go, a live agent's stay; the stop says so."""
+    """A kill -9'd agent's segment goes, a live agent's stays, ports stay; the stop says so."""
     from magcla_ros.launcher import remove_abandoned_shm, shm_file_names
+
+    def segments(names: set[str]) -> set[str]:
+        return {name for name in names if not name.startswith('fastrtps_port')}
 
     before = shm_file_names()
     with started_agents(model, ('thumb', 'index')) as launcher:
         index = shm_files_owned_by(launcher.children['index'].process.pid) - before
         thumb = shm_files_owned_by(launcher.children['thumb'].process.pid) - before
-        assert index and thumb, (index, thumb)  # each one's segment and ports
+        assert len(segments(index)) == len(segments(thumb)) == 2, (index, thumb)  # and _el
         os.kill(launcher.children['index'].process.pid, signal.SIGKILL)
         launcher.wait_for('index', timeout=10)
         time.sleep(1.5)  # older than remove_abandoned_shm's min_age
         # (A live peer's Fast DDS sometimes removes a dead one's segment itself.)
-        remove_abandoned_shm(before)
-        assert not index & shm_file_names() and thumb <= shm_file_names()
+        assert not set(remove_abandoned_shm(before)) - segments(index)
+        assert not segments(index) & shm_file_names() and thumb <= shm_file_names()
+        # Ports are opened by name again by a node that comes back: they stay.
+        assert index - segments(index) <= shm_file_names()
         # The last one of the domain killed: nobody is left to tidy up but the launcher.
         os.kill(launcher.children['thumb'].process.pid, signal.SIGKILL)
         launcher.wait_for('thumb', timeout=10)
         time.sleep(1.5)
         assert thumb <= shm_file_names()
-    assert not thumb & shm_file_names()
-    removed = int(launcher.output.getvalue().split('[launch] removed ')[1].split()[0])
-    assert removed == len([name for name in thumb if not name.endswith('_el')])
+    assert not segments(thumb) & shm_file_names()
+    assert '[launch] removed 1 shared-memory segment that killed nodes left' in (
+        launcher.output.getvalue())
 
 
 def test_launch_warns_when_fifo_processes_outnumber_the_cores(model: pathlib.Path) -> None:
