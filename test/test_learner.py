@@ -491,6 +491,42 @@ def test_auto_precision_is_bf16_only_with_amx(monkeypatch: pytest.MonkeyPatch, c
         cpu_has_amx.cache_clear()  # the real CPU's answer for the other tests
 
 
+ZEN1_CPUINFO = """processor\t: 0
+vendor_id\t: AuthenticAMD
+cpu family\t: 23
+model\t\t: 1
+model name\t: AMD EPYC
+flags\t\t: fpu avx2
+
+processor\t: 1
+vendor_id\t: AuthenticAMD
+cpu family\t: 25
+model\t\t: 17
+model name\t: Other
+"""
+
+
+@pytest.mark.parametrize('cpuinfo, expected', [
+    (ZEN1_CPUINFO, 'AMD EPYC (cpu family 23, model 1)'),     # the first processor's block
+    ('model name\t: Some CPU\n', 'Some CPU'),                 # no numbers: the name alone
+    ('cpu family\t: 6\nmodel\t: 143\nmodel name\t: Xeon\n', 'Xeon (cpu family 6, model 143)')])
+def test_cpu_model_names_the_generation(monkeypatch: pytest.MonkeyPatch, cpuinfo: str,
+                                        expected: str) -> None:
+    from magcla_ros.core import torch_settings
+
+    monkeypatch.setattr(torch_settings, '_cpuinfo', lambda: cpuinfo)
+    assert torch_settings.cpu_model() == expected
+
+
+def test_cpu_model_without_cpuinfo_falls_back_to_platform(monkeypatch: pytest.MonkeyPatch) -> None:
+    import platform
+
+    from magcla_ros.core import torch_settings
+
+    monkeypatch.setattr(torch_settings, '_cpuinfo', lambda: '')
+    assert torch_settings.cpu_model() == (platform.processor() or platform.machine())
+
+
 @pytest.mark.parametrize('groups', [1, 6])
 def test_bf16_losses_and_gradients_agree_with_fp32_on_the_same_batch(
         hand: HandPartition, groups: int) -> None:

@@ -60,13 +60,26 @@ def precision_name(amp_dtype: torch.dtype | None) -> str:
 
 
 def cpu_model() -> str:
-    """Return the CPU's model name (``/proc/cpuinfo``, else ``platform.processor()``)."""
+    """Return the CPU's model name with its family and model numbers (``/proc/cpuinfo``).
+
+    A virtual machine often names its CPU only 'AMD EPYC': the numbers tell its generations
+    apart (family 23 model 1 is Zen 1, whose AVX2 units are half as wide as later ones'), which
+    a run's pace in sessions.csv depends on. Without ``/proc/cpuinfo``: ``platform.processor()``.
+    """
     import platform
 
+    fields: dict[str, str] = {}
     for line in _cpuinfo().splitlines():
-        if line.startswith('model name'):
-            return line.split(':', 1)[1].strip()
-    return platform.processor() or platform.machine()
+        if not line.strip():
+            break  # the first processor's block is enough
+        key, _, value = line.partition(':')
+        fields.setdefault(key.strip(), value.strip())
+    name = fields.get('model name')
+    if name is None:
+        return platform.processor() or platform.machine()
+    numbers = ', '.join(f'{key} {fields[key]}' for key in ('cpu family', 'model')
+                        if fields.get(key))
+    return f'{name} ({numbers})' if numbers else name
 
 
 def configure_torch(config: TrainConfig) -> None:
