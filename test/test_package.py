@@ -78,8 +78,10 @@ def test_colcon_build_installs_node_executables_and_ament_index(tmp_path: pathli
         if agent.poll() is None:
             agent.kill()
             agent.wait()
-    assert f'thumb: magcla actor of {shipped} (the shipped default)' in ''.join(lines), lines
-    assert agent.returncode == 0, lines
+    # The messages are whole strings: pytest would cut a list's repr to a line.
+    output = ''.join(lines)
+    assert f'thumb: magcla actor of {shipped} (the shipped default)' in output, output
+    assert agent.returncode == 0, output
 
 
 def test_package_xml_declares_ament_python_and_message_dependencies() -> None:

@@ -1,4 +1,4 @@
-"""A stop signal in a spin slice or while a node is built is a stop, not a crash (spinning).
+"""A stop signal in a spin slice, while a node is built or while it spins is a stop, not a crash.
 
 Once in about ten CI runs, SIGINT reached ``sim_node`` inside ``EventsExecutor.spin_once``,
 which raised pybind11's ``RuntimeError: Unable to convert call argument '0' to Python object``
@@ -7,6 +7,7 @@ after rclpy's handler had shut the context down; the simulator then exited 1 wit
 from __future__ import annotations
 
 import os
+import signal
 import pathlib
 import subprocess
 import sys
@@ -143,3 +144,94 @@ def test_a_stop_signal_while_the_node_is_built_is_a_stop_not_a_crash(
     if entry == 'recorder':  # finalized, not left open without its footer
         assert bag.read_bytes().endswith(b'\x89MCAP0\r\n')
         assert 'wrote 0 messages' in done.stdout
+
+
+INTERRUPTED_WHILE_SPINNING = '''
+import os, sys, threading, time
+import rclpy
+from rclpy.node import Node
+from magcla_ros.nodes import recorder_node, sim_node, spinning
+
+entry, bag = sys.argv[1:3]
+
+
+def busy() -> None:
+    """Run Python for most of the time, as a callback does, so that a SIGINT lands in it."""
+    try:
+        print('spinning', flush=True)
+        start = time.monotonic()
+        while time.monotonic() - start < 0.2:
+            pass
+    except KeyboardInterrupt:
+        print('KeyboardInterrupt in a callback', flush=True)
+        raise
+
+
+class Spinning(Node):
+    """A node with a busy timer; for the simulator's loop also what it reads of SimNode."""
+
+    def __init__(self) -> None:
+        super().__init__('interrupted_while_spinning')
+        self.create_timer(0.25, busy)
+        self.done, self.stopping = threading.Event(), threading.Event()
+        self.cond, self.exit_code = threading.Condition(), 0
+        self.step_thread = threading.Thread(target=self.stopping.wait)
+
+
+if entry == 'run_node':  # agent, fault and camera nodes
+    spinning.exit_after(lambda: spinning.run_node('test_node', Spinning, args=[]))
+elif entry == 'sim':
+    sim_node.SimNode = Spinning
+    spinning.exit_after(lambda: sim_node.run([]))
+else:
+    init = recorder_node.RecorderNode.__init__
+
+    def busy_init(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        self.create_timer(0.25, busy)
+
+    recorder_node.RecorderNode.__init__ = busy_init
+    sys.exit(recorder_node.main(['--ros-args', '-p', f'path:={bag}']))
+'''
+
+
+@pytest.mark.parametrize('entry', ['run_node', 'sim', 'recorder'])
+def test_sigints_while_a_node_spins_stop_it_without_a_keyboard_interrupt(
+        entry: str, tmp_path: pathlib.Path) -> None:
+    """``ros2 run``'s Ctrl-C: rclpy stops the node; no KeyboardInterrupt lands in a callback.
+
+    Before ``spinning.init_rclpy``, Python's own SIGINT handler raised KeyboardInterrupt
+    wherever the main thread was, after rclpy's handler had run: in a callback, or while the
+    events executor was built or shut down, where an agent aborted (SIGABRT) or exited 130.
+    """
+    domain = free_domain_id(start=20, avoid=USED_DOMAINS)
+    USED_DOMAINS.append(domain)
+    env = {**os.environ, 'ROS_DOMAIN_ID': str(domain), 'PYTHONUNBUFFERED': '1',
+           'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+    bag = tmp_path / 'interrupted.mcap'
+    process = subprocess.Popen(
+        [sys.executable, '-c', INTERRUPTED_WHILE_SPINNING, entry, str(bag)], env=env,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert process.stdout is not None
+        seen = []
+        for line in process.stdout:  # the first busy callback has started
+            seen.append(line)
+            if line.startswith('spinning'):
+                break
+        time.sleep(0.05)
+        for _ in range(10):  # a burst, as from a held Ctrl-C or a script's retries
+            if process.poll() is not None:
+                break
+            process.send_signal(signal.SIGINT)
+            time.sleep(0.02)
+        output = ''.join(seen) + process.communicate(timeout=60)[0]
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert 'KeyboardInterrupt' not in output, output
+    assert 'Traceback' not in output and 'Fatal Python error' not in output, output
+    assert process.returncode == 0, output
+    if entry == 'recorder':
+        assert bag.read_bytes().endswith(b'\x89MCAP0\r\n')

@@ -43,7 +43,7 @@ from rosgraph_msgs.msg import Clock
 
 from magcla_ros.bag.writer import BagWriter, qos_dict
 from magcla_ros.core.hand import AGENT_NAMES
-from magcla_ros.nodes import topics
+from magcla_ros.nodes import spinning, topics
 
 RECORDER_DEPTH = 100
 """Reader history: the recorder may fall behind a few steps under load and loses nothing."""
@@ -254,7 +254,7 @@ def main(args: list[str] | None = None) -> int:
 
     Exit codes: 0 after a normal stop, 1 if writing the bag failed, 2 for a bad parameter.
     """
-    rclpy.init(args=args)
+    spinning.init_rclpy(args)
     node = None
     code = 0
     try:

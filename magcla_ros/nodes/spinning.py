@@ -134,6 +134,23 @@ def graph_nodes_on_domain(domain_id: int, wait: float = DISCOVERY_WAIT_S) -> lis
         rclpy.try_shutdown(context=context)
 
 
+def init_rclpy(args: Sequence[str] | None) -> None:
+    """``rclpy.init``, with SIGINT stopping the node only through rclpy, as SIGTERM does.
+
+    rclpy's SIGINT handler shuts the context down, which ends the spin loop, and then calls
+    the handler it replaced. Python's default handler raises KeyboardInterrupt in the main
+    thread wherever it is, also while the events executor is being built or shut down:
+    there, an agent started alone (``ros2 run``) and stopped with SIGINT aborted (SIGABRT,
+    "Destroying callback manager with callbacks remaining") or exited 130 (2026-12-23:
+    1 in about 100 single SIGINTs, 1 in 8 bursts of 30; once in CI). With SIGINT ignored in
+    Python before rclpy installs its handler, that handler chains to nothing, as it always
+    did in the launcher's children. A SIGINT during ``rclpy.init`` itself (18-37 ms here) is
+    lost.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    rclpy.init(args=args)
+
+
 def events_executor(node: Node) -> Executor:
     """Return an events executor with ``node`` added."""
     executor = EventsExecutor(context=node.context)
@@ -183,7 +200,7 @@ def run_node(name: str, make_node: Callable[[], Node],
     once gave a traceback and exit 1 when ``magcla launch`` was stopped during start-up.
     """
     setup_errors = (*setup_errors, ParameterException, DomainTaken)
-    rclpy.init(args=args)
+    init_rclpy(args)
     node = None
     try:
         node = make_node()
