@@ -19,6 +19,7 @@ stopped, it removes what killed ones left in ``/dev/shm`` (:func:`remove_abandon
 """
 from __future__ import annotations
 
+import argparse
 import contextlib
 import dataclasses
 import fcntl
@@ -39,6 +40,13 @@ DDS_PORT_BASE = 7400
 DDS_DOMAIN_GAIN = 250
 DDS_UNICAST_OFFSET = 10
 MAX_DOMAIN_ID = 101  # the largest id that Fast DDS' default port mapping allows on Linux
+MAX_ROS_DOMAIN_ID = 232
+"""The largest id ROS 2 takes at all: above it the RTPS port mapping runs past port 65535.
+
+Ids 102-232 work on Linux only with few participants (their ports reach into the ephemeral
+range), so a free domain is picked from 1-:data:`MAX_DOMAIN_ID`; one asked for by hand may be
+any of 0-232, as with ``ros2``.
+"""
 PROBED_PARTICIPANTS = 32
 """Participant indices probed: a graph that lost its first participant still holds others."""
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -82,6 +90,43 @@ def domain_is_free(domain_id: int) -> bool:
             except OSError:
                 return False
     return True
+
+
+def parse_domain_id(text: str) -> int:
+    """Return the ROS domain id ``text`` names; a ValueError says why it names none."""
+    try:
+        value = int(text.strip())
+    except ValueError:
+        raise ValueError(f'{text!r} is not a whole number') from None
+    if not 0 <= value <= MAX_ROS_DOMAIN_ID:
+        raise ValueError(f'{value} is not a ROS domain id (0-{MAX_ROS_DOMAIN_ID})')
+    return value
+
+
+def domain_id_argument(text: str) -> int:
+    """Parse ``--domain-id`` (an argparse ``type``): a usage error rather than DDS' own.
+
+    Without it, -1 raised a RuntimeError from rclpy and 300 left Fast DDS printing port errors
+    while the command waited for a graph it could never reach.
+    """
+    try:
+        return parse_domain_id(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def environment_domain_id() -> int | None:
+    """Return ``$ROS_DOMAIN_ID`` as an id, None where it is unset or empty.
+
+    Raises ValueError, naming the variable, for a value that is not an id.
+    """
+    text = os.environ.get('ROS_DOMAIN_ID', '').strip()
+    if not text:
+        return None
+    try:
+        return parse_domain_id(text)
+    except ValueError as error:
+        raise ValueError(f'ROS_DOMAIN_ID={text!r}: {error}') from None
 
 
 def free_domain_id(start: int = 1, avoid: Sequence[int] = ()) -> int:

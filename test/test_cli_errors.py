@@ -300,3 +300,36 @@ def test_a_terminated_train_says_which_checkpoint_it_keeps(
     assert (f'terminated (SIGTERM); {run_dir} keeps its checkpoint of epoch 2'
             in capsys.readouterr().err)
     assert signal.getsignal(signal.SIGTERM) == before  # the handler goes with the training
+
+
+@pytest.mark.parametrize('command', [
+    ['fault', 'thumb'], ['bag', 'replay', 'x.mcap'], ['launch'], ['collect'], ['loop']])
+@pytest.mark.parametrize('bad', ['-1', '233', 'abc'])
+def test_a_domain_id_outside_ros_range_is_a_usage_error(
+        command: list[str], bad: str, capsys: pytest.CaptureFixture) -> None:
+    # Was: -1 a RuntimeError from rclpy, 300 Fast DDS port errors and a wait for no graph.
+    with pytest.raises(SystemExit) as stop:
+        magcla([*command, '--domain-id', bad])
+    assert stop.value.code == 2
+    assert 'argument --domain-id: ' in capsys.readouterr().err
+
+
+def test_ros_domain_id_that_is_no_id_stops_fault_and_replay_before_dds(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from magcla_ros.launcher import environment_domain_id, parse_domain_id
+
+    assert [parse_domain_id(text) for text in ('0', ' 7 ', '232')] == [0, 7, 232]
+    monkeypatch.delenv('ROS_DOMAIN_ID', raising=False)
+    assert environment_domain_id() is None
+    monkeypatch.setenv('ROS_DOMAIN_ID', '')
+    assert environment_domain_id() is None
+    bag = tmp_path / 'head.mcap'
+    bag.write_bytes(b'\x89MCAP0\r\n')  # a bag cut off after its magic: past the bag checks
+    for bad, why in (('abc', "'abc' is not a whole number"),
+                     ('300', '300 is not a ROS domain id (0-232)')):
+        monkeypatch.setenv('ROS_DOMAIN_ID', bad)
+        assert magcla(['fault', 'thumb', '--timeout', '0.1']) == 2
+        assert f"magcla fault: ROS_DOMAIN_ID='{bad}': {why}" in capsys.readouterr().err
+        assert magcla(['bag', 'replay', str(bag)]) == 2
+        assert f"magcla bag replay: ROS_DOMAIN_ID='{bad}': {why}" in capsys.readouterr().err

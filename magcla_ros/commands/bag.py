@@ -13,10 +13,11 @@
 from __future__ import annotations
 
 import argparse
-import os
 import pathlib
 import sys
 from typing import Any
+
+from magcla_ros.launcher import domain_id_argument, environment_domain_id
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -41,7 +42,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     replay.add_argument('bag')
     replay.add_argument('--rate', type=float, default=1.0,
                         help='speed factor: 2.0 plays twice as fast')
-    replay.add_argument('--domain-id', type=int,
+    replay.add_argument('--domain-id', type=domain_id_argument,
                         help='ROS_DOMAIN_ID to publish on (default: $ROS_DOMAIN_ID or 0)')
     replay.add_argument('--topic', action='append', help='replay only this topic (repeatable)')
     replay.add_argument('--wait', type=float, default=1.0,
@@ -132,9 +133,11 @@ def run_replay(args: argparse.Namespace) -> int:
     if args.rate <= 0:
         print('magcla bag replay: --rate must be positive', file=sys.stderr)
         return 2
-    domain = args.domain_id
-    if domain is None and os.environ.get('ROS_DOMAIN_ID'):
-        domain = int(os.environ['ROS_DOMAIN_ID'])
+    try:
+        domain = args.domain_id if args.domain_id is not None else environment_domain_id()
+    except ValueError as error:
+        print(f'magcla bag replay: {error}', file=sys.stderr)
+        return 2
     print(f'magcla bag replay: {args.bag} at {args.rate}x on ROS_DOMAIN_ID={domain or 0}')
     try:
         result = replay(args.bag, rate=args.rate, domain_id=domain, topics=args.topic,

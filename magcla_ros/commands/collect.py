@@ -30,6 +30,8 @@ import tempfile
 import time
 from typing import Any, IO
 
+from magcla_ros.launcher import domain_id_argument
+
 DEFAULT_AGENT_TIMEOUT = 2.0
 """Seconds per step before a slow agent is held open (a busy machine is not a malfunction)."""
 
@@ -44,7 +46,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     add_collect_arguments(parser)
     # Not shared with `magcla loop`, whose bags always go to <work-dir>/bags.
     parser.add_argument('--bag-dir', default='bags', help='where the bag goes')
-    parser.add_argument('--domain-id', type=int,
+    parser.add_argument('--domain-id', type=domain_id_argument,
                         help='ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else a free one)')
     parser.set_defaults(run=run)
     return parser

@@ -13,6 +13,8 @@ import sys
 import time
 from typing import Any
 
+from magcla_ros.launcher import domain_id_argument, environment_domain_id
+
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     """Register ``magcla fault``."""
@@ -21,7 +23,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
         description='Publish a fault request on /fault: a finger (wrist, thumb, index, '
                     'middle, ring, little), a comma list, or none to clear.')
     parser.add_argument('faults', help="e.g. thumb, 'index,middle' or none")
-    parser.add_argument('--domain-id', type=int,
+    parser.add_argument('--domain-id', type=domain_id_argument,
                         help='ROS_DOMAIN_ID of the graph (default: $ROS_DOMAIN_ID or 0)')
     parser.add_argument('--timeout', type=float, default=10.0,
                         help='seconds to wait for fault_node (default: 10)')
@@ -44,6 +46,12 @@ def run(args: argparse.Namespace) -> int:
         print(f'magcla fault: {error}', file=sys.stderr)
         return 2
 
+    try:
+        domain = args.domain_id if args.domain_id is not None else environment_domain_id() or 0
+    except ValueError as error:
+        print(f'magcla fault: {error}', file=sys.stderr)
+        return 2
+
     import rclpy
     from diagnostic_msgs.msg import DiagnosticStatus
     from rclpy.context import Context
@@ -52,8 +60,6 @@ def run(args: argparse.Namespace) -> int:
 
     from magcla_ros.nodes import topics
 
-    domain = args.domain_id if args.domain_id is not None else int(
-        os.environ.get('ROS_DOMAIN_ID', '0') or 0)
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     text = format_faults(faults, partition)
     confirmed: list[str] = []

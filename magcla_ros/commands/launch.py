@@ -27,8 +27,9 @@ from typing import Any, Mapping
 import magcla_ros
 
 from magcla_ros.launcher import (
-    describe_exit, domain_is_free, fifo_core_warning, free_domain_id, graph_environment, Launcher,
-    node_command, ProcessSpec, SchedulingError, stop_signals, StopRequested)
+    describe_exit, domain_id_argument, domain_is_free, environment_domain_id, fifo_core_warning,
+    free_domain_id, graph_environment, Launcher, node_command, ProcessSpec, SchedulingError,
+    stop_signals, StopRequested)
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -61,7 +62,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
                         help='run the simulator and the agents under SCHED_FIFO at this '
                         'priority (needs root or CAP_SYS_NICE; default: graph.yaml '
                         'launch.fifo_priority, 0 = off)')
-    parser.add_argument('--domain-id', type=int,
+    parser.add_argument('--domain-id', type=domain_id_argument,
                         help='ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else a free one)')
     parser.add_argument('--results', help='also keep the per-episode JSON lines here')
     parser.add_argument('--camera', action='store_true',
@@ -206,20 +207,18 @@ def check_faults(task: str, fault: Mapping[str, Any]) -> None:
 def choose_domain(requested: int | None) -> int:
     """Return the ROS domain a graph runs on: ``requested``, else ROS_DOMAIN_ID, else a free one.
 
-    Raises ConfigError for a ROS_DOMAIN_ID that is not a whole number (rather than a traceback
-    from int() deep in a command).
+    Raises ConfigError for a ROS_DOMAIN_ID that is not a domain id (rather than a traceback
+    from int() deep in a command, or DDS' own errors).
     """
     if requested is not None:
         return requested
-    from_env = os.environ.get('ROS_DOMAIN_ID', '').strip()
-    if not from_env:
-        return free_domain_id()
     try:
-        return int(from_env)
-    except ValueError:
+        from_env = environment_domain_id()
+    except ValueError as error:
         from magcla_ros.core.config import ConfigError
 
-        raise ConfigError(f'ROS_DOMAIN_ID={from_env!r} is not a whole number') from None
+        raise ConfigError(str(error)) from None
+    return free_domain_id() if from_env is None else from_env
 
 
 def check_domain(domain: int) -> str | None:

@@ -54,6 +54,8 @@ from typing import Any
 
 import numpy as np
 
+from magcla_ros.launcher import domain_id_argument
+
 LOOP_FIELDS = ('round', 'bag_episodes', 'collect_success', 'collect_rotation_error_deg',
                'validation_success', 'test_success', 'test_mean_final_rotation_error_deg',
                'collect_s', 'train_s', 'test_s', 'started_from', 'model')
@@ -82,7 +84,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     parser.add_argument('--work-dir', required=True,
                         help='folder for bags/, runs/, models/ and loop.csv')
     add_collect_arguments(parser)
-    parser.add_argument('--domain-id', type=int,
+    parser.add_argument('--domain-id', type=domain_id_argument,
                         help='ROS_DOMAIN_ID of the graph (default: $ROS_DOMAIN_ID, else a free '
                              'one)')
     parser.add_argument('--init-run', metavar='RUN_DIR',
