@@ -235,3 +235,17 @@ def test_sigints_while_a_node_spins_stop_it_without_a_keyboard_interrupt(
     assert process.returncode == 0, output
     if entry == 'recorder':
         assert bag.read_bytes().endswith(b'\x89MCAP0\r\n')
+
+
+@pytest.mark.parametrize('node', ['fault_node', 'sim_node', 'recorder_node'])
+def test_a_node_refuses_a_ros_domain_id_that_is_no_id_in_one_line(
+        node: str, tmp_path: pathlib.Path) -> None:
+    """``ROS_DOMAIN_ID=abc ros2 run ...``: exit code 2 and one line, not rcl's traceback."""
+    env = {**os.environ, 'ROS_DOMAIN_ID': 'abc', 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+    done = subprocess.run(
+        [sys.executable, '-m', f'magcla_ros.nodes.{node}', '--ros-args',
+         '-p', f'path:={tmp_path / "never.mcap"}'],
+        env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr == f"{node}: ROS_DOMAIN_ID='abc': 'abc' is not a whole number\n"
+    assert not (tmp_path / 'never.mcap').exists()

@@ -254,7 +254,7 @@ def main(args: list[str] | None = None) -> int:
 
     Exit codes: 0 after a normal stop, 1 if writing the bag failed, 2 for a bad parameter.
     """
-    spinning.init_rclpy(args)
+    spinning.init_rclpy(args, 'recorder_node')
     node = None
     code = 0
     try:

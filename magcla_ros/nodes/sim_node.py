@@ -511,7 +511,7 @@ def main(args: list[str] | None = None) -> NoReturn:
 
 def run(args: list[str] | None = None) -> int:
     """Run the simulator until its episodes are done or SIGINT/SIGTERM; the exit code."""
-    spinning.init_rclpy(args)
+    spinning.init_rclpy(args, 'sim_node')
     node = None
     try:
         node = SimNode()

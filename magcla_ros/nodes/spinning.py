@@ -21,6 +21,8 @@ from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 
+from magcla_ros.launcher import environment_domain_id
+
 SHUTDOWN_POLL_S = 0.1
 """How often the loop looks whether the context was shut down (by a signal)."""
 DISCOVERY_WAIT_S = 4.0
@@ -134,8 +136,11 @@ def graph_nodes_on_domain(domain_id: int, wait: float = DISCOVERY_WAIT_S) -> lis
         rclpy.try_shutdown(context=context)
 
 
-def init_rclpy(args: Sequence[str] | None) -> None:
+def init_rclpy(args: Sequence[str] | None, name: str) -> None:
     """``rclpy.init``, with SIGINT stopping the node only through rclpy, as SIGTERM does.
+
+    A ``$ROS_DOMAIN_ID`` that is no domain id ends the process first, exit code 2, with one
+    line naming the node (``name``) and the variable: rcl's RCLError traceback otherwise.
 
     rclpy's SIGINT handler shuts the context down, which ends the spin loop, and then calls
     the handler it replaced. Python's default handler raises KeyboardInterrupt in the main
@@ -147,6 +152,11 @@ def init_rclpy(args: Sequence[str] | None) -> None:
     did in the launcher's children. A SIGINT during ``rclpy.init`` itself (18-37 ms here) is
     lost.
     """
+    try:
+        environment_domain_id()
+    except ValueError as error:
+        print(f'{name}: {error}', file=sys.stderr)
+        exit_now(2)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     rclpy.init(args=args)
 
@@ -200,7 +210,7 @@ def run_node(name: str, make_node: Callable[[], Node],
     once gave a traceback and exit 1 when ``magcla launch`` was stopped during start-up.
     """
     setup_errors = (*setup_errors, ParameterException, DomainTaken)
-    init_rclpy(args)
+    init_rclpy(args, name)
     node = None
     try:
         node = make_node()
