@@ -606,7 +606,7 @@ def test_train_presets_load() -> None:
     ({'polyak': 1.5}, 'polyak'), ({'batch_size': 0}, 'batch_size'),
     ({'grad_clip': -1.0}, 'grad_clip'), ({'device': 'tpu'}, 'device'),
     ({'hidden_sizes': [256, 0]}, 'hidden_sizes'), ({'gamma': 1.0}, 'gamma'),
-    ({'epoch': 3}, 'epoch'),
+    ({'epoch': 3}, 'epoch'), ({'seed': -1}, 'seed'), ({'seed': 2 ** 64}, 'seed'),
 ])
 def test_bad_train_values_name_the_key(overrides: dict, key: str) -> None:
     with pytest.raises(ConfigError, match=key):

@@ -24,6 +24,8 @@ LEGACY_DEFAULTS: dict[str, Any] = {'random_scope': 'agent', 'train_faults': 0.0,
 """Values of fields that run.json files written before the field existed were trained with."""
 DEFAULT_PRESET = 'paper'
 TRAIN_YAML = 'train.yaml'
+MAX_SEED = 2 ** 64 - 1
+"""The largest seed torch takes (``manual_seed``); numpy takes any non-negative one."""
 
 
 @dataclasses.dataclass
@@ -191,6 +193,10 @@ class TrainConfig:
             raise ConfigError(f"device: expected 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
         if not self.task:
             raise ConfigError('task: must not be empty')
+        if not 0 <= self.seed <= MAX_SEED:
+            # numpy's SeedSequence refuses a negative seed, torch one past 64 bits, both deep
+            # in the trainer's set-up, with a traceback.
+            raise ConfigError(f'seed: must lie in 0..2**64-1, got {self.seed}')
 
 
 def load_train_config(preset: str | None = None, overrides: Mapping[str, Any] | None = None,
