@@ -534,6 +534,9 @@ def test_bad_parameters_exit_2_with_one_clear_line(models: dict[str, pathlib.Pat
         ('fault_node', {'schedule': 'x:thumb'}, "fault schedule entry 'x:thumb'"),
         ('sim_node', {'agents': 'wrist,pinky'}, "unknown finger/agent 'pinky'"),
         ('sim_node', {'mode': 'fast'}, 'mode must be one of'),
+        ('sim_node', {'seed': -1}, 'seed must not be negative, got -1'),
+        ('agent_node', {'finger': 'thumb', 'model': magcla, 'noise': -0.5},
+         'noise must not be negative, got -0.5'),
         ('recorder_node', {'compression': 'lz4', 'path': str(tmp_path / 'new.mcap')},
          "compression must be one of ['none', 'zstd']"),
         ('recorder_node', {'path': str(existing)}, 'File exists'),
@@ -546,10 +549,11 @@ def test_bad_parameters_exit_2_with_one_clear_line(models: dict[str, pathlib.Pat
          '--faults', 'thumb,pinky'],
         [sys.executable, '-m', 'magcla_ros.cli', 'launch', '--model', magcla,
          '--fault-schedule', '30:pinky'],
+        [sys.executable, '-m', 'magcla_ros.cli', 'launch', '--model', magcla, '--seed', '-1'],
     ]
     expected = [text for _, _, text in cases] + [
         'but the model', 'unknown finger(s) pinky',
-        "unknown finger(s) pinky in fault 'pinky'"]
+        "unknown finger(s) pinky in fault 'pinky'", 'sim_node: seed must not be negative']
     for result, text in zip(run_all(commands, env), expected):
         what = ' '.join(result.args[2:])
         assert result.returncode == 2, f'{what}: {result.returncode}\n{result.stderr}'

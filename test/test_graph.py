@@ -12,6 +12,7 @@ import io
 import json
 import os
 import pathlib
+import re
 import signal
 import subprocess
 import sys
@@ -501,6 +502,25 @@ def test_fifo_priority_goes_to_the_step_path_only_and_is_checked(model: pathlib.
     for bad in (-1, 100):
         with pytest.raises(ConfigError, match='fifo_priority'):
             graph_specs(GraphOptions(model=str(model), fifo_priority=bad))
+
+
+@pytest.mark.parametrize('option, message', [
+    ({'seed': -1}, 'sim_node: seed must not be negative, got -1'),
+    ({'episodes': -2}, 'sim_node: episodes must not be negative, got -2'),
+    ({'agent_timeout': 0.0}, 'sim_node: agent_timeout must be positive, got 0.0'),
+    ({'agent_timeout': float('nan')}, 'sim_node: agent_timeout must be positive, got nan'),
+    ({'noise': -0.5}, 'agent_node: noise must not be negative, got -0.5'),
+    ({'sim_overrides': {'period': -0.04}}, 'sim_node: period must be positive, got -0.04'),
+    ({'sim_overrides': {'startup_timeout': -1.0}}, 'sim_node: startup_timeout must be 0'),
+])
+def test_launch_refuses_node_values_out_of_range_before_anything_starts(
+        model: pathlib.Path, option: dict, message: str) -> None:
+    # Was: the graph started, the node the value reached exited 2, the rest waited for it.
+    from magcla_ros.core.config import ConfigError
+
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        graph_specs(GraphOptions(model=str(model), **option))
+    graph_specs(GraphOptions(model=str(model), seed=0, episodes=0, noise=0.0))  # the edges
 
 
 def test_launcher_lines_line_up_after_their_labels() -> None:

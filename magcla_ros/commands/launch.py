@@ -145,6 +145,7 @@ def graph_specs(options: GraphOptions, config: Mapping[str, Any] | None = None
     if options.noise is not None:
         agent['noise'] = options.noise
     agent.update(options.agent_overrides)
+    check_node_numbers(sim, agent)
     recorder = node_parameters(config, 'recorder_node')
     recorder.update(task=task, agents=','.join(agents))
     if options.bag_dir is not None:
@@ -183,6 +184,23 @@ def graph_specs(options: GraphOptions, config: Mapping[str, Any] | None = None
     specs.append(ProcessSpec('sim', node_command('sim_node', sim), fifo_priority=fifo))
     return specs, {'model': str(model), 'task': task, 'agents': agents,
                    'algo': manifest.get('algo'), 'stop_timeout': launch.get('stop_timeout', 5.0)}
+
+
+def check_node_numbers(sim: Mapping[str, Any], agent: Mapping[str, Any]) -> None:
+    """Refuse simulator and agent values out of range before anything starts (ConfigError).
+
+    The nodes' own rules (:mod:`magcla_ros.nodes.parameter_checks`): the node a bad value
+    reached would exit at start-up, and the rest of the graph wait for it.
+    """
+    from magcla_ros.core.config import ConfigError
+    from magcla_ros.nodes.parameter_checks import check_agent_parameters, check_sim_parameters
+
+    for node, check, parameters in (('sim_node', check_sim_parameters, sim),
+                                    ('agent_node', check_agent_parameters, agent)):
+        try:
+            check(parameters)
+        except (TypeError, ValueError) as error:
+            raise ConfigError(f'{node}: {error}') from None
 
 
 def check_faults(task: str, fault: Mapping[str, Any]) -> None:

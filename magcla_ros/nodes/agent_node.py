@@ -46,6 +46,7 @@ from std_msgs.msg import Float64MultiArray
 from magcla_ros.core.hand import partition_from_model
 from magcla_ros.core.hand_env import EPISODE_STEPS
 from magcla_ros.nodes import conversions, spinning, topics
+from magcla_ros.nodes.parameter_checks import check_agent_parameters
 
 BUFFERED_TICKS = 64
 """Steps of partial input kept; older ones are dropped (a step that never completed)."""
@@ -81,8 +82,7 @@ class AgentNode(Node):
                              'single-policy model)')
         if inputs not in INPUTS:
             raise ValueError(f'inputs must be one of {INPUTS}, got {inputs!r}')
-        if noise < 0:
-            raise ValueError(f'noise must not be negative, got {noise}')
+        check_agent_parameters({'noise': noise})
         # Imported here, not at the top: torch loads while the discovery runs.
         from magcla_ros.core.policy import load_agent_policy
         from magcla_ros.core.shipped import default_model, find_model

@@ -26,8 +26,8 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from magcla_ros.nodes.conversions import split_tick
+from magcla_ros.nodes.parameter_checks import MODES
 
-MODES = ('lockstep', 'realtime')
 WAITING_LOG_PERIOD_S = 5.0
 """How often the first step says which agents it is still waiting for."""
 THROTTLE_S = 1.0

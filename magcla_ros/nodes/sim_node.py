@@ -70,8 +70,9 @@ from magcla_ros.core.fault_schedule import FaultSchedule, format_faults, schedul
 from magcla_ros.core.hand import SINGLE_AGENT
 from magcla_ros.core.hand_env import EPISODE_STEPS, HandEnv, is_success
 from magcla_ros.nodes import conversions, spinning, topics
-from magcla_ros.nodes.command_gate import AgentLink, CommandGate, MODES
+from magcla_ros.nodes.command_gate import AgentLink, CommandGate
 from magcla_ros.nodes.markers import MarkerBuilder
+from magcla_ros.nodes.parameter_checks import check_sim_parameters
 from magcla_ros.nodes.run_report import RunReport
 
 DEADLINE_SPIN_S = 0.002
@@ -100,16 +101,10 @@ class SimNode(Node):
         self.recorder_lag_steps = int(self.declare_parameter('recorder_lag_steps', 50).value)
         self.recorder_timeout = float(self.declare_parameter('recorder_timeout', 2.0).value)
         results_path = self.declare_parameter('results_path', '').value
-        if self.mode not in MODES:
-            raise ValueError(f'mode must be one of {MODES}, got {self.mode!r}')
-        if not (self.period > 0 and self.agent_timeout > 0):
-            raise ValueError(f'period and agent_timeout must be positive, got {self.period} '
-                             f'and {self.agent_timeout}')
-        if self.seed_base < 0 or self.episodes < 0:
-            raise ValueError('seed and episodes must not be negative')
-        if self.startup_timeout < 0:
-            raise ValueError(f'startup_timeout must be 0 (wait for every agent) or positive, '
-                             f'got {self.startup_timeout}')
+        check_sim_parameters({
+            'mode': self.mode, 'period': self.period, 'agent_timeout': self.agent_timeout,
+            'seed': self.seed_base, 'episodes': self.episodes,
+            'startup_timeout': self.startup_timeout})
 
         self.env = HandEnv(self.task)
         self.partition = self.env.partition
