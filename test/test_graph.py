@@ -512,6 +512,9 @@ def test_fifo_priority_goes_to_the_step_path_only_and_is_checked(model: pathlib.
     ({'noise': -0.5}, 'agent_node: noise must not be negative, got -0.5'),
     ({'sim_overrides': {'period': -0.04}}, 'sim_node: period must be positive, got -0.04'),
     ({'sim_overrides': {'startup_timeout': -1.0}}, 'sim_node: startup_timeout must be 0'),
+    ({'sim_overrides': {'markers_every': -1}}, 'sim_node: markers_every must not be negative'),
+    ({'sim_overrides': {'recorder_timeout': -2.0}}, 'sim_node: recorder_timeout must not be'),
+    ({'agent_overrides': {'discovery_wait': -1.0}}, 'agent_node: discovery_wait must not be'),
 ])
 def test_launch_refuses_node_values_out_of_range_before_anything_starts(
         model: pathlib.Path, option: dict, message: str) -> None:

@@ -82,7 +82,7 @@ class AgentNode(Node):
                              'single-policy model)')
         if inputs not in INPUTS:
             raise ValueError(f'inputs must be one of {INPUTS}, got {inputs!r}')
-        check_agent_parameters({'noise': noise})
+        check_agent_parameters({'noise': noise, 'discovery_wait': discovery_wait})
         # Imported here, not at the top: torch loads while the discovery runs.
         from magcla_ros.core.policy import load_agent_policy
         from magcla_ros.core.shipped import default_model, find_model

@@ -26,8 +26,11 @@ def check_sim_parameters(parameters: Mapping[str, Any]) -> None:
     for key in ('period', 'agent_timeout'):
         if key in parameters and not float(parameters[key]) > 0:
             raise ValueError(f'{key} must be positive, got {parameters[key]}')
-    for key in ('seed', 'episodes'):
+    for key in ('seed', 'episodes', 'markers_every', 'recorder_lag_steps'):
         if key in parameters and int(parameters[key]) < 0:
+            raise ValueError(f'{key} must not be negative, got {parameters[key]}')
+    for key in ('late_threshold', 'recorder_timeout', 'discovery_wait'):
+        if key in parameters and not float(parameters[key]) >= 0:
             raise ValueError(f'{key} must not be negative, got {parameters[key]}')
     if 'startup_timeout' in parameters and float(parameters['startup_timeout']) < 0:
         raise ValueError(f'startup_timeout must be 0 (wait for every agent) or positive, '
@@ -36,5 +39,6 @@ def check_sim_parameters(parameters: Mapping[str, Any]) -> None:
 
 def check_agent_parameters(parameters: Mapping[str, Any]) -> None:
     """Raise ValueError naming the first agent_node parameter out of its range (keys present)."""
-    if 'noise' in parameters and not float(parameters['noise']) >= 0:
-        raise ValueError(f'noise must not be negative, got {parameters["noise"]}')
+    for key in ('noise', 'discovery_wait'):
+        if key in parameters and not float(parameters[key]) >= 0:
+            raise ValueError(f'{key} must not be negative, got {parameters[key]}')

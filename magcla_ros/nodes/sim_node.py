@@ -104,7 +104,9 @@ class SimNode(Node):
         check_sim_parameters({
             'mode': self.mode, 'period': self.period, 'agent_timeout': self.agent_timeout,
             'seed': self.seed_base, 'episodes': self.episodes,
-            'startup_timeout': self.startup_timeout})
+            'startup_timeout': self.startup_timeout, 'markers_every': self.markers_every,
+            'recorder_lag_steps': self.recorder_lag_steps, 'late_threshold': self.late_threshold,
+            'recorder_timeout': self.recorder_timeout, 'discovery_wait': discovery_wait})
 
         self.env = HandEnv(self.task)
         self.partition = self.env.partition
