@@ -320,6 +320,38 @@ def test_plot_draws_runs_of_one_seed_apart_and_says_what_a_mean_leaves_out(
     assert 'share a seed' not in caplog.text
 
 
+def test_a_long_legend_goes_under_the_axes_where_it_hides_no_curve(
+        tmp_path: pathlib.Path) -> None:
+    import struct
+
+    from magcla_ros.core.plots import legend_placement, plot_learning_curves
+
+    fig5 = ['MAGCLA+SHER (n=1)', 'MAGCLA+HER (n=1)', 'MADDPG+SHER (n=1)', 'DDPG+HER (n=1)']
+    assert legend_placement(fig5)['loc'] == 'lower right'
+    assert legend_placement([*fig5, 'MAGCLA+SHER (restart) (n=1)'])['loc'] == 'upper center'
+    assert legend_placement(['MAGCLA+SHER (block-magcla-sher-paper-4w-s0-lost-e220) (n=1)'])[
+        'bbox_to_anchor'][1] < 0  # below the axes' bottom edge
+
+    def png_height(path: pathlib.Path) -> int:
+        return struct.unpack('>I', path.read_bytes()[20:24])[0]  # the IHDR chunk
+
+    def run_folder(name: str) -> pathlib.Path:
+        run = tmp_path / name
+        run.mkdir()
+        (run / 'run.json').write_text(json.dumps(
+            {'task': 'block', 'algo': 'magcla', 'replay': 'sher', 'seed': 0, 'config': {}}))
+        (run / 'progress.csv').write_text('epoch,env_steps,validation_success\n1,100,0.1\n')
+        return run
+
+    runs = [run_folder(f'attempt-{k}') for k in range(6)]  # one seed: labelled by folder
+    one = plot_learning_curves(runs[:1], tmp_path / 'one.png')
+    assert png_height(one) == 480  # a legend inside: the figure's own 4.0 in at 120 dpi
+    five = png_height(plot_learning_curves(runs[:5], tmp_path / 'five.png'))
+    six = png_height(plot_learning_curves(runs, tmp_path / 'six.png'))
+    # Under the axes, with room of its own: each entry adds a line to the image.
+    assert 480 < five < six
+
+
 def test_env_step_ticks_read_as_thousands_and_millions() -> None:
     from magcla_ros.core.plots import steps_label
 

@@ -18,7 +18,7 @@ import json
 import logging
 import os
 import pathlib
-from typing import Iterable, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
@@ -31,6 +31,15 @@ IMAGE_FORMATS = ('png', 'svg', 'pdf')
 
 X_AXES: dict[str, str] = {'epoch': 'epoch', 'env_steps': 'environment steps'}
 """The x axes :func:`plot_learning_curves` can draw against, with their axis titles."""
+
+LEGEND_INSIDE_ENTRIES = 4
+LEGEND_INSIDE_CHARS = 30
+"""The most entries, and characters in a label, of a legend drawn inside the axes.
+
+Four configurations labelled ``MADDPG+SHER (n=3)`` (Fig. 5) fit in the lower right corner.
+"""
+LEGEND_LINE_INCHES = 0.22
+"""Figure height added per line of a legend under the axes (small font, at 120 dpi)."""
 
 # The paper's Fig. 5 colors, so our curves read like it.
 CONFIGURATION_COLORS: dict[str, str] = {
@@ -171,6 +180,18 @@ def steps_label(value: float, _position: object = None) -> str:
     return f'{value:g}'
 
 
+def legend_placement(labels: Sequence[str]) -> dict[str, Any]:
+    """Return ``Axes.legend`` arguments: lower right, or under the axes for a long legend.
+
+    The lower right is where no curve is late in training (success rises), but the first
+    epochs' curves run there: a legend of many or long labels (runs of one seed drawn one by
+    one, labelled with their folders) covered them.
+    """
+    if len(labels) <= LEGEND_INSIDE_ENTRIES and max(map(len, labels)) <= LEGEND_INSIDE_CHARS:
+        return {'loc': 'lower right', 'fontsize': 'small'}
+    return {'loc': 'upper center', 'bbox_to_anchor': (0.5, -0.16), 'fontsize': 'small'}
+
+
 def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]],
                          out_path: str | os.PathLike[str], title: str | None = None,
                          label_fields: Sequence[str] = (),
@@ -208,8 +229,14 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]],
     from matplotlib.ticker import FuncFormatter
 
     groups = group_curves(curves)
-    figure, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 4.0),
-                                squeeze=False)
+    legends = {task: [f'{label} (n={len(runs)})' for label, runs in by_label.items()]
+               for task, by_label in groups.items()}
+    # A legend under the axes gets room of its own, so the axes keep their height.
+    lines_below = max((len(labels) + 1 for labels in legends.values()
+                       if 'bbox_to_anchor' in legend_placement(labels)), default=0)
+    figure, axes = plt.subplots(
+        1, len(groups), figsize=(5.5 * len(groups), 4.0 + LEGEND_LINE_INCHES * lines_below),
+        squeeze=False)
     spare_colors = iter(['tab:purple', 'tab:orange', 'tab:brown', 'tab:pink', 'tab:gray',
                          'tab:olive', 'tab:cyan'] * 10)
     colors: dict[str, str] = {}
@@ -232,7 +259,7 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]],
         axis.set_ylabel('success rate')
         axis.set_ylim(-0.02, 1.02)
         axis.grid(True, alpha=0.3)
-        axis.legend(loc='lower right', fontsize='small')
+        axis.legend(**legend_placement(legends[task]))
     if title:
         figure.suptitle(title)
     figure.tight_layout()
