@@ -13,10 +13,10 @@ experiments' long runs are resumed by newer code). ``toy-legacy`` is a run.json 
 ``random_scope`` field existed (the key removed; such runs explored per agent).
 
 Floating-point results are only reproducible on the same numerical stack (torch, numpy and
-MuJoCo versions, CPU kernels), recorded as ``platform``. Other stacks the project runs on (the
-campaign moved to an AVX2 machine on 2026-12-22) have their digests in
-``test/fixtures/trainer_equivalence_elsewhere.json``, recorded there with the trainer of that
-day (``python test/test_trainer_equivalence.py --record-here``): they guard every later change
+MuJoCo versions, CPU kernels: capability, vendor, AMX), recorded as ``platform``. Other
+stacks the project runs on (the campaign moved to AMD AVX2 machines on 2026-12-22, to a Zen 5
+on 2026-12-24) have their digests in ``test/fixtures/trainer_equivalence_elsewhere.json``,
+recorded there with the trainer of that day (``python test/test_trainer_equivalence.py --record-here``): they guard every later change
 on those machines, from the same committed resume folders. On a stack with no digests the
 comparisons are skipped (the test says so); the resume checks of the folders still run.
 """
@@ -63,13 +63,31 @@ def hand_config(**overrides: Any) -> Any:
     return load_train_config('smoke', {**HAND, **overrides})
 
 
+def cpu_vendor() -> str:
+    """``vendor_id`` of ``/proc/cpuinfo`` (GenuineIntel, AuthenticAMD), '' where there is none."""
+    try:
+        lines = pathlib.Path('/proc/cpuinfo').read_text().splitlines()
+    except OSError:
+        return ''
+    return next((line.split(':', 1)[1].strip() for line in lines
+                 if line.startswith('vendor_id')), '')
+
+
 def numerical_platform() -> dict[str, str]:
-    """What bit-exact floating-point results depend on."""
+    """What bit-exact floating-point results depend on.
+
+    torch's capability alone does not tell the stacks apart: the AMX machine (Intel, where
+    'auto' precision is bf16) and a Zen 5 EPYC (AMD, fp32) both report AVX512, and the Zen 5
+    failed the AMX machine's digests (2026-12-24). The vendor picks oneDNN's and MKL's kernels.
+    """
     import mujoco
+
+    from magcla_ros.core.torch_settings import cpu_has_amx
 
     return {'torch': torch.__version__, 'numpy': np.__version__, 'mujoco': mujoco.__version__,
             'cpu': torch.backends.cpu.get_cpu_capability(), 'machine': platform.machine(),
-            'python': platform.python_version()}
+            'python': platform.python_version(), 'vendor': cpu_vendor(),
+            'amx': 'yes' if cpu_has_amx() else 'no'}
 
 
 # ------------------------------------------------------------------------------- digests
