@@ -16,9 +16,10 @@ Floating-point results are only reproducible on the same numerical stack (torch,
 MuJoCo versions, CPU kernels: capability, vendor, AMX), recorded as ``platform``. Other
 stacks the project runs on (the campaign moved to AMD AVX2 machines on 2026-12-22, to a Zen 5
 on 2026-12-24) have their digests in ``test/fixtures/trainer_equivalence_elsewhere.json``,
-recorded there with the trainer of that day (``python test/test_trainer_equivalence.py --record-here``): they guard every later change
-on those machines, from the same committed resume folders. On a stack with no digests the
-comparisons are skipped (the test says so); the resume checks of the folders still run.
+recorded there with the trainer of that day (``python test/test_trainer_equivalence.py
+--record-here``): they guard every later change on those machines, from the same committed
+resume folders. On a stack with no digests the comparisons are skipped (the test says so); the
+resume checks of the folders still run.
 """
 from __future__ import annotations
 
