@@ -253,6 +253,29 @@ def test_critic_bias_refuses_a_folder_without_checkpoint_before_measuring(
     assert f'--json: {tmp_path} is a folder' in err
 
 
+@pytest.mark.parametrize('arguments, message', [
+    (['--trials', '0'], 'number of trials must lie in 1..'),
+    (['--tasks', 'block,foo'], "unknown task 'foo'"),
+    (['--tasks', ','], '--tasks names no task')])
+def test_success_floor_refuses_bad_input_before_the_first_trial(
+        arguments: list[str], message: str, load_tool, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture) -> None:
+    import sys
+
+    tool = load_tool('success_floor')
+    # Was: a traceback, for a bad second task after the first task's whole 2-minute floor.
+    from magcla_ros.core import evaluate
+
+    def no_trial(*args: object) -> None:
+        raise AssertionError('a trial ran before the input was checked')
+
+    monkeypatch.setattr(evaluate, 'run_trial', no_trial)
+    monkeypatch.setattr(sys, 'argv', ['success_floor', *arguments])
+    assert tool.main() == 2
+    captured = capsys.readouterr()
+    assert f'success_floor: {message}' in captured.err and captured.out == ''
+
+
 def test_loop_of_no_round_is_refused_before_its_work_dir_is_written(
         tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
     work = tmp_path / 'loop'

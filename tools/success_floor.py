@@ -28,8 +28,19 @@ def main() -> int:
     args = parser.parse_args()
     sys.path.insert(0, str(REPO))
     from magcla_ros.core import evaluate
+    from magcla_ros.core.tasks import get_task
 
-    for task in args.tasks.split(','):
+    tasks = [task.strip() for task in args.tasks.split(',') if task.strip()]
+    try:  # before the first task's trials, not after them
+        evaluate.test_seeds(args.trials)
+        if not tasks:
+            raise ValueError('--tasks names no task')
+        for task in tasks:
+            get_task(task)
+    except ValueError as error:
+        print(f'success_floor: {error}', file=sys.stderr)
+        return 2
+    for task in tasks:
         env = evaluate.make_single_env(task)
         steps, is_success = evaluate.episode_steps(task), evaluate.success_function(task)
         n_actuators = env.partition.n_actuators
