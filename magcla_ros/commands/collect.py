@@ -31,6 +31,7 @@ import time
 from typing import Any, IO
 
 from magcla_ros.launcher import domain_id_argument
+from magcla_ros.nodes.parameter_checks import MODES
 
 DEFAULT_AGENT_TIMEOUT = 2.0
 """Seconds per step before a slow agent is held open (a busy machine is not a malfunction)."""
@@ -67,7 +68,7 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--faults', help='fingers disabled from the start, e.g. thumb')
     parser.add_argument('--fault-schedule', metavar='STEP:FAULTS[;...]',
                         help="disable fingers from a step of every episode, e.g. '30:thumb'")
-    parser.add_argument('--mode', choices=('lockstep', 'realtime'), default='lockstep')
+    parser.add_argument('--mode', choices=MODES, default='lockstep')
     parser.add_argument('--agent-timeout', type=float, default=DEFAULT_AGENT_TIMEOUT,
                         help='seconds the simulator waits for an agent per step')
     parser.add_argument('--quiet', action='store_true', help="do not show the nodes' output")

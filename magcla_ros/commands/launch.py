@@ -30,6 +30,7 @@ from magcla_ros.launcher import (
     describe_exit, domain_id_argument, domain_is_free, environment_domain_id, fifo_core_warning,
     free_domain_id, graph_environment, Launcher, node_command, ProcessSpec, SchedulingError,
     stop_signals, StopRequested)
+from magcla_ros.nodes.parameter_checks import MODES
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -43,7 +44,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     parser.add_argument('--task', help="task (default: the model's)")
     parser.add_argument('--episodes', type=int, default=None,
                         help='episodes to run, then stop (default: graph.yaml, 0 = forever)')
-    parser.add_argument('--mode', choices=('lockstep', 'realtime'), help='stepping mode')
+    parser.add_argument('--mode', choices=MODES, help='stepping mode')
     parser.add_argument('--seed', type=int, help='seed of the first episode (default: the '
                                                  "evaluator's test set, 2**31)")
     parser.add_argument('--record', action=argparse.BooleanOptionalAction, default=True,
