@@ -59,6 +59,26 @@ def test_bag_report_writes_plots_and_a_summary_naming_the_fault(
     assert [p.name for p in (tmp_path / 'one').glob('*.png')] == ['faulty_episode1.png']
 
 
+def test_report_and_replay_refuse_what_the_bag_does_not_hold_before_any_work(
+        fault_bag, tmp_path, capsys) -> None:
+    # Each was exit 0 before 2026-12-24: a report of no plots, a replay of 0 messages, a replay
+    # at NaN speed (never sleeping) and one that did not wait.
+    out = tmp_path / 'report'
+    assert main(['bag', 'report', str(fault_bag), '--episode', '1', '--episode', '5',
+                 '--out', str(out)]) == 2
+    assert f'magcla bag report: {fault_bag}: no episode [5] (episodes: 0, 1)' \
+        in capsys.readouterr().err
+    assert not out.exists()
+    for arguments, message in (
+            (['--topic', '/hand/joint_states', '--topic', '/no/such'], "no topic ['/no/such']"),
+            (['--rate', 'nan'], 'rate must be positive, got nan'),
+            (['--rate', '0'], 'rate must be positive, got 0.0'),
+            (['--wait', '-1'], 'the wait for subscribers must not be negative, got -1.0')):
+        assert main(['bag', 'replay', str(fault_bag), *arguments]) == 2
+        captured = capsys.readouterr()
+        assert f'magcla bag replay: {message}' in captured.err and captured.out == ''
+
+
 def test_bag_report_shows_who_touches_the_object(fault_bag, tmp_path) -> None:
     from PIL import Image
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
+from typing import Iterable
 
 import numpy as np
 
@@ -110,6 +111,16 @@ class BagReport:
     def skipped(self) -> list[EpisodeRecord]:
         """Episodes left out, each with its reason."""
         return [e for e in self.episodes if not e.used]
+
+    def missing_episodes(self, wanted: Iterable[int] | None) -> str | None:
+        """Say which of the ``wanted`` episode numbers the bag does not hold, or None."""
+        if wanted is None:
+            return None
+        missing = sorted(set(wanted) - {record.episode for record in self.episodes})
+        if not missing:
+            return None
+        known = ', '.join(str(record.episode) for record in self.episodes) or 'none'
+        return f'no episode {missing} (episodes: {known})'
 
     @property
     def duration_s(self) -> float:

@@ -68,6 +68,27 @@ def qos_from_metadata(text: str) -> Any:
                       durability=durability)
 
 
+class ReplayError(ValueError):
+    """A replay that cannot be what was asked: a bad rate or wait, a topic not in the bag."""
+
+
+def check_replay(path: str | os.PathLike[str], rate: float, topics: Iterable[str] | None,
+                 discovery_wait_s: float) -> reader.BagContents:
+    """Return the bag's contents, or raise :class:`ReplayError` saying why it cannot replay."""
+    if not rate > 0:  # NaN too: it never slept, a replay at full speed
+        raise ReplayError(f'rate must be positive, got {rate}')
+    if not discovery_wait_s >= 0:
+        raise ReplayError(f'the wait for subscribers must not be negative, got '
+                          f'{discovery_wait_s}')
+    contents = reader.scan(path)
+    recorded = {channel.topic for channel in contents.channels.values()}
+    missing = sorted(set(topics or ()) - recorded)
+    if missing:  # was: 0 messages published, exit 0, as if the bag had been replayed
+        raise ReplayError(f'no topic {missing} in the bag (its topics: '
+                          f'{", ".join(sorted(recorded)) or "none"})')
+    return contents
+
+
 def replay(path: str | os.PathLike[str], rate: float = 1.0, domain_id: int | None = None,
            topics: Iterable[str] | None = None, discovery_wait_s: float = 1.0,
            linger_s: float = 1.0, say: Callable[[str], None] = print,
@@ -80,8 +101,7 @@ def replay(path: str | os.PathLike[str], rate: float = 1.0, domain_id: int | Non
     import rclpy
     from rclpy.context import Context
 
-    if rate <= 0:
-        raise ValueError(f'rate must be positive, got {rate}')
+    contents = check_replay(path, rate, topics, discovery_wait_s)
     wanted = set(topics) if topics else None
     context = Context()
     kwargs = {'domain_id': domain_id} if domain_id is not None else {}
@@ -91,7 +111,6 @@ def replay(path: str | os.PathLike[str], rate: float = 1.0, domain_id: int | Non
         node = rclpy.create_node('magcla_bag_replay', context=context)
         # All publishers first, then one discovery wait: no topic's first messages are lost.
         publishers: dict[str, Any] = {}
-        contents = reader.scan(path)
         for channel in sorted(contents.channels.values(), key=lambda c: c.id):
             topic = channel.topic
             if (wanted is not None and topic not in wanted) or topic in publishers:

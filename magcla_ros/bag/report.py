@@ -157,19 +157,27 @@ def summary_markdown(report: BagReport, images: dict[str, str]) -> str:
     return '\n'.join(lines) + '\n'
 
 
+class ReportError(ValueError):
+    """What the report was asked for is not in the bag."""
+
+
 def write_report(bag: str | os.PathLike[str], out_dir: str | os.PathLike[str],
                  episodes: Sequence[int] | None = None, task: str = 'block'
                  ) -> tuple[pathlib.Path, list[pathlib.Path]]:
     """Write ``<bag>_report.md`` and one PNG per whole episode (or the chosen ones) to ``out_dir``.
 
-    Returns the markdown file and the images.
+    Returns the markdown file and the images. Raises :class:`ReportError`, writing nothing, for
+    an episode number the bag does not hold (a report of no plots, exit 0, before 2026-12-24).
     """
     from magcla_ros.bag.episodes import hand_names
     from magcla_ros.core.posed_hand import PosedHand
 
     partition, joints = hand_names(task)
-    hand = PosedHand(task)
     report = read_bag(bag, partition, joints, with_commands=True)
+    missing = report.missing_episodes(episodes)
+    if missing:
+        raise ReportError(missing)
+    hand = PosedHand(task)
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     images: dict[str, str] = {}

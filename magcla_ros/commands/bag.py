@@ -110,14 +110,18 @@ def run_info(args: argparse.Namespace) -> int:
 
 def run_report(args: argparse.Namespace) -> int:
     """Write the plots and the summary."""
-    from magcla_ros.bag.report import write_report
+    from magcla_ros.bag.report import ReportError, write_report
 
     code = _missing(args.bag)
     if code is not None:
         return code
     bag = pathlib.Path(args.bag)
     out = pathlib.Path(args.out) if args.out else bag.parent / f'{bag.stem}_report'
-    markdown, images = write_report(bag, out, args.episode, args.task)
+    try:
+        markdown, images = write_report(bag, out, args.episode, args.task)
+    except ReportError as error:
+        print(f'magcla bag report: {bag}: {error}', file=sys.stderr)
+        return 2
     print(markdown.read_text(), end='')
     print(f'magcla bag report: wrote {markdown} and {len(images)} plots to {out}')
     return 0
@@ -125,17 +129,15 @@ def run_report(args: argparse.Namespace) -> int:
 
 def run_replay(args: argparse.Namespace) -> int:
     """Publish the bag again."""
-    from magcla_ros.bag.replay import replay
+    from magcla_ros.bag.replay import check_replay, replay
 
     code = _missing(args.bag)
     if code is not None:
         return code
-    if args.rate <= 0:
-        print('magcla bag replay: --rate must be positive', file=sys.stderr)
-        return 2
     try:
+        check_replay(args.bag, args.rate, args.topic, args.wait)
         domain = args.domain_id if args.domain_id is not None else environment_domain_id()
-    except ValueError as error:
+    except ValueError as error:  # ReplayError, or the environment's domain id
         print(f'magcla bag replay: {error}', file=sys.stderr)
         return 2
     print(f'magcla bag replay: {args.bag} at {args.rate}x on ROS_DOMAIN_ID={domain or 0}')

@@ -275,12 +275,10 @@ def render_bag(bag: str | os.PathLike[str], episodes: Sequence[int] | None,
     report = read_bag(bag, task=task)
     if report.read_error:
         raise BagRenderError(f'{bag}: {report.read_error}')
+    missing = report.missing_episodes(episodes)
+    if missing:
+        raise BagRenderError(f'{bag}: {missing}')
     chosen = [r for r in report.episodes if episodes is None or r.episode in episodes]
-    if episodes is not None:
-        missing = sorted(set(episodes) - {r.episode for r in chosen})
-        if missing:
-            known = ', '.join(str(r.episode) for r in report.episodes) or 'none'
-            raise BagRenderError(f'{bag}: no episode {missing} (episodes: {known})')
     skipped = [r for r in chosen if not r.used]
     drawn = [r for r in chosen if r.used][:most]
     if not drawn:
