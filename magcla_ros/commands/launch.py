@@ -30,7 +30,7 @@ from magcla_ros.launcher import (
     describe_exit, domain_id_argument, domain_is_free, environment_domain_id, fifo_core_warning,
     free_domain_id, graph_environment, Launcher, node_command, ProcessSpec, SchedulingError,
     stop_signals, StopRequested)
-from magcla_ros.nodes.parameter_checks import MODES
+from magcla_ros.nodes.parameter_checks import check_agent_parameters, check_sim_parameters, MODES
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -194,7 +194,6 @@ def check_node_numbers(sim: Mapping[str, Any], agent: Mapping[str, Any]) -> None
     reached would exit at start-up, and the rest of the graph wait for it.
     """
     from magcla_ros.core.config import ConfigError
-    from magcla_ros.nodes.parameter_checks import check_agent_parameters, check_sim_parameters
 
     for node, check, parameters in (('sim_node', check_sim_parameters, sim),
                                     ('agent_node', check_agent_parameters, agent)):
