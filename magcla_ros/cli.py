@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import signal
 import sys
 from typing import Sequence
 
@@ -25,6 +27,8 @@ COMMANDS: dict[str, str] = {
     'collect': 'collect',
     'loop': 'loop',
     'bag': 'bag',
+    'topic': 'topic',
+    'service': 'service',
     'render': 'render',
 }
 
@@ -52,6 +56,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print('interrupted', file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader went away (`magcla topic echo ... | head`): stop quietly, as a command
+        # killed by SIGPIPE does. Python flushes stdout again at exit, into /dev/null now.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     except OSError as error:
         # A full disk, a folder that cannot be written, a file gone meanwhile: the user's
         # machine, not a bug, so one line rather than a traceback.

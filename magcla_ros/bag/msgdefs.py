@@ -9,11 +9,13 @@ reads the type hash (``RIHS01_...``) from the ``.json`` type description next to
 from __future__ import annotations
 
 import functools
+import importlib
 import json
 import os
 import pathlib
 import re
 import sys
+from typing import Any
 
 SEPARATOR = '=' * 80
 PRIMITIVES = frozenset({
@@ -22,6 +24,8 @@ PRIMITIVES = frozenset({
 })
 _FIELD_TYPE = re.compile(r'^\s*([A-Za-z][\w/]*)')
 _STRING_BOUND = re.compile(r'^w?string<=\d+$')
+INTERFACE_NAME = re.compile(r'^([a-z][a-z0-9_]*)/(?:(msg|srv)/)?([A-Z][A-Za-z0-9]*)$')
+"""``pkg/msg/Type``, ``pkg/srv/Type`` or the short ``pkg/Type``, as ros2cli accepts them."""
 
 
 class MessageDefinitionError(LookupError):
@@ -129,3 +133,34 @@ def type_hash(type_name: str) -> str:
         if entry.get('type_name') == f'{package}/msg/{name}':
             return str(entry.get('hash_string', ''))
     return ''
+
+
+def interface_class(type_name: str, kind: str = 'msg') -> Any:
+    """Return the class of an installed message (``kind='msg'``) or service (``'srv'``) type.
+
+    Only a well-formed name whose definition is installed (``share/<package>/<kind>/<Type>.<kind>``
+    of an interface package) is imported, and only as ``<package>.<kind>``: a type name from
+    a bag or a remote participant never imports an arbitrary module. ``LookupError``
+    (:class:`MessageDefinitionError`) with the reason otherwise.
+    """
+    match = INTERFACE_NAME.match(type_name)
+    if not match or (match.group(2) or kind) != kind:
+        example = 'std_msgs/msg/String' if kind == 'msg' else 'std_srvs/srv/Trigger'
+        raise MessageDefinitionError(
+            f'{type_name!r} is not a {kind} type name (like {example})')
+    package, _, name = match.groups()
+    if not any((share / package / kind / f'{name}.{kind}').is_file()
+               for share in share_directories()):
+        raise MessageDefinitionError(
+            f'{type_name!r}: no {package}/{kind}/{name}.{kind} is installed under the share/ '
+            f'folders of AMENT_PREFIX_PATH or {sys.prefix}')
+    try:
+        module = importlib.import_module(f'{package}.{kind}')
+    except ImportError:
+        raise MessageDefinitionError(
+            f'{type_name!r}: the Python module {package}.{kind} is not installed') from None
+    cls = getattr(module, name, None)
+    if not isinstance(cls, type) or (kind == 'msg' and not hasattr(cls, '_TYPE_SUPPORT')) or (
+            kind == 'srv' and not hasattr(cls, 'Request')):
+        raise MessageDefinitionError(f'{type_name!r}: {package}.{kind} has no type {name}')
+    return cls

@@ -12,7 +12,6 @@ any other topic is skipped and reported.
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import os
 import re
 import time
@@ -36,16 +35,9 @@ class ReplayResult:
 
 def message_class(type_name: str) -> Any:
     """Return the message class of an installed interface type; ``LookupError`` otherwise."""
-    match = TYPE_NAME.match(type_name)
-    if not match:
+    if not TYPE_NAME.match(type_name):
         raise LookupError(f'{type_name!r} is not a pkg/msg/Type name')
-    package, name = match.groups()
-    msgdefs.msg_text(type_name)  # raises unless share/<package>/msg/<name>.msg is installed
-    module = importlib.import_module(f'{package}.msg')
-    cls = getattr(module, name, None)
-    if cls is None:
-        raise LookupError(f'{package}.msg has no {name}')
-    return cls
+    return msgdefs.interface_class(type_name)
 
 
 def qos_from_metadata(text: str) -> Any:

@@ -24,7 +24,6 @@ for it, so a recorder that falls behind slows the graph down instead of losing s
 """
 from __future__ import annotations
 
-import importlib
 import json
 import pathlib
 import struct
@@ -41,9 +40,11 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from builtin_interfaces.msg import Time
 from rosgraph_msgs.msg import Clock
 
+from magcla_ros.bag.msgdefs import interface_class
 from magcla_ros.bag.writer import BagWriter, qos_dict
 from magcla_ros.core.hand import AGENT_NAMES
 from magcla_ros.nodes import spinning, topics
+from magcla_ros.nodes.introspection import subscription_qos
 
 RECORDER_DEPTH = 100
 """Reader history: the recorder may fall behind a few steps under load and loses nothing."""
@@ -85,9 +86,8 @@ def bag_path(bag_dir: str, task: str) -> pathlib.Path:
 
 
 def message_class(type_name: str) -> Any:
-    """Import the Python message class of ``'pkg/msg/Type'``."""
-    package, kind, name = type_name.split('/')
-    return getattr(importlib.import_module(f'{package}.{kind}'), name)
+    """Import the Python message class of ``'pkg/msg/Type'`` (an installed interface)."""
+    return interface_class(type_name)
 
 
 def profile_dict(profile: QoSProfile) -> dict[str, Any]:
@@ -173,19 +173,11 @@ class RecorderNode(Node):
             infos = self.get_publishers_info_by_topic(topic)
             if not infos:
                 continue
-            profiles = [info.qos_profile for info in infos]
             # As rosbag2: only what every publisher offers (else some would not match).
-            reliable = all(p.reliability == ReliabilityPolicy.RELIABLE for p in profiles)
-            latched = all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in profiles)
-            profile = QoSProfile(
-                depth=RECORDER_DEPTH,
-                reliability=ReliabilityPolicy.RELIABLE if reliable
-                else ReliabilityPolicy.BEST_EFFORT,
-                durability=DurabilityPolicy.TRANSIENT_LOCAL if latched
-                else DurabilityPolicy.VOLATILE)
+            profile = subscription_qos(infos, depth=RECORDER_DEPTH)
             try:
                 self.subscribe(topic, types[0], profile)
-            except (ImportError, AttributeError, ValueError) as error:
+            except (LookupError, ValueError) as error:  # a type not installed here
                 self.get_logger().warning(f'cannot record {topic} ({types[0]}): {error}')
                 self.subscribed[topic] = types[0]  # do not retry every period
                 continue

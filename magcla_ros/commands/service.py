@@ -1,0 +1,81 @@
+"""``magcla service list|call``: ``ros2 service`` for a running graph, without ros2cli.
+
+As ros2cli takes them, so the docs' commands work with ``magcla`` in place of ``ros2``::
+
+    magcla service list -t
+    magcla service call /sim/pause std_srvs/srv/SetBool "{data: true}"
+    magcla service call /sim/step std_srvs/srv/Trigger
+
+The request is YAML checked field by field (:func:`magcla_ros.nodes.introspection.fill_message`)
+before anything is sent; the response is printed as YAML.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Any
+
+from magcla_ros.commands.topic import (
+    add_domain_argument, add_list_parser, command_node, graph_domain, positive_float,
+    print_names, spin_until)
+
+
+def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
+    """Register ``magcla service`` and its actions."""
+    parser = subparsers.add_parser(
+        name, help='list or call the services of a running graph (ros2 service)',
+        description='ros2 service list|call for a running graph (sim_node offers /sim/reset, '
+                    '/sim/pause and /sim/step).')
+    actions = parser.add_subparsers(dest='service_command', metavar='ACTION')
+    actions.required = True
+
+    add_list_parser(actions, 'services', run_list)
+
+    call = actions.add_parser('call', help='call a service with a YAML request')
+    call.add_argument('service')
+    call.add_argument('type', help='service type, e.g. std_srvs/srv/SetBool')
+    call.add_argument('values', nargs='?', default='',
+                      help='the request as YAML, e.g. "{data: true}" (default: all defaults)')
+    call.add_argument('--timeout', type=positive_float, default=10.0,
+                      help='seconds to wait for the service and for its answer (default: 10)')
+    add_domain_argument(call)
+    call.set_defaults(run=run_call)
+    return parser
+
+
+def _fail(action: str, error: object, code: int = 2) -> int:
+    print(f'magcla service {action}: {error}', file=sys.stderr)
+    return code
+
+
+def run_list(args: argparse.Namespace) -> int:
+    """Print every service on the domain."""
+    return print_names(args, 'service', lambda node: node.get_service_names_and_types())
+
+
+def run_call(args: argparse.Namespace) -> int:
+    """Send the request once the service is there; print the response."""
+    from magcla_ros.nodes.introspection import (
+        MessageValueError, fill_message, format_message, interface_class, parse_values)
+
+    try:
+        service_type = interface_class(args.type, 'srv')
+        request = fill_message(service_type.Request(), parse_values(args.values))
+        domain = graph_domain(args)
+    except (LookupError, MessageValueError, ValueError) as error:
+        return _fail('call', error)
+    with command_node('magcla_service_call', domain) as (node, executor):
+        client = node.create_client(service_type, args.service)
+        deadline = time.monotonic() + args.timeout
+        if not spin_until(executor, client.service_is_ready, args.timeout):
+            return _fail('call', f'no service {args.service} came in {args.timeout:g} s '
+                         f'(ROS_DOMAIN_ID={domain})', 1)
+        print(f'requester: making request: {request!r}', flush=True)
+        future = client.call_async(request)
+        if not spin_until(executor, future.done, max(0.0, deadline - time.monotonic())):
+            return _fail('call', f'{args.service} did not answer in {args.timeout:g} s', 1)
+        print('\nresponse:')
+        print(format_message(future.result()))
+        node.destroy_client(client)
+    return 0

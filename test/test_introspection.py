@@ -1,0 +1,415 @@
+"""``magcla topic`` and ``magcla service``: ros2cli's topic and service verbs, without ros2cli.
+
+The first half checks the pure logic (:mod:`magcla_ros.nodes.introspection`): messages to YAML
+and back, every value checked against its field type, type names that import nothing else,
+the reader QoS, the rate statistics. The second half (``slow``) runs the commands as their own
+processes against publishers, subscribers and a service of this process, on a domain of their
+own, as a user would against a running graph.
+"""
+from __future__ import annotations
+
+import math
+import os
+import pathlib
+import subprocess
+import sys
+import threading
+import time
+import types
+from typing import Any, Iterator
+
+import pytest
+import yaml
+
+from magcla_ros.bag.msgdefs import MessageDefinitionError, interface_class
+from magcla_ros.cli import main as magcla
+from magcla_ros.launcher import free_domain_id, graph_environment
+from magcla_ros.nodes.introspection import (
+    MessageValueError, RateMeter, fill_message, format_message, format_rate, message_to_data,
+    parse_values, subscription_qos, topic_lines)
+
+from test_graph import USED_DOMAINS
+
+BIN = pathlib.Path(sys.executable).parent
+
+
+def round_trip(message: Any) -> Any:
+    """Serialize and deserialize: what a subscriber would get of the message."""
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    return deserialize_message(serialize_message(message), type(message))
+
+
+def test_a_filled_message_is_what_the_yaml_said_and_serializes() -> None:
+    from sensor_msgs.msg import JointState
+
+    message = fill_message(JointState(), parse_values(
+        '{header: {stamp: {sec: 3, nanosec: 7}, frame_id: world}, name: [a, b], '
+        'position: [1, 2.5]}'))
+    received = round_trip(message)
+    assert received.header.stamp.sec == 3 and received.header.stamp.nanosec == 7
+    assert received.header.frame_id == 'world'
+    assert list(received.name) == ['a', 'b']
+    assert list(received.position) == [1.0, 2.5]  # the integer 1 became a double
+    assert list(received.velocity) == []  # fields not named keep their defaults
+    assert message_to_data(received) == {
+        'header': {'stamp': {'sec': 3, 'nanosec': 7}, 'frame_id': 'world'},
+        'name': ['a', 'b'], 'position': [1.0, 2.5], 'velocity': [], 'effort': []}
+
+
+def test_nested_lists_octets_bytes_and_fixed_arrays_are_filled() -> None:
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseWithCovariance
+    from sensor_msgs.msg import CompressedImage
+
+    array = round_trip(fill_message(DiagnosticArray(), parse_values(
+        '{status: [{level: 2, name: x, values: [{key: k, value: v}]}, {name: y}]}')))
+    assert [s.name for s in array.status] == ['x', 'y']
+    assert array.status[0].level == b'\x02' and array.status[0].values[0].key == 'k'
+    assert message_to_data(array)['status'][0]['level'] == 2  # an octet reads as a number
+
+    image = round_trip(fill_message(CompressedImage(), {'format': 'jpeg', 'data': [0, 255, 7]}))
+    assert bytes(image.data) == b'\x00\xff\x07'
+
+    covariance = [float(i) for i in range(36)]
+    pose = round_trip(fill_message(PoseWithCovariance(), {'covariance': covariance}))
+    assert list(pose.covariance) == covariance
+
+
+@pytest.mark.parametrize('values, says', [
+    ({'nme': 1}, "nme: JointState has no such field (fields: header, name, position"),
+    ({'position': ['a']}, "position[0]: expected a number (double), got 'a'"),
+    ({'position': 1.0}, 'position: expected a list (sequence<double>), got 1.0'),
+    ({'position': [True]}, 'position[0]: expected a number (double), got True'),
+    ({'name': 'thumb'}, "name: expected a list (sequence<string>), got 'thumb'"),
+    ({'name': [3]}, 'name[0]: expected a string, got 3'),
+    ({'header': 3}, 'header: expected a mapping of fields, got 3'),
+    ({'header': {'stamp': {'sec': 1.5}}}, 'header.stamp.sec: expected an integer (int32)'),
+    ({'header': {'stamp': {'nanosec': -1}}},
+     "header.stamp.nanosec: -1 is outside uint32's range 0..4294967295"),
+    ({'header': {'stamp': {'sec': 2**31}}}, "header.stamp.sec: 2147483648 is outside int32's"),
+])
+def test_a_value_that_does_not_fit_names_its_field(values: dict[str, Any], says: str) -> None:
+    from sensor_msgs.msg import JointState
+
+    message = JointState()
+    with pytest.raises(MessageValueError) as raised:
+        fill_message(message, values)
+    assert says in str(raised.value)
+
+
+def test_booleans_octets_floats_and_fixed_sizes_are_checked() -> None:
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from geometry_msgs.msg import PoseWithCovariance
+    from std_msgs.msg import Bool, Float32
+
+    with pytest.raises(MessageValueError, match='data: expected true or false, got 1'):
+        fill_message(Bool(), {'data': 1})
+    with pytest.raises(MessageValueError, match="level: 300 is outside octet's range 0..255"):
+        fill_message(DiagnosticStatus(), {'level': 300})
+    with pytest.raises(MessageValueError, match=r'data: 1e\+300 does not fit a float32'):
+        fill_message(Float32(), {'data': 1e300})
+    assert math.isinf(fill_message(Float32(), {'data': float('inf')}).data)
+    with pytest.raises(MessageValueError, match=r'covariance: expected 36 elements \(double'):
+        fill_message(PoseWithCovariance(), {'covariance': [0.0] * 35})
+
+
+def test_values_are_yaml_of_a_mapping_and_no_tag_constructs_anything(
+        tmp_path: pathlib.Path) -> None:
+    assert parse_values('') == {} and parse_values('{}') == {}
+    assert parse_values('{data: thumb}') == parse_values('data: thumb') == {'data': 'thumb'}
+    with pytest.raises(MessageValueError, match='must be a YAML mapping of fields'):
+        parse_values('[1, 2]')
+    with pytest.raises(MessageValueError, match='no YAML'):
+        parse_values('{data: [}')
+    marker = tmp_path / 'ran'
+    with pytest.raises(MessageValueError, match='no YAML'):
+        parse_values(f"!!python/object/apply:os.system ['touch {marker}']")
+    assert not marker.exists()
+
+
+def test_yaml_of_a_message_cuts_long_arrays_and_strings_as_ros2_topic_echo() -> None:
+    from sensor_msgs.msg import CompressedImage
+
+    image = CompressedImage(format='x' * 200)
+    image.data = bytes(range(200))
+    text = format_message(image, truncate_length=3)
+    assert text.endswith('\n---')
+    assert yaml.safe_load(text[:-len('---')]) == {
+        'header': {'stamp': {'sec': 0, 'nanosec': 0}, 'frame_id': ''},
+        'format': 'xxx...', 'data': [0, 1, 2, '...']}
+    assert "data: [0, 1, 2, '...']" in text  # lists of numbers on one line
+    assert len(yaml.safe_load(format_message(image, None)[:-3])['data']) == 200
+
+
+@pytest.mark.parametrize('type_name, kind, says', [
+    ('std_msgs', 'msg', 'is not a msg type name'),
+    ('std_msgs/srv/String', 'msg', 'is not a msg type name'),
+    ('std_srvs/msg/SetBool', 'srv', 'is not a srv type name'),
+    ('../std_msgs/msg/String', 'msg', 'is not a msg type name'),
+    ('std_msgs/msg/Nope', 'msg', 'no std_msgs/msg/Nope.msg is installed'),
+    ('os/msg/Path', 'msg', 'no os/msg/Path.msg is installed'),
+])
+def test_a_type_name_that_is_not_installed_is_refused(type_name: str, kind: str,
+                                                      says: str) -> None:
+    with pytest.raises(MessageDefinitionError, match=says):
+        interface_class(type_name, kind)
+
+
+def test_a_type_name_imports_only_an_installed_interface_package(
+        tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A package on the path that has no interface files is never imported by its name."""
+    from std_msgs.msg import String
+    from std_srvs.srv import SetBool
+
+    assert interface_class('std_msgs/msg/String') is String
+    assert interface_class('std_msgs/String') is String
+    assert interface_class('std_srvs/srv/SetBool', 'srv') is SetBool
+    marker = tmp_path / 'imported'
+    package = tmp_path / 'path' / 'trap_pkg'
+    (package / 'msg').mkdir(parents=True)
+    (package / '__init__.py').write_text(f'open({str(marker)!r}, "w").close()\n')
+    (package / 'msg' / '__init__.py').write_text('class X:\n    _TYPE_SUPPORT = 1\n')
+    monkeypatch.syspath_prepend(str(tmp_path / 'path'))
+    with pytest.raises(MessageDefinitionError, match='no trap_pkg/msg/X.msg is installed'):
+        interface_class('trap_pkg/msg/X')
+    assert not marker.exists()
+
+
+def test_the_reader_qos_matches_every_publisher() -> None:
+    from rclpy.qos import DurabilityPolicy as D, QoSProfile, ReliabilityPolicy as R
+
+    def publisher(reliability: R, durability: D) -> Any:
+        return types.SimpleNamespace(qos_profile=QoSProfile(
+            depth=1, reliability=reliability, durability=durability))
+
+    latched = publisher(R.RELIABLE, D.TRANSIENT_LOCAL)
+    sensor = publisher(R.BEST_EFFORT, D.VOLATILE)
+    assert (subscription_qos([latched]).reliability, subscription_qos([latched]).durability) \
+        == (R.RELIABLE, D.TRANSIENT_LOCAL)
+    both = subscription_qos([latched, sensor])
+    assert (both.reliability, both.durability) == (R.BEST_EFFORT, D.VOLATILE)
+    nobody = subscription_qos([])
+    assert (nobody.reliability, nobody.durability) == (R.BEST_EFFORT, D.VOLATILE)
+    assert subscription_qos([latched], depth=100).depth == 100
+
+
+def test_rate_statistics_over_the_window() -> None:
+    meter = RateMeter(window=4)
+    assert meter.statistics() is None
+    meter.add(10.0)
+    assert meter.statistics() is None
+    for time_s in (10.1, 10.2, 10.4, 10.5, 10.6):
+        meter.add(time_s)
+    statistics = meter.statistics()  # the last four: 10.2, 10.4, 10.5, 10.6
+    assert statistics['window'] == 4 and meter.received == 6
+    assert statistics['rate'] == pytest.approx(7.5)
+    assert (statistics['min'], statistics['max']) == pytest.approx((0.1, 0.2))
+    assert statistics['std'] == pytest.approx(math.sqrt(2) / 30)  # of 0.2, 0.1, 0.1
+    assert format_rate(statistics).splitlines()[0] == 'average rate: 7.500'
+    with pytest.raises(ValueError, match='at least 2'):
+        RateMeter(window=1)
+
+
+def test_topic_lines_are_sorted_and_show_types_on_request() -> None:
+    found = [('/fault', ['std_msgs/msg/String']), ('/clock', ['rosgraph_msgs/msg/Clock'])]
+    assert topic_lines(found, False) == ['/clock', '/fault']
+    assert topic_lines(found, True) == ['/clock [rosgraph_msgs/msg/Clock]',
+                                        '/fault [std_msgs/msg/String]']
+
+
+@pytest.mark.parametrize('argv, says', [
+    (['topic', 'pub', '/x', 'std_msgs/msg/String', '{dta: 1}'], 'String has no such field'),
+    (['topic', 'pub', '/x', 'std_msgs/msg/Strin', '{}'], 'no std_msgs/msg/Strin.msg'),
+    (['topic', 'pub', '/x', 'std_msgs/msg/String', '{data: 1}'], 'data: expected a string'),
+    (['topic', 'pub', '--wait=-1', '/x', 'std_msgs/msg/String'], '--wait must be 0 or more'),
+    (['topic', 'echo', '/x', '--truncate-length', '-1'], '--truncate-length must be 0 or more'),
+    (['topic', 'echo', '/x', 'nope'], "'nope' is not a msg type name"),
+    (['topic', 'hz', '/x', '--window', '1'], 'at least 2 messages'),
+    (['service', 'call', '/sim/pause', 'std_srvs/srv/SetBool', '{data: yes please}'],
+     "data: expected true or false, got 'yes please'"),
+    (['service', 'call', '/sim/pause', 'std_msgs/msg/String'], 'is not a srv type name'),
+])
+def test_bad_input_is_refused_before_anything_starts(
+        argv: list[str], says: str, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv('ROS_DOMAIN_ID', '231')
+    assert magcla(argv) == 2
+    assert says in capsys.readouterr().err
+
+
+@pytest.mark.parametrize('argv', [['topic', 'echo', '/x', '--count', '0'],
+                                  ['topic', 'hz', '/x', '--duration', 'nan'],
+                                  ['topic', 'pub', '/x', 'std_msgs/msg/String', '--rate', '0'],
+                                  ['topic', 'list', '--domain-id', '233']])
+def test_bad_numbers_are_usage_errors(argv: list[str]) -> None:
+    with pytest.raises(SystemExit) as raised:
+        magcla(argv)
+    assert raised.value.code == 2
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly() -> None:
+    """``magcla topic echo ... | head``: exit code 141 (SIGPIPE's), no message, no traceback."""
+    env = graph_environment(free_domain_id(start=20, avoid=USED_DOMAINS))
+    process = subprocess.Popen([str(BIN / 'magcla'), 'topic', 'list', '--wait', '0.2'],
+                               env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True)
+    process.stdout.close()  # before the command prints its first line
+    errors = process.stderr.read()
+    assert process.wait(timeout=60) == 141, errors
+    assert errors == ''
+
+
+class Peer:
+    """This process's side of the graph: an rclpy node spun in a thread on its own domain."""
+
+    def __init__(self) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.domain = free_domain_id(start=20, avoid=USED_DOMAINS)
+        USED_DOMAINS.append(self.domain)
+        self.env = graph_environment(self.domain)
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = self.env['ROS_AUTOMATIC_DISCOVERY_RANGE']
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=self.domain)
+        self.node = rclpy.create_node('introspection_peer', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+
+    def magcla(self, *argv: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+        """Run ``magcla ARGV`` as its own process on this domain."""
+        return subprocess.run([str(BIN / 'magcla'), *argv], env=self.env, capture_output=True,
+                              text=True, timeout=timeout)
+
+    def close(self) -> None:
+        import rclpy
+
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+        self.thread.join(timeout=5)
+
+
+@pytest.fixture
+def peer() -> Iterator[Peer]:
+    side = Peer()
+    yield side
+    side.close()
+
+
+@pytest.mark.slow
+def test_echo_finds_the_type_and_prints_latched_and_streamed_messages(peer: Peer) -> None:
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+
+    latched_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    latched = peer.node.create_publisher(String, '/faults/latched', latched_qos)
+    latched.publish(String(data='thumb'))  # long before the echo starts: only latching helps
+    best_effort = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+    states = peer.node.create_publisher(JointState, '/hand/states', best_effort)
+    state = JointState(name=['A', 'B'], position=[0.5, -1.0])
+    published: list[float] = []
+
+    def publish_state() -> None:
+        states.publish(state)
+        published.append(time.monotonic())
+
+    peer.node.create_timer(0.05, publish_state)
+
+    result = peer.magcla('topic', 'echo', '/faults/latched', '--once', '--timeout', '30')
+    assert result.returncode == 0, result.stderr
+    assert result.stdout == 'data: thumb\n---\n'
+
+    result = peer.magcla('topic', 'echo', '/hand/states', '--count', '3', '--timeout', '30')
+    assert result.returncode == 0, result.stderr
+    documents = [yaml.safe_load(part) for part in result.stdout.split('---\n') if part]
+    assert len(documents) == 3
+    assert all(d['name'] == ['A', 'B'] and d['position'] == [0.5, -1.0] for d in documents)
+
+    result = peer.magcla('topic', 'list', '-t', '--wait', '3')
+    assert result.returncode == 0, result.stderr
+    assert '/faults/latched [std_msgs/msg/String]' in result.stdout.splitlines()
+    assert '/hand/states [sensor_msgs/msg/JointState]' in result.stdout.splitlines()
+
+    started = time.monotonic()
+    result = peer.magcla('topic', 'hz', '/hand/states', '--duration', '4', '--timeout', '30')
+    assert result.returncode == 0, result.stderr
+    rates = [float(line.split(':')[1]) for line in result.stdout.splitlines()
+             if line.startswith('average rate:')]
+    # Against the rate this process published at meanwhile (a 20 Hz timer, slower when the
+    # machine is loaded): loose bounds, to catch a rate that is no rate (0, inf, an interval).
+    sent = [t for t in published if t >= started]
+    sent_rate = (len(sent) - 1) / (sent[-1] - sent[0])
+    assert rates and sent_rate / 2 < rates[-1] < sent_rate * 2, (sent_rate, result.stdout)
+
+
+@pytest.mark.slow
+def test_pub_sends_once_after_a_subscriber_matched(peer: Peer) -> None:
+    from std_msgs.msg import String
+
+    received: list[str] = []
+    peer.node.create_subscription(String, '/fault', lambda m: received.append(m.data), 10)
+    result = peer.magcla('topic', 'pub', '--once', '/fault', 'std_msgs/msg/String',
+                         '{data: thumb}')
+    assert result.returncode == 0, result.stderr
+    assert "publishing #1: std_msgs.msg.String(data='thumb')" in result.stdout
+    assert received == ['thumb']
+
+    result = peer.magcla('topic', 'pub', '--times', '3', '--rate', '20', '/fault',
+                         'std_msgs/String', 'data: none')
+    assert result.returncode == 0, result.stderr
+    assert received == ['thumb', 'none', 'none', 'none']
+
+
+@pytest.mark.slow
+def test_service_call_sends_the_request_and_prints_the_response(peer: Peer) -> None:
+    from std_srvs.srv import SetBool
+
+    requests: list[bool] = []
+
+    def pause(request: Any, response: Any) -> Any:
+        requests.append(request.data)
+        response.success, response.message = True, 'paused' if request.data else 'running'
+        return response
+
+    peer.node.create_service(SetBool, '/sim/pause', pause)
+    result = peer.magcla('service', 'call', '/sim/pause', 'std_srvs/srv/SetBool',
+                         '{data: true}')
+    assert result.returncode == 0, result.stderr
+    assert requests == [True]
+    response = yaml.safe_load(result.stdout.split('response:\n', 1)[1].rsplit('---', 1)[0])
+    assert response == {'success': True, 'message': 'paused'}
+
+    result = peer.magcla('service', 'list', '-t', '--wait', '3')
+    assert '/sim/pause [std_srvs/srv/SetBool]' in result.stdout.splitlines(), result.stdout
+
+
+@pytest.mark.slow
+def test_nothing_to_talk_to_is_said_and_exits_1(peer: Peer) -> None:
+    from std_msgs.msg import String
+
+    result = peer.magcla('topic', 'echo', '/nobody', '--timeout', '1')
+    assert result.returncode == 1
+    assert 'no publisher of /nobody came in 1 s; name the type' in result.stderr
+    # A topic known from its subscribers only: the type and QoS come from publishers.
+    peer.node.create_subscription(String, '/listened/only', lambda _: None, 10)
+    result = peer.magcla('topic', 'echo', '/listened/only', '--timeout', '3')
+    assert result.returncode == 1
+    assert 'no publisher of /listened/only came in 3 s' in result.stderr
+    result = peer.magcla('topic', 'echo', '/nobody', 'std_msgs/msg/String', '--timeout', '1')
+    assert result.returncode == 1
+    assert f'no message on /nobody in 1 s (ROS_DOMAIN_ID={peer.domain})' in result.stderr
+    result = peer.magcla('topic', 'pub', '--once', '--wait', '1', '/nobody',
+                         'std_msgs/msg/String')
+    assert result.returncode == 1
+    assert 'no subscriber of /nobody came in 1 s' in result.stderr
+    result = peer.magcla('service', 'call', '/sim/nothing', 'std_srvs/srv/Trigger',
+                         '--timeout', '1')
+    assert result.returncode == 1
+    assert 'no service /sim/nothing came in 1 s' in result.stderr
