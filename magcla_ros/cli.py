@@ -29,6 +29,8 @@ COMMANDS: dict[str, str] = {
     'bag': 'bag',
     'topic': 'topic',
     'service': 'service',
+    'node': 'node',
+    'param': 'param',
     'render': 'render',
 }
 

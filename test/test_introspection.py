@@ -26,7 +26,7 @@ from magcla_ros.cli import main as magcla
 from magcla_ros.launcher import free_domain_id, graph_environment
 from magcla_ros.nodes.introspection import (
     MessageValueError, RateMeter, fill_message, format_message, format_rate, message_to_data,
-    parse_values, subscription_qos, topic_lines)
+    parameter_text, parse_values, subscription_qos, topic_lines)
 
 from test_graph import USED_DOMAINS
 
@@ -218,6 +218,21 @@ def test_topic_lines_are_sorted_and_show_types_on_request() -> None:
                                         '/fault [std_msgs/msg/String]']
 
 
+def test_parameter_values_read_as_ros2_param_get_says_them() -> None:
+    from rclpy.parameter import Parameter
+
+    def said(value: Any) -> str:
+        return parameter_text(Parameter('p', value=value).get_parameter_value())
+
+    assert said(20) == 'Integer value is: 20'
+    assert said('models/x') == 'String value is: models/x'
+    assert said(0.5) == 'Double value is: 0.5'
+    assert said(True) == 'Boolean value is: True'
+    assert said([1.5, 2.0]) == 'Double values are: [1.5, 2.0]'
+    assert said(['a', 'b']) == "String values are: ['a', 'b']"
+    assert said(None) == 'Parameter not set.'
+
+
 @pytest.mark.parametrize('argv, says', [
     (['topic', 'pub', '/x', 'std_msgs/msg/String', '{dta: 1}'], 'String has no such field'),
     (['topic', 'pub', '/x', 'std_msgs/msg/Strin', '{}'], 'no std_msgs/msg/Strin.msg'),
@@ -274,7 +289,8 @@ class Peer:
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = self.env['ROS_AUTOMATIC_DISCOVERY_RANGE']
         self.context = Context()
         rclpy.init(context=self.context, domain_id=self.domain)
-        self.node = rclpy.create_node('introspection_peer', context=self.context)
+        self.node = rclpy.create_node('introspection_peer', context=self.context,
+                                      namespace='/magcla')
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
@@ -284,6 +300,19 @@ class Peer:
         """Run ``magcla ARGV`` as its own process on this domain."""
         return subprocess.run([str(BIN / 'magcla'), *argv], env=self.env, capture_output=True,
                               text=True, timeout=timeout)
+
+    def listing(self, *argv: str, expected: str, tries: int = 5) -> list[str]:
+        """Lines of ``magcla ARGV list`` once they hold ``expected`` (at most ``tries`` runs).
+
+        What a list shows is what discovery found in its ``--wait``; on a loaded machine this
+        process may answer discovery late, so a run that found less is repeated.
+        """
+        for _ in range(tries):
+            result = self.magcla(*argv, '--wait', '3')
+            assert result.returncode == 0, result.stderr
+            if expected in result.stdout.splitlines():
+                break
+        return result.stdout.splitlines()
 
     def close(self) -> None:
         import rclpy
@@ -332,10 +361,10 @@ def test_echo_finds_the_type_and_prints_latched_and_streamed_messages(peer: Peer
     assert len(documents) == 3
     assert all(d['name'] == ['A', 'B'] and d['position'] == [0.5, -1.0] for d in documents)
 
-    result = peer.magcla('topic', 'list', '-t', '--wait', '3')
-    assert result.returncode == 0, result.stderr
-    assert '/faults/latched [std_msgs/msg/String]' in result.stdout.splitlines()
-    assert '/hand/states [sensor_msgs/msg/JointState]' in result.stdout.splitlines()
+    lines = peer.listing('topic', 'list', '-t', expected='/hand/states '
+                         '[sensor_msgs/msg/JointState]')
+    assert '/faults/latched [std_msgs/msg/String]' in lines
+    assert '/hand/states [sensor_msgs/msg/JointState]' in lines
 
     started = time.monotonic()
     result = peer.magcla('topic', 'hz', '/hand/states', '--duration', '4', '--timeout', '30')
@@ -386,8 +415,35 @@ def test_service_call_sends_the_request_and_prints_the_response(peer: Peer) -> N
     response = yaml.safe_load(result.stdout.split('response:\n', 1)[1].rsplit('---', 1)[0])
     assert response == {'success': True, 'message': 'paused'}
 
-    result = peer.magcla('service', 'list', '-t', '--wait', '3')
-    assert '/sim/pause [std_srvs/srv/SetBool]' in result.stdout.splitlines(), result.stdout
+    lines = peer.listing('service', 'list', '-t', expected='/sim/pause [std_srvs/srv/SetBool]')
+    assert '/sim/pause [std_srvs/srv/SetBool]' in lines
+    assert not [line for line in lines if line.startswith('/magcla_service_list/')]  # its own
+
+
+@pytest.mark.slow
+def test_node_list_and_param_get_read_a_running_node(peer: Peer) -> None:
+    peer.node.declare_parameter('model', 'models/block-magcla-sher')
+    peer.node.declare_parameter('episodes', 20)
+    lines = peer.listing('node', 'list', expected='/magcla/introspection_peer')
+    assert lines == ['/magcla/introspection_peer']  # not its own node
+
+    result = peer.magcla('param', 'list', '/magcla/introspection_peer')
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines() == [
+        '/magcla/introspection_peer:', '  episodes', '  model',
+        '  start_type_description_service', '  use_sim_time']  # rclpy's own two
+    result = peer.magcla('param', 'get', '/magcla/introspection_peer', 'episodes')
+    assert (result.returncode, result.stdout) == (0, 'Integer value is: 20\n'), result.stderr
+    result = peer.magcla('param', 'get', 'magcla/introspection_peer', 'model')
+    assert (result.returncode, result.stdout) == (0, 'String value is: '
+                                                  'models/block-magcla-sher\n'), result.stderr
+    result = peer.magcla('param', 'get', '/magcla/introspection_peer', 'nope')
+    assert result.returncode == 1
+    assert "/magcla/introspection_peer has no parameter 'nope'" in result.stderr
+    result = peer.magcla('param', 'get', '/agent_nobody', 'model', '--timeout', '1')
+    assert result.returncode == 1
+    assert 'node /agent_nobody not found (no service /agent_nobody/get_parameters came in 1 s' \
+        in result.stderr
 
 
 @pytest.mark.slow

@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from typing import Any
+from typing import Any, Callable
 
 from magcla_ros.commands.topic import (
     add_domain_argument, add_list_parser, command_node, graph_domain, positive_float,
@@ -51,7 +51,34 @@ def _fail(action: str, error: object, code: int = 2) -> int:
 
 def run_list(args: argparse.Namespace) -> int:
     """Print every service on the domain."""
-    return print_names(args, 'service', lambda node: node.get_service_names_and_types())
+    def services(node: Any) -> list[tuple[str, list[str]]]:
+        own = {name for name, _ in node.get_service_names_and_types_by_node(
+            node.get_name(), node.get_namespace())}
+        return [(name, types) for name, types in node.get_service_names_and_types()
+                if name not in own]
+
+    return print_names(args, 'service', services)
+
+
+class ServiceUnavailable(RuntimeError):
+    """No such service came, or it did not answer, within the timeout."""
+
+
+def call_service(node: Any, executor: Any, service_type: Any, service: str, request: Any,
+                 timeout: float, before_sending: Callable[[], None] = lambda: None) -> Any:
+    """Call ``service`` once it is there; its response, or :class:`ServiceUnavailable`."""
+    client = node.create_client(service_type, service)
+    try:
+        deadline = time.monotonic() + timeout
+        if not spin_until(executor, client.service_is_ready, timeout):
+            raise ServiceUnavailable(f'no service {service} came in {timeout:g} s')
+        before_sending()
+        future = client.call_async(request)
+        if not spin_until(executor, future.done, max(0.0, deadline - time.monotonic())):
+            raise ServiceUnavailable(f'{service} did not answer in {timeout:g} s')
+        return future.result()
+    finally:
+        node.destroy_client(client)
 
 
 def run_call(args: argparse.Namespace) -> int:
@@ -66,16 +93,12 @@ def run_call(args: argparse.Namespace) -> int:
     except (LookupError, MessageValueError, ValueError) as error:
         return _fail('call', error)
     with command_node('magcla_service_call', domain) as (node, executor):
-        client = node.create_client(service_type, args.service)
-        deadline = time.monotonic() + args.timeout
-        if not spin_until(executor, client.service_is_ready, args.timeout):
-            return _fail('call', f'no service {args.service} came in {args.timeout:g} s '
-                         f'(ROS_DOMAIN_ID={domain})', 1)
-        print(f'requester: making request: {request!r}', flush=True)
-        future = client.call_async(request)
-        if not spin_until(executor, future.done, max(0.0, deadline - time.monotonic())):
-            return _fail('call', f'{args.service} did not answer in {args.timeout:g} s', 1)
-        print('\nresponse:')
-        print(format_message(future.result()))
-        node.destroy_client(client)
+        try:
+            response = call_service(
+                node, executor, service_type, args.service, request, args.timeout,
+                lambda: print(f'requester: making request: {request!r}', flush=True))
+        except ServiceUnavailable as error:
+            return _fail('call', f'{error} (ROS_DOMAIN_ID={domain})', 1)
+    print('\nresponse:')
+    print(format_message(response))
     return 0

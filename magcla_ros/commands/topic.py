@@ -142,14 +142,16 @@ def command_node(name: str, domain: int) -> Iterator[tuple[Any, Any]]:
     context = Context()
     rclpy.init(context=context, domain_id=domain)
     try:
-        # No parameter services and no /rosout writer: `service list` and `topic list` show
-        # the graph's, not this command's.
-        node = rclpy.create_node(name, context=context, start_parameter_services=False,
-                                 enable_rosout=False)
+        # No /rosout writer of its own. Its parameter services stay: without them this rmw
+        # showed it no other node's services (`service list` leaves its own out instead).
+        node = rclpy.create_node(name, context=context, enable_rosout=False)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
-        yield node, executor
-        node.destroy_node()
+        try:
+            yield node, executor
+        finally:
+            executor.shutdown()
+            node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
 

@@ -242,6 +242,25 @@ def format_rate(statistics: Mapping[str, float]) -> str:
             f'{statistics["std"]:.5f}s window: {statistics["window"]}')
 
 
+PARAMETER_FIELDS: dict[int, tuple[str, str]] = {
+    1: ('bool_value', 'Boolean value is'), 2: ('integer_value', 'Integer value is'),
+    3: ('double_value', 'Double value is'), 4: ('string_value', 'String value is'),
+    5: ('byte_array_value', 'Byte values are'), 6: ('bool_array_value', 'Boolean values are'),
+    7: ('integer_array_value', 'Integer values are'),
+    8: ('double_array_value', 'Double values are'),
+    9: ('string_array_value', 'String values are'),
+}
+"""``rcl_interfaces/msg/ParameterType`` -> the value's field, and what ``ros2 param get`` says."""
+
+
+def parameter_text(value: Any) -> str:
+    """Say an ``rcl_interfaces/msg/ParameterValue`` as ``ros2 param get`` does."""
+    if value.type not in PARAMETER_FIELDS:
+        return 'Parameter not set.'
+    field, words = PARAMETER_FIELDS[value.type]
+    return f'{words}: {message_to_data(getattr(value, field), None)}'
+
+
 def topic_lines(names_and_types: Sequence[tuple[str, Sequence[str]]],
                 show_types: bool) -> list[str]:
     """``ros2 topic list [-t]``'s lines, sorted by name."""

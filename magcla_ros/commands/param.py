@@ -1,0 +1,95 @@
+"""``magcla param list|get``: ``ros2 param`` for a running graph's nodes, without ros2cli.
+
+For instance which policy an agent loaded, or how many episodes the simulator runs::
+
+    magcla param list /agent_thumb
+    magcla param get /agent_thumb model
+    magcla param get /sim_node episodes
+
+Read only: the nodes read their parameters once, at start-up, so setting one on a running node
+would change nothing but the value reported.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from magcla_ros.commands.service import ServiceUnavailable, call_service
+from magcla_ros.commands.topic import add_domain_argument, command_node, graph_domain, \
+    positive_float
+
+
+def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
+    """Register ``magcla param`` and its actions."""
+    parser = subparsers.add_parser(
+        name, help="read the parameters of a running graph's nodes (ros2 param)",
+        description='ros2 param list|get for a node of a running graph.')
+    actions = parser.add_subparsers(dest='param_command', metavar='ACTION')
+    actions.required = True
+    listing = actions.add_parser('list', help="a node's parameter names")
+    listing.add_argument('node', help='e.g. /sim_node or /agent_thumb (magcla node list)')
+    get = actions.add_parser('get', help="a parameter's value")
+    get.add_argument('node', help='e.g. /sim_node or /agent_thumb (magcla node list)')
+    get.add_argument('name', help='e.g. model, episodes, finger')
+    for action, run in ((listing, run_list), (get, run_get)):
+        action.add_argument('--timeout', type=positive_float, default=10.0,
+                            help='seconds to wait for the node (default: 10)')
+        add_domain_argument(action)
+        action.set_defaults(run=run)
+    return parser
+
+
+def node_service(node_path: str, service: str) -> str:
+    """``/agent_thumb`` + ``get_parameters`` -> ``/agent_thumb/get_parameters``."""
+    path = node_path if node_path.startswith('/') else f'/{node_path}'
+    return f'{path.rstrip("/")}/{service}'
+
+
+def _ask(args: argparse.Namespace, action: str, service_type: Any, service_name: str,
+         request: Any) -> Any:
+    """Call the node's parameter service; the response, or an exit code."""
+    try:
+        domain = graph_domain(args)
+    except ValueError as error:
+        print(f'magcla param {action}: {error}', file=sys.stderr)
+        return 2
+    with command_node(f'magcla_param_{action}', domain) as (node, executor):
+        try:
+            return call_service(node, executor, service_type,
+                                node_service(args.node, service_name), request, args.timeout)
+        except ServiceUnavailable as error:
+            print(f'magcla param {action}: node {args.node} not found ({error}; '
+                  f'ROS_DOMAIN_ID={domain})', file=sys.stderr)
+            return 1
+
+
+def run_list(args: argparse.Namespace) -> int:
+    """Print the node's parameter names, one per line, indented as ``ros2 param list``."""
+    from rcl_interfaces.srv import ListParameters
+
+    response = _ask(args, 'list', ListParameters, 'list_parameters', ListParameters.Request())
+    if isinstance(response, int):
+        return response
+    print(f'{args.node}:')
+    for name in sorted(response.result.names):
+        print(f'  {name}')
+    return 0
+
+
+def run_get(args: argparse.Namespace) -> int:
+    """Print the value as ``ros2 param get`` does (``Integer value is: 20``)."""
+    from rcl_interfaces.srv import GetParameters
+
+    from magcla_ros.nodes.introspection import parameter_text
+
+    response = _ask(args, 'get', GetParameters, 'get_parameters',
+                    GetParameters.Request(names=[args.name]))
+    if isinstance(response, int):
+        return response
+    if not response.values:
+        print(f'magcla param get: {args.node} has no parameter {args.name!r}', file=sys.stderr)
+        return 1
+    text = parameter_text(response.values[0])
+    print(text)
+    return 1 if text == 'Parameter not set.' else 0
