@@ -249,8 +249,8 @@ def run_echo(args: argparse.Namespace) -> int:
 
     with command_node('magcla_topic_echo', domain) as (node, executor):
         try:
+            started = time.monotonic()  # --timeout covers discovery and the first message
             subscribe(node, executor, args.topic, args.type, args.timeout, on_message)
-            started = time.monotonic()
             while wanted is None or printed[0] < wanted:
                 if printed[0] == 0 and args.timeout is not None and \
                         time.monotonic() - started > args.timeout:
@@ -275,13 +275,14 @@ def run_hz(args: argparse.Namespace) -> int:
         return _fail('hz', error)
     with command_node('magcla_topic_hz', domain) as (node, executor):
         try:
+            waited_since = time.monotonic()
             subscribe(node, executor, args.topic, args.type, args.timeout,
                       lambda _: meter.add(time.monotonic()))
             started = next_report = time.monotonic()
             reported = 0
             while args.duration is None or time.monotonic() - started < args.duration:
                 if not meter.times and args.timeout is not None and \
-                        time.monotonic() - started > args.timeout:
+                        time.monotonic() - waited_since > args.timeout:
                     return _fail('hz', f'no message on {args.topic} in {args.timeout:g} s '
                                  f'(ROS_DOMAIN_ID={domain})', 1)
                 executor.spin_once(timeout_sec=0.05)
