@@ -253,6 +253,15 @@ def test_bad_input_is_refused_before_anything_starts(
     assert says in capsys.readouterr().err
 
 
+def test_bag_record_refuses_an_existing_file(tmp_path: pathlib.Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    bag = tmp_path / 'kept.mcap'
+    bag.write_bytes(b'mine')
+    assert magcla(['bag', 'record', '-o', str(bag), '--domain-id', '231']) == 2
+    assert f'magcla bag record: {bag} exists; name a new file' in capsys.readouterr().err
+    assert bag.read_bytes() == b'mine'
+
+
 @pytest.mark.parametrize('argv', [['topic', 'echo', '/x', '--count', '0'],
                                   ['topic', 'hz', '/x', '--duration', 'nan'],
                                   ['topic', 'pub', '/x', 'std_msgs/msg/String', '--rate', '0'],
@@ -444,6 +453,46 @@ def test_node_list_and_param_get_read_a_running_node(peer: Peer) -> None:
     assert result.returncode == 1
     assert 'node /agent_nobody not found (no service /agent_nobody/get_parameters came in 1 s' \
         in result.stderr
+
+
+@pytest.mark.slow
+def test_bag_record_records_a_running_graph_until_ctrl_c(
+        peer: Peer, tmp_path: pathlib.Path) -> None:
+    import signal
+
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import String
+
+    from magcla_ros.bag import reader
+
+    fault = peer.node.create_publisher(String, '/fault', 10)
+    custom = peer.node.create_publisher(String, '/my/topic', 10)  # not a graph topic
+    peer.node.create_timer(0.05, lambda: (fault.publish(String(data='thumb')),
+                                          custom.publish(String(data='mine'))))
+    bag = tmp_path / 'graph.mcap'
+    recorder = subprocess.Popen([str(BIN / 'magcla'), 'bag', 'record', '-o', str(bag)],
+                                env=peer.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                text=True)
+    watchdog = threading.Timer(90, recorder.kill)  # so a recorder that never logs fails
+    watchdog.start()
+    lines: list[str] = []
+    for line in recorder.stdout:  # the recorder logs each topic it discovers
+        lines.append(line)
+        if 'recording /my/topic' in line:
+            break
+    time.sleep(2)
+    recorder.send_signal(signal.SIGINT)
+    lines += recorder.stdout.readlines()
+    assert recorder.wait(timeout=60) == 0, ''.join(lines)
+    watchdog.cancel()
+    contents = reader.BagContents()
+    received = {}
+    for message in reader.read_messages(bag, contents):
+        received.setdefault(message.topic, []).append(
+            deserialize_message(message.data, String).data)
+    assert contents.finalized
+    assert set(received['/fault']) == {'thumb'} and set(received['/my/topic']) == {'mine'}
+    assert len(received['/my/topic']) >= 10  # two seconds at 20 Hz, or less when loaded
 
 
 @pytest.mark.slow

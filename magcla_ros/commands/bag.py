@@ -9,6 +9,8 @@
   at their recorded timing (:mod:`magcla_ros.bag.replay`).
 - ``render BAG [--episode N ...] [--out x.mp4|x.gif] [--keyframes K --out x.png]``: a video
   of the recorded states, no re-simulation (:func:`magcla_ros.commands.render.render_bag`).
+- ``record [-o x.mcap] [--domain-id N]``: ``ros2 bag record -a``: every topic of a running
+  graph into one bag until Ctrl-C, by recorder_node (this process becomes it).
 """
 from __future__ import annotations
 
@@ -50,6 +52,17 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     replay.add_argument('--wait-for-subscribers', action='store_true',
                         help='start as soon as every topic has a subscriber (at most --wait)')
     replay.set_defaults(run=run_replay)
+    record = actions.add_parser(
+        'record', help='record every topic of a running graph until Ctrl-C (ros2 bag record -a)')
+    record.add_argument('-o', '--output',
+                        help='the bag file (default: <bag-dir>/magcla_<task>_<date>.mcap)')
+    record.add_argument('--bag-dir', default='bags', help='folder of the default name (bags)')
+    record.add_argument('--task', default='block', help='task, for the default name (block)')
+    record.add_argument('--compression', choices=('zstd', 'none'), default='zstd',
+                        help='chunk compression (default: zstd)')
+    record.add_argument('--domain-id', type=domain_id_argument,
+                        help='ROS_DOMAIN_ID of the graph (default: $ROS_DOMAIN_ID or 0)')
+    record.set_defaults(run=run_record)
     render = actions.add_parser(
         'render', help='video or keyframes of the recorded episodes (no re-simulation)')
     render.add_argument('bag')
@@ -153,6 +166,31 @@ def run_replay(args: argparse.Namespace) -> int:
           f'{result.wall_time_s:.1f} s' + (f'; skipped {sorted(result.skipped_topics)}'
                                            if result.skipped_topics else ''))
     return 0
+
+
+def run_record(args: argparse.Namespace) -> int:
+    """Become recorder_node on the graph's domain: Ctrl-C or SIGTERM finalizes the bag."""
+    import os
+
+    from magcla_ros.launcher import graph_environment, node_command
+
+    try:
+        domain = args.domain_id if args.domain_id is not None else environment_domain_id() or 0
+    except ValueError as error:
+        print(f'magcla bag record: {error}', file=sys.stderr)
+        return 2
+    if args.output and pathlib.Path(args.output).exists():
+        print(f'magcla bag record: {args.output} exists; name a new file', file=sys.stderr)
+        return 2
+    parameters = {'task': args.task, 'bag_dir': args.bag_dir, 'compression': args.compression}
+    if args.output:
+        parameters['path'] = args.output
+    argv = node_command('recorder_node', parameters)
+    print(f'magcla bag record: every topic on ROS_DOMAIN_ID={domain} until Ctrl-C',
+          flush=True)
+    # exec, not a child: the signals, the exit code and the output are the recorder's own.
+    os.execve(argv[0], argv, graph_environment(domain))
+    return 1  # not reached
 
 
 def run_render(args: argparse.Namespace) -> int:
