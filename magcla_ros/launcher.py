@@ -139,6 +139,16 @@ def free_domain_id(start: int = 1, avoid: Sequence[int] = ()) -> int:
     raise RuntimeError('no free ROS_DOMAIN_ID on this machine')
 
 
+def keep_discovery_local() -> None:
+    """Give this process localhost-only discovery unless ``ROS_AUTOMATIC_DISCOVERY_RANGE`` is set.
+
+    What :func:`graph_environment` gives the nodes, for a command that joins a graph itself
+    (``magcla topic``, ``fault``, ``bag replay``): a machine's graph stays invisible to the
+    subnet unless the user opened it (docs/reliability.md, Isolation).
+    """
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+
 def graph_environment(domain_id: int, base: Mapping[str, str] | None = None) -> dict[str, str]:
     """Return the children's environment: domain id, localhost discovery, unbuffered output."""
     env = dict(os.environ if base is None else base)

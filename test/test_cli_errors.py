@@ -325,8 +325,17 @@ def test_a_terminated_train_says_which_checkpoint_it_keeps(
     assert signal.getsignal(signal.SIGTERM) == before  # the handler goes with the training
 
 
+GRAPH_COMMANDS = [
+    ['fault', 'thumb', '--timeout', '0.1'], ['topic', 'list'], ['topic', 'echo', '/x'],
+    ['topic', 'hz', '/x'], ['topic', 'pub', '/x', 'std_msgs/msg/String'], ['service', 'list'],
+    ['service', 'call', '/sim/step', 'std_srvs/srv/Trigger'], ['node', 'list'],
+    ['param', 'list', '/sim_node'], ['param', 'get', '/sim_node', 'episodes'],
+    ['bag', 'record']]
+"""Every command that joins a running graph (:mod:`magcla_ros.commands.graph_client`)."""
+
+
 @pytest.mark.parametrize('command', [
-    ['fault', 'thumb'], ['bag', 'replay', 'x.mcap'], ['launch'], ['collect'], ['loop']])
+    *GRAPH_COMMANDS, ['bag', 'replay', 'x.mcap'], ['launch'], ['collect'], ['loop']])
 @pytest.mark.parametrize('bad', ['-1', '233', 'abc'])
 def test_a_domain_id_outside_ros_range_is_a_usage_error(
         command: list[str], bad: str, capsys: pytest.CaptureFixture) -> None:
@@ -337,7 +346,7 @@ def test_a_domain_id_outside_ros_range_is_a_usage_error(
     assert 'argument --domain-id: ' in capsys.readouterr().err
 
 
-def test_ros_domain_id_that_is_no_id_stops_fault_and_replay_before_dds(
+def test_ros_domain_id_that_is_no_id_stops_every_graph_command_before_dds(
         tmp_path: pathlib.Path, capsys: pytest.CaptureFixture,
         monkeypatch: pytest.MonkeyPatch) -> None:
     from magcla_ros.launcher import environment_domain_id, parse_domain_id
@@ -349,10 +358,31 @@ def test_ros_domain_id_that_is_no_id_stops_fault_and_replay_before_dds(
     assert environment_domain_id() is None
     bag = tmp_path / 'head.mcap'
     bag.write_bytes(b'\x89MCAP0\r\n')  # a bag cut off after its magic: past the bag checks
+
+    def become(*args: object) -> None:
+        raise AssertionError(f'bag record would have become {args[0]}')
+
+    monkeypatch.setattr(os, 'execve', become)  # so a regression fails rather than replaces us
     for bad, why in (('abc', "'abc' is not a whole number"),
                      ('300', '300 is not a ROS domain id (0-232)')):
         monkeypatch.setenv('ROS_DOMAIN_ID', bad)
-        assert magcla(['fault', 'thumb', '--timeout', '0.1']) == 2
-        assert f"magcla fault: ROS_DOMAIN_ID='{bad}': {why}" in capsys.readouterr().err
+        for command in GRAPH_COMMANDS:
+            name = ' '.join(command[:1] if command[0] == 'fault' else command[:2])
+            assert magcla(command) == 2, command
+            assert f"magcla {name}: ROS_DOMAIN_ID='{bad}': {why}" in capsys.readouterr().err
         assert magcla(['bag', 'replay', str(bag)]) == 2
         assert f"magcla bag replay: ROS_DOMAIN_ID='{bad}': {why}" in capsys.readouterr().err
+
+
+def test_commands_that_join_a_graph_keep_discovery_local_unless_told(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from magcla_ros.launcher import graph_environment, keep_discovery_local
+
+    monkeypatch.delenv('ROS_AUTOMATIC_DISCOVERY_RANGE', raising=False)
+    keep_discovery_local()
+    assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    assert graph_environment(5)['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'SUBNET')  # a graph over machines
+    keep_discovery_local()
+    assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SUBNET'
+    assert graph_environment(5)['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SUBNET'

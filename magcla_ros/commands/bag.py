@@ -19,7 +19,7 @@ import pathlib
 import sys
 from typing import Any
 
-from magcla_ros.launcher import domain_id_argument, environment_domain_id
+from magcla_ros.commands.graph_client import add_domain_argument, graph_domain, reports_failure
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -44,8 +44,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     replay.add_argument('bag')
     replay.add_argument('--rate', type=float, default=1.0,
                         help='speed factor: 2.0 plays twice as fast')
-    replay.add_argument('--domain-id', type=domain_id_argument,
-                        help='ROS_DOMAIN_ID to publish on (default: $ROS_DOMAIN_ID or 0)')
+    add_domain_argument(replay)
     replay.add_argument('--topic', action='append', help='replay only this topic (repeatable)')
     replay.add_argument('--wait', type=float, default=1.0,
                         help='seconds to wait for subscribers before publishing')
@@ -60,8 +59,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     record.add_argument('--task', default='block', help='task, for the default name (block)')
     record.add_argument('--compression', choices=('zstd', 'none'), default='zstd',
                         help='chunk compression (default: zstd)')
-    record.add_argument('--domain-id', type=domain_id_argument,
-                        help='ROS_DOMAIN_ID of the graph (default: $ROS_DOMAIN_ID or 0)')
+    add_domain_argument(record)
     record.set_defaults(run=run_record)
     render = actions.add_parser(
         'render', help='video or keyframes of the recorded episodes (no re-simulation)')
@@ -140,6 +138,7 @@ def run_report(args: argparse.Namespace) -> int:
     return 0
 
 
+@reports_failure('bag replay')
 def run_replay(args: argparse.Namespace) -> int:
     """Publish the bag again."""
     from magcla_ros.bag.replay import check_replay, replay
@@ -149,11 +148,14 @@ def run_replay(args: argparse.Namespace) -> int:
         return code
     try:
         check_replay(args.bag, args.rate, args.topic, args.wait)
-        domain = args.domain_id if args.domain_id is not None else environment_domain_id()
-    except ValueError as error:  # ReplayError, or the environment's domain id
+    except ValueError as error:  # ReplayError
         print(f'magcla bag replay: {error}', file=sys.stderr)
         return 2
-    print(f'magcla bag replay: {args.bag} at {args.rate}x on ROS_DOMAIN_ID={domain or 0}')
+    from magcla_ros.launcher import keep_discovery_local
+
+    domain = graph_domain(args)
+    keep_discovery_local()
+    print(f'magcla bag replay: {args.bag} at {args.rate}x on ROS_DOMAIN_ID={domain}')
     try:
         result = replay(args.bag, rate=args.rate, domain_id=domain, topics=args.topic,
                         discovery_wait_s=args.wait,
@@ -168,17 +170,14 @@ def run_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+@reports_failure('bag record')
 def run_record(args: argparse.Namespace) -> int:
     """Become recorder_node on the graph's domain: Ctrl-C or SIGTERM finalizes the bag."""
     import os
 
     from magcla_ros.launcher import graph_environment, node_command
 
-    try:
-        domain = args.domain_id if args.domain_id is not None else environment_domain_id() or 0
-    except ValueError as error:
-        print(f'magcla bag record: {error}', file=sys.stderr)
-        return 2
+    domain = graph_domain(args)
     if args.output and pathlib.Path(args.output).exists():
         print(f'magcla bag record: {args.output} exists; name a new file', file=sys.stderr)
         return 2

@@ -8,12 +8,12 @@ waits until fault_node's latched ``/faults/active`` confirms it, publishing agai
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 from typing import Any
 
-from magcla_ros.launcher import domain_id_argument, environment_domain_id
+from magcla_ros.commands.graph_client import (
+    CommandFailed, add_domain_argument, command_node, graph_domain, positive_float,
+    reports_failure)
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -23,18 +23,22 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
         description='Publish a fault request on /fault: a finger (wrist, thumb, index, '
                     'middle, ring, little), a comma list, or none to clear.')
     parser.add_argument('faults', help="e.g. thumb, 'index,middle' or none")
-    parser.add_argument('--domain-id', type=domain_id_argument,
-                        help='ROS_DOMAIN_ID of the graph (default: $ROS_DOMAIN_ID or 0)')
-    parser.add_argument('--timeout', type=float, default=10.0,
+    add_domain_argument(parser)
+    parser.add_argument('--timeout', type=positive_float, default=10.0,
                         help='seconds to wait for fault_node (default: 10)')
     parser.set_defaults(run=run)
     return parser
 
 
+@reports_failure('fault')
 def run(args: argparse.Namespace) -> int:
     """Validate the names, publish once, wait for the acknowledgement."""
-    from magcla_ros.core.hand import partition_from_model
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from std_msgs.msg import String
+
     from magcla_ros.core.fault_schedule import format_faults
+    from magcla_ros.core.hand import partition_from_model
+    from magcla_ros.nodes import topics
     from magcla_ros.nodes.conversions import load_hand_model
     from magcla_ros.nodes.fault_node import parse_request
 
@@ -43,24 +47,8 @@ def run(args: argparse.Namespace) -> int:
         # The rules fault_node applies: an empty request is refused, 'none' clears.
         faults = parse_request(args.faults, partition)
     except ValueError as error:
-        print(f'magcla fault: {error}', file=sys.stderr)
-        return 2
-
-    try:
-        domain = args.domain_id if args.domain_id is not None else environment_domain_id() or 0
-    except ValueError as error:
-        print(f'magcla fault: {error}', file=sys.stderr)
-        return 2
-
-    import rclpy
-    from diagnostic_msgs.msg import DiagnosticStatus
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from std_msgs.msg import String
-
-    from magcla_ros.nodes import topics
-
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+        raise CommandFailed(error) from None
+    domain = graph_domain(args)
     text = format_faults(faults, partition)
     confirmed: list[str] = []
 
@@ -69,12 +57,7 @@ def run(args: argparse.Namespace) -> int:
         if values.get('requested') == text:
             confirmed.append(message.message)
 
-    context = Context()
-    rclpy.init(context=context, domain_id=domain)
-    try:
-        node = rclpy.create_node('magcla_fault', context=context)
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
+    with command_node('magcla_fault', domain) as (node, executor):
         publisher = node.create_publisher(String, topics.FAULT_INPUT, topics.LATCHED_QOS)
         # The end-to-end check: fault_node's latched state names the request.
         node.create_subscription(DiagnosticStatus, topics.FAULT_STATE, on_state,
@@ -84,9 +67,7 @@ def run(args: argparse.Namespace) -> int:
         while not confirmed:
             now = time.monotonic()
             if now > deadline:
-                print(f'magcla fault: no fault_node answered on ROS_DOMAIN_ID={domain}',
-                      file=sys.stderr)
-                return 1
+                raise CommandFailed(f'no fault_node answered on ROS_DOMAIN_ID={domain}', 1)
             # Publish only once fault_node subscribes, and again until it confirms: another
             # subscriber (the recorder) may have matched first.
             fault_node_listens = any(info.node_name == 'fault_node' for info in
@@ -95,8 +76,5 @@ def run(args: argparse.Namespace) -> int:
                 publisher.publish(String(data=text))
                 next_publish = now + 0.5
             executor.spin_once(timeout_sec=0.05)
-        print(f'fault request sent: {text} (active now: {confirmed[-1]})', flush=True)
-        node.destroy_node()
-        return 0
-    finally:
-        rclpy.try_shutdown(context=context)
+    print(f'fault request sent: {text} (active now: {confirmed[-1]})', flush=True)
+    return 0

@@ -28,8 +28,8 @@ import magcla_ros
 
 from magcla_ros.launcher import (
     describe_exit, domain_id_argument, domain_is_free, environment_domain_id, fifo_core_warning,
-    free_domain_id, graph_environment, Launcher, node_command, ProcessSpec, SchedulingError,
-    stop_signals, StopRequested)
+    free_domain_id, graph_environment, keep_discovery_local, Launcher, node_command, ProcessSpec,
+    SchedulingError, stop_signals, StopRequested)
 from magcla_ros.nodes.parameter_checks import check_agent_parameters, check_sim_parameters, MODES
 
 
@@ -247,7 +247,7 @@ def check_domain(domain: int) -> str | None:
     the answer of a look at the domain's nodes (``spinning.graph_nodes_on_domain``, a few
     seconds: see ``DISCOVERY_WAIT_S`` there).
     """
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')  # as graph_environment
+    keep_discovery_local()  # the range graph_environment gives the graph
     local_only = (os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
                   and not os.environ.get('ROS_STATIC_PEERS'))
     if local_only and domain_is_free(domain):

@@ -2,11 +2,9 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from typing import Any
 
-from magcla_ros.commands.topic import (
-    DISCOVERY_S, add_domain_argument, command_node, graph_domain, positive_float, spin_until)
+from magcla_ros.commands.graph_client import add_list_parser, discovered, reports_failure
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -16,11 +14,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
         description='ros2 node list for a running graph.')
     actions = parser.add_subparsers(dest='node_command', metavar='ACTION')
     actions.required = True
-    listing = actions.add_parser('list', help='the nodes on the domain')
-    listing.add_argument('--wait', type=positive_float, default=DISCOVERY_S,
-                         help=f'seconds of discovery before listing (default: {DISCOVERY_S})')
-    add_domain_argument(listing)
-    listing.set_defaults(run=run_list)
+    add_list_parser(actions, 'nodes', run_list, show_types=False)
     return parser
 
 
@@ -32,16 +26,10 @@ def node_paths(names_and_namespaces: list[tuple[str, str]], own: str) -> list[st
                    if name != own})
 
 
+@reports_failure('node list')
 def run_list(args: argparse.Namespace) -> int:
     """Print every node on the domain, after ``--wait`` seconds of discovery."""
-    try:
-        domain = graph_domain(args)
-    except ValueError as error:
-        print(f'magcla node list: {error}', file=sys.stderr)
-        return 2
-    with command_node('magcla_node_list', domain) as (node, executor):
-        spin_until(executor, lambda: False, args.wait)
-        found = node_paths(node.get_node_names_and_namespaces(), node.get_name())
-    for path in found:
+    for path in discovered(args, 'node', lambda node: node_paths(
+            node.get_node_names_and_namespaces(), node.get_name())):
         print(path)
     return 0

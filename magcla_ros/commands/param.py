@@ -12,12 +12,12 @@ would change nothing but the value reported.
 from __future__ import annotations
 
 import argparse
-import sys
 from typing import Any
 
+from magcla_ros.commands.graph_client import (
+    CommandFailed, add_domain_argument, command_node, graph_domain, positive_float,
+    reports_failure)
 from magcla_ros.commands.service import ServiceUnavailable, call_service
-from magcla_ros.commands.topic import add_domain_argument, command_node, graph_domain, \
-    positive_float
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -46,50 +46,41 @@ def node_service(node_path: str, service: str) -> str:
     return f'{path.rstrip("/")}/{service}'
 
 
-def _ask(args: argparse.Namespace, action: str, service_type: Any, service_name: str,
-         request: Any) -> Any:
-    """Call the node's parameter service; the response, or an exit code."""
-    try:
-        domain = graph_domain(args)
-    except ValueError as error:
-        print(f'magcla param {action}: {error}', file=sys.stderr)
-        return 2
-    with command_node(f'magcla_param_{action}', domain) as (node, executor):
+def ask(args: argparse.Namespace, service_type: Any, service_name: str, request: Any) -> Any:
+    """Call the node's parameter service and return its response."""
+    domain = graph_domain(args)
+    with command_node(f'magcla_param_{args.param_command}', domain) as (node, executor):
         try:
             return call_service(node, executor, service_type,
                                 node_service(args.node, service_name), request, args.timeout)
         except ServiceUnavailable as error:
-            print(f'magcla param {action}: node {args.node} not found ({error}; '
-                  f'ROS_DOMAIN_ID={domain})', file=sys.stderr)
-            return 1
+            raise CommandFailed(f'node {args.node} not found ({error}; '
+                                f'ROS_DOMAIN_ID={domain})', 1) from None
 
 
+@reports_failure('param list')
 def run_list(args: argparse.Namespace) -> int:
     """Print the node's parameter names, one per line, indented as ``ros2 param list``."""
     from rcl_interfaces.srv import ListParameters
 
-    response = _ask(args, 'list', ListParameters, 'list_parameters', ListParameters.Request())
-    if isinstance(response, int):
-        return response
+    response = ask(args, ListParameters, 'list_parameters', ListParameters.Request())
     print(f'{args.node}:')
     for name in sorted(response.result.names):
         print(f'  {name}')
     return 0
 
 
+@reports_failure('param get')
 def run_get(args: argparse.Namespace) -> int:
     """Print the value as ``ros2 param get`` does (``Integer value is: 20``)."""
     from rcl_interfaces.srv import GetParameters
 
     from magcla_ros.nodes.introspection import parameter_text
 
-    response = _ask(args, 'get', GetParameters, 'get_parameters',
-                    GetParameters.Request(names=[args.name]))
-    if isinstance(response, int):
-        return response
+    response = ask(args, GetParameters, 'get_parameters',
+                   GetParameters.Request(names=[args.name]))
     if not response.values:
-        print(f'magcla param get: {args.node} has no parameter {args.name!r}', file=sys.stderr)
-        return 1
+        raise CommandFailed(f'{args.node} has no parameter {args.name!r}', 1)
     text = parameter_text(response.values[0])
     print(text)
     return 1 if text == 'Parameter not set.' else 0

@@ -12,13 +12,12 @@ before anything is sent; the response is printed as YAML.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from typing import Any, Callable
 
-from magcla_ros.commands.topic import (
-    add_domain_argument, add_list_parser, command_node, graph_domain, positive_float,
-    print_names, spin_until)
+from magcla_ros.commands.graph_client import (
+    CommandFailed, add_domain_argument, add_list_parser, command_node, discovered, graph_domain,
+    positive_float, reports_failure, spin_until)
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -44,20 +43,20 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     return parser
 
 
-def _fail(action: str, error: object, code: int = 2) -> int:
-    print(f'magcla service {action}: {error}', file=sys.stderr)
-    return code
-
-
+@reports_failure('service list')
 def run_list(args: argparse.Namespace) -> int:
-    """Print every service on the domain."""
+    """Print every service on the domain but this command's own."""
+    from magcla_ros.nodes.introspection import topic_lines
+
     def services(node: Any) -> list[tuple[str, list[str]]]:
         own = {name for name, _ in node.get_service_names_and_types_by_node(
             node.get_name(), node.get_namespace())}
         return [(name, types) for name, types in node.get_service_names_and_types()
                 if name not in own]
 
-    return print_names(args, 'service', services)
+    for line in topic_lines(discovered(args, 'service', services), args.show_types):
+        print(line)
+    return 0
 
 
 class ServiceUnavailable(RuntimeError):
@@ -81,24 +80,25 @@ def call_service(node: Any, executor: Any, service_type: Any, service: str, requ
         node.destroy_client(client)
 
 
+@reports_failure('service call')
 def run_call(args: argparse.Namespace) -> int:
     """Send the request once the service is there; print the response."""
     from magcla_ros.nodes.introspection import (
-        MessageValueError, fill_message, format_message, interface_class, parse_values)
+        fill_message, format_message, interface_class, parse_values)
 
     try:
         service_type = interface_class(args.type, 'srv')
         request = fill_message(service_type.Request(), parse_values(args.values))
-        domain = graph_domain(args)
-    except (LookupError, MessageValueError, ValueError) as error:
-        return _fail('call', error)
+    except (LookupError, ValueError) as error:  # MessageValueError names the field
+        raise CommandFailed(error) from None
+    domain = graph_domain(args)
     with command_node('magcla_service_call', domain) as (node, executor):
         try:
             response = call_service(
                 node, executor, service_type, args.service, request, args.timeout,
                 lambda: print(f'requester: making request: {request!r}', flush=True))
         except ServiceUnavailable as error:
-            return _fail('call', f'{error} (ROS_DOMAIN_ID={domain})', 1)
+            raise CommandFailed(f'{error} (ROS_DOMAIN_ID={domain})', 1) from None
     print('\nresponse:')
     print(format_message(response))
     return 0

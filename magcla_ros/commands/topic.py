@@ -8,61 +8,18 @@ in place of ``ros2``::
     magcla topic hz /agents/observation
     magcla topic pub --once /fault std_msgs/msg/String "{data: thumb}"
 
-Each takes ``--domain-id`` (default ``$ROS_DOMAIN_ID``, else 0) and keeps discovery on
-localhost unless ``ROS_AUTOMATIC_DISCOVERY_RANGE`` says otherwise, as every magcla command
-does. The logic is :mod:`magcla_ros.nodes.introspection`.
+Each takes ``--domain-id`` (default ``$ROS_DOMAIN_ID``, else 0), as every graph command does
+(:mod:`magcla_ros.commands.graph_client`). The logic is :mod:`magcla_ros.nodes.introspection`.
 """
 from __future__ import annotations
 
 import argparse
-import contextlib
-import os
-import sys
 import time
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
-from magcla_ros.launcher import domain_id_argument, environment_domain_id
-
-DISCOVERY_S = 2.0
-"""How long ``list`` (and a topic's type lookup) waits for the graph to be discovered."""
-
-
-def add_domain_argument(parser: argparse.ArgumentParser) -> None:
-    """``--domain-id``, as the other graph commands take it."""
-    parser.add_argument('--domain-id', type=domain_id_argument,
-                        help='ROS_DOMAIN_ID of the graph (default: $ROS_DOMAIN_ID or 0)')
-
-
-def positive_float(text: str) -> float:
-    """Read a finite number above 0 (an argparse type)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'expected a number, got {text!r}') from None
-    if not 0 < value < float('inf'):
-        raise argparse.ArgumentTypeError(f'must be above 0, got {text}')
-    return value
-
-
-def positive_int(text: str) -> int:
-    """Read an integer of at least 1 (an argparse type)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'expected an integer, got {text!r}') from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f'must be at least 1, got {value}')
-    return value
-
-
-def add_list_parser(actions: Any, what: str, run: Callable[[argparse.Namespace], int]) -> None:
-    """Register ``list [-t] [--wait S] [--domain-id N]`` for ``what`` (topics, services)."""
-    listing = actions.add_parser('list', help=f'the {what} on the domain')
-    listing.add_argument('-t', '--show-types', action='store_true', help='with their types')
-    listing.add_argument('--wait', type=positive_float, default=DISCOVERY_S,
-                         help=f'seconds of discovery before listing (default: {DISCOVERY_S})')
-    add_domain_argument(listing)
-    listing.set_defaults(run=run)
+from magcla_ros.commands.graph_client import (
+    DISCOVERY_S, CommandFailed, add_domain_argument, add_list_parser, command_node, discovered,
+    graph_domain, positive_float, positive_int, reports_failure, spin_until)
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -124,74 +81,15 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     return parser
 
 
-def graph_domain(args: argparse.Namespace) -> int:
-    """Return ``--domain-id``, else ``$ROS_DOMAIN_ID``, else 0 (``ValueError``: bad variable)."""
-    if args.domain_id is not None:
-        return args.domain_id
-    return environment_domain_id() or 0
-
-
-@contextlib.contextmanager
-def command_node(name: str, domain: int) -> Iterator[tuple[Any, Any]]:
-    """Yield an rclpy node and executor on ``domain``, in a context of their own."""
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    context = Context()
-    rclpy.init(context=context, domain_id=domain)
-    try:
-        # No /rosout writer of its own. Its parameter services stay: without them this rmw
-        # showed it no other node's services (`service list` leaves its own out instead).
-        node = rclpy.create_node(name, context=context, enable_rosout=False)
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        try:
-            yield node, executor
-        finally:
-            executor.shutdown()
-            node.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=context)
-
-
-def spin_until(executor: Any, done: Callable[[], bool], timeout: float | None) -> bool:
-    """Spin until ``done()`` or ``timeout`` seconds (None: forever); whether it is done."""
-    deadline = None if timeout is None else time.monotonic() + timeout
-    while not done():
-        if deadline is not None and time.monotonic() >= deadline:
-            return False
-        executor.spin_once(timeout_sec=0.05)
-    return True
-
-
-def _fail(action: str, error: object, code: int = 2) -> int:
-    print(f'magcla topic {action}: {error}', file=sys.stderr)
-    return code
-
-
-def print_names(args: argparse.Namespace, command: str,
-                names_and_types: Callable[[Any], list[tuple[str, list[str]]]]) -> int:
-    """Print ``names_and_types(node)`` (topics or services) after ``--wait`` s of discovery."""
+@reports_failure('topic list')
+def run_list(args: argparse.Namespace) -> int:
+    """Print every topic on the domain."""
     from magcla_ros.nodes.introspection import topic_lines
 
-    try:
-        domain = graph_domain(args)
-    except ValueError as error:
-        print(f'magcla {command} list: {error}', file=sys.stderr)
-        return 2
-    with command_node(f'magcla_{command}_list', domain) as (node, executor):
-        spin_until(executor, lambda: False, args.wait)
-        found = names_and_types(node)
+    found = discovered(args, 'topic', lambda node: node.get_topic_names_and_types())
     for line in topic_lines(found, args.show_types):
         print(line)
     return 0
-
-
-def run_list(args: argparse.Namespace) -> int:
-    """Print every topic on the domain."""
-    return print_names(args, 'topic', lambda node: node.get_topic_names_and_types())
 
 
 def subscribe(node: Any, executor: Any, topic: str, type_name: str | None,
@@ -202,42 +100,51 @@ def subscribe(node: Any, executor: Any, topic: str, type_name: str | None,
     named, else at most :data:`DISCOVERY_S`. The topic's name can be known from a subscriber
     before any publisher is, and the QoS has to come from the publishers: a latched topic
     (``/faults/active``) gives its last value only to a transient-local reader.
-    ``LookupError`` for an unknown type, ``TimeoutError`` when no publisher came.
+    :class:`CommandFailed` for an unknown type (code 2) or when no publisher came (code 1).
     """
     from magcla_ros.bag.msgdefs import interface_class
     from magcla_ros.nodes.introspection import subscription_qos
 
-    message_type = interface_class(type_name) if type_name else None
+    try:
+        message_type = interface_class(type_name) if type_name else None
+    except LookupError as error:
+        raise CommandFailed(error) from None
     publishers: list[Any] = []
 
-    def discovered() -> bool:
+    def publisher_found() -> bool:
         publishers[:] = node.get_publishers_info_by_topic(topic)
         return bool(publishers)
 
     wait = min(DISCOVERY_S, timeout or DISCOVERY_S) if message_type else timeout
-    if not spin_until(executor, discovered, wait) and message_type is None:
-        raise TimeoutError(f'no publisher of {topic} came in {timeout:g} s; name the type '
-                           'to subscribe before one exists')
+    if not spin_until(executor, publisher_found, wait) and message_type is None:
+        raise CommandFailed(f'no publisher of {topic} came in {timeout:g} s; name the type '
+                            'to subscribe before one exists', 1)
     if message_type is None:
         offered = sorted({info.topic_type for info in publishers})
         if len(offered) > 1:
-            raise LookupError(f'{topic} is published with several types '
-                              f'({", ".join(offered)}); name one')
-        message_type = interface_class(offered[0])
+            raise CommandFailed(f'{topic} is published with several types '
+                                f'({", ".join(offered)}); name one')
+        try:
+            message_type = interface_class(offered[0])
+        except LookupError as error:
+            raise CommandFailed(error) from None
     return node.create_subscription(message_type, topic, on_message,
                                     subscription_qos(publishers))
 
 
+def no_message(topic: str, timeout: float, domain: int) -> CommandFailed:
+    """Say that nothing came to ``echo`` or ``hz`` within ``--timeout``."""
+    return CommandFailed(f'no message on {topic} in {timeout:g} s (ROS_DOMAIN_ID={domain})', 1)
+
+
+@reports_failure('topic echo')
 def run_echo(args: argparse.Namespace) -> int:
     """Print each message of the topic as YAML until ``--count`` or Ctrl-C."""
     from magcla_ros.nodes.introspection import format_message
 
     if args.truncate_length < 0:
-        return _fail('echo', f'--truncate-length must be 0 or more, got {args.truncate_length}')
-    try:
-        domain = graph_domain(args)
-    except ValueError as error:
-        return _fail('echo', error)
+        raise CommandFailed(f'--truncate-length must be 0 or more, got {args.truncate_length}')
+    domain = graph_domain(args)
     wanted = 1 if args.once else args.count
     truncate = args.truncate_length or None
     printed = [0]
@@ -254,25 +161,23 @@ def run_echo(args: argparse.Namespace) -> int:
             while wanted is None or printed[0] < wanted:
                 if printed[0] == 0 and args.timeout is not None and \
                         time.monotonic() - started > args.timeout:
-                    return _fail('echo', f'no message on {args.topic} in {args.timeout:g} s '
-                                 f'(ROS_DOMAIN_ID={domain})', 1)
+                    raise no_message(args.topic, args.timeout, domain)
                 executor.spin_once(timeout_sec=0.05)
-        except (LookupError, TimeoutError) as error:
-            return _fail('echo', error, 1 if isinstance(error, TimeoutError) else 2)
         except KeyboardInterrupt:
             pass  # Ctrl-C is how an echo without --count ends
     return 0
 
 
+@reports_failure('topic hz')
 def run_hz(args: argparse.Namespace) -> int:
     """Print the topic's rate once a second until ``--duration`` or Ctrl-C."""
     from magcla_ros.nodes.introspection import RateMeter, format_rate
 
     try:
         meter = RateMeter(args.window)
-        domain = graph_domain(args)
     except ValueError as error:
-        return _fail('hz', error)
+        raise CommandFailed(error) from None
+    domain = graph_domain(args)
     with command_node('magcla_topic_hz', domain) as (node, executor):
         try:
             waited_since = time.monotonic()
@@ -283,8 +188,7 @@ def run_hz(args: argparse.Namespace) -> int:
             while args.duration is None or time.monotonic() - started < args.duration:
                 if not meter.times and args.timeout is not None and \
                         time.monotonic() - waited_since > args.timeout:
-                    return _fail('hz', f'no message on {args.topic} in {args.timeout:g} s '
-                                 f'(ROS_DOMAIN_ID={domain})', 1)
+                    raise no_message(args.topic, args.timeout, domain)
                 executor.spin_once(timeout_sec=0.05)
                 if time.monotonic() >= next_report:
                     next_report += 1.0
@@ -295,31 +199,28 @@ def run_hz(args: argparse.Namespace) -> int:
                     elif statistics is not None:
                         print(format_rate(statistics), flush=True)
                     reported = meter.received
-        except (LookupError, TimeoutError) as error:
-            return _fail('hz', error, 1 if isinstance(error, TimeoutError) else 2)
         except KeyboardInterrupt:
             pass
-    statistics = meter.statistics()
-    if args.duration is not None and statistics is None:
-        return _fail('hz', f'fewer than 2 messages on {args.topic} in {args.duration:g} s', 1)
+    if args.duration is not None and meter.statistics() is None:
+        raise CommandFailed(f'fewer than 2 messages on {args.topic} in {args.duration:g} s', 1)
     return 0
 
 
+@reports_failure('topic pub')
 def run_pub(args: argparse.Namespace) -> int:
     """Publish the message: once, ``--times`` times, or at ``--rate`` until Ctrl-C."""
     from rclpy.duration import Duration
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-    from magcla_ros.nodes.introspection import (
-        MessageValueError, fill_message, interface_class, parse_values)
+    from magcla_ros.nodes.introspection import fill_message, interface_class, parse_values
 
     if not 0 <= args.wait < float('inf'):
-        return _fail('pub', f'--wait must be 0 or more seconds, got {args.wait}')
+        raise CommandFailed(f'--wait must be 0 or more seconds, got {args.wait}')
     try:
         message = fill_message(interface_class(args.type)(), parse_values(args.values))
-        domain = graph_domain(args)
-    except (LookupError, MessageValueError, ValueError) as error:
-        return _fail('pub', error)
+    except (LookupError, ValueError) as error:  # MessageValueError names the field
+        raise CommandFailed(error) from None
+    domain = graph_domain(args)
     times = 1 if args.once else args.times
     qos = QoSProfile(
         depth=10,
@@ -332,8 +233,8 @@ def run_pub(args: argparse.Namespace) -> int:
         try:
             if times is not None and args.wait > 0 and not spin_until(
                     executor, lambda: publisher.get_subscription_count() > 0, args.wait):
-                return _fail('pub', f'no subscriber of {args.topic} came in {args.wait:g} s '
-                             f'(ROS_DOMAIN_ID={domain}); nothing published', 1)
+                raise CommandFailed(f'no subscriber of {args.topic} came in {args.wait:g} s '
+                                    f'(ROS_DOMAIN_ID={domain}); nothing published', 1)
             sent = 0
             while times is None or sent < times:
                 publisher.publish(message)

@@ -1,0 +1,141 @@
+"""What the commands that talk to a running graph share (topic, service, node, param, bag).
+
+Each of ``topic``, ``service``, ``node``, ``param`` and ``bag record|replay`` takes
+``--domain-id`` (default ``$ROS_DOMAIN_ID``, else 0), joins that domain as a node of its own in
+an rclpy context of its own, keeps discovery on localhost unless
+``ROS_AUTOMATIC_DISCOVERY_RANGE`` says otherwise, and says why it stopped in one line,
+``magcla topic echo: why``: exit code 2 for bad input, 1 for nothing to talk to.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import functools
+import sys
+import time
+from typing import Any, Callable, Iterator
+
+from magcla_ros.launcher import domain_id_argument, environment_domain_id, \
+    keep_discovery_local
+
+DISCOVERY_S = 2.0
+"""How long ``list`` (and a topic's type lookup) waits for the graph to be discovered."""
+
+Run = Callable[[argparse.Namespace], int]
+
+
+class CommandFailed(Exception):
+    """Why a command cannot go on, and its exit code (2: bad input, 1: nothing answered)."""
+
+    def __init__(self, message: object, code: int = 2) -> None:
+        super().__init__(str(message))
+        self.code = code
+
+
+def reports_failure(command: str) -> Callable[[Run], Run]:
+    """Turn a :class:`CommandFailed` out of ``run`` into ``magcla <command>: why`` and its code."""
+    def decorate(run: Run) -> Run:
+        @functools.wraps(run)
+        def run_reporting(args: argparse.Namespace) -> int:
+            try:
+                return run(args)
+            except CommandFailed as failure:
+                print(f'magcla {command}: {failure}', file=sys.stderr)
+                return failure.code
+        return run_reporting
+    return decorate
+
+
+def add_domain_argument(parser: argparse.ArgumentParser) -> None:
+    """``--domain-id``, as every graph command takes it."""
+    parser.add_argument('--domain-id', type=domain_id_argument,
+                        help='ROS_DOMAIN_ID of the graph (default: $ROS_DOMAIN_ID or 0)')
+
+
+def graph_domain(args: argparse.Namespace) -> int:
+    """Return ``--domain-id``, else ``$ROS_DOMAIN_ID``, else 0.
+
+    A ``$ROS_DOMAIN_ID`` that is not an id is a :class:`CommandFailed` naming the variable.
+    """
+    if args.domain_id is not None:
+        return args.domain_id
+    try:
+        return environment_domain_id() or 0
+    except ValueError as error:
+        raise CommandFailed(error) from None
+
+
+def positive_float(text: str) -> float:
+    """Read a finite number above 0 (an argparse type)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'expected a number, got {text!r}') from None
+    if not 0 < value < float('inf'):
+        raise argparse.ArgumentTypeError(f'must be above 0, got {text}')
+    return value
+
+
+def positive_int(text: str) -> int:
+    """Read an integer of at least 1 (an argparse type)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'expected an integer, got {text!r}') from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f'must be at least 1, got {value}')
+    return value
+
+
+def add_list_parser(actions: Any, what: str, run: Run, show_types: bool = True) -> None:
+    """Register ``list [-t] [--wait S] [--domain-id N]`` for ``what`` (topics, services, nodes)."""
+    listing = actions.add_parser('list', help=f'the {what} on the domain')
+    if show_types:
+        listing.add_argument('-t', '--show-types', action='store_true', help='with their types')
+    listing.add_argument('--wait', type=positive_float, default=DISCOVERY_S,
+                         help=f'seconds of discovery before listing (default: {DISCOVERY_S})')
+    add_domain_argument(listing)
+    listing.set_defaults(run=run)
+
+
+@contextlib.contextmanager
+def command_node(name: str, domain: int) -> Iterator[tuple[Any, Any]]:
+    """Yield an rclpy node and executor on ``domain``, in a context of their own."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+
+    keep_discovery_local()
+    context = Context()
+    rclpy.init(context=context, domain_id=domain)
+    try:
+        # No /rosout writer of its own. Its parameter services stay: without them this rmw
+        # showed it no other node's services (`service list` leaves its own out instead).
+        node = rclpy.create_node(name, context=context, enable_rosout=False)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        try:
+            yield node, executor
+        finally:
+            executor.shutdown()
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def spin_until(executor: Any, done: Callable[[], bool], timeout: float | None) -> bool:
+    """Spin until ``done()`` or ``timeout`` seconds (None: forever); whether it is done."""
+    deadline = None if timeout is None else time.monotonic() + timeout
+    while not done():
+        if deadline is not None and time.monotonic() >= deadline:
+            return False
+        executor.spin_once(timeout_sec=0.05)
+    return True
+
+
+def discovered(args: argparse.Namespace, command: str, found: Callable[[Any], Any]) -> Any:
+    """Return ``found(node)`` after ``--wait`` seconds of discovery on the graph's domain."""
+    domain = graph_domain(args)
+    with command_node(f'magcla_{command}_list', domain) as (node, executor):
+        spin_until(executor, lambda: False, args.wait)
+        return found(node)
