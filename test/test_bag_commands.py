@@ -69,14 +69,37 @@ def test_report_and_replay_refuse_what_the_bag_does_not_hold_before_any_work(
     assert f'magcla bag report: {fault_bag}: no episode [5] (episodes: 0, 1)' \
         in capsys.readouterr().err
     assert not out.exists()
-    for arguments, message in (
-            (['--topic', '/hand/joint_states', '--topic', '/no/such'], "no topic ['/no/such']"),
-            (['--rate', 'nan'], 'rate must be positive, got nan'),
-            (['--rate', '0'], 'rate must be positive, got 0.0'),
-            (['--wait', '-1'], 'the wait for subscribers must not be negative, got -1.0')):
-        assert main(['bag', 'replay', str(fault_bag), *arguments]) == 2
+    for verb, arguments, message in (
+            ('replay', ['--topic', '/hand/joint_states', '--topic', '/no/such'],
+             "no topic ['/no/such']"),
+            ('replay', ['--rate', 'nan'], 'rate must be positive, got nan'),
+            ('replay', ['--rate', '0'], 'rate must be positive, got 0.0'),
+            ('replay', ['--wait', '-1'], 'the wait for subscribers must not be negative, got -1'),
+            # ros2 bag play's spellings reach the same checks.
+            ('play', ['--topics', '/hand/joint_states', '/no/such'], "no topic ['/no/such']"),
+            ('play', ['--topics', '/no/such', '--topic', '/hand/joint_states'],
+             "no topic ['/no/such']"),
+            ('play', ['-r', '0'], 'rate must be positive, got 0.0'),
+            ('play', ['-d', '-1'], 'the wait for subscribers must not be negative, got -1.0'),
+            ('play', ['--delay', '-2'], 'the wait for subscribers must not be negative, got -2')):
+        assert main(['bag', verb, str(fault_bag), *arguments]) == 2
         captured = capsys.readouterr()
         assert f'magcla bag replay: {message}' in captured.err and captured.out == ''
+
+
+def test_bag_play_and_record_take_ros2_bags_arguments() -> None:
+    from magcla_ros.cli import build_parser
+
+    parser = build_parser()
+    ours = vars(parser.parse_args(['bag', 'replay', 'x.mcap', '--rate', '2', '--topic', '/a',
+                                   '--topic', '/b', '--wait', '0.5']))
+    theirs = vars(parser.parse_args(['bag', 'play', 'x.mcap', '-r', '2', '--topics', '/a', '/b',
+                                     '-d', '0.5']))
+    assert ours.pop('bag_command') == 'replay' and theirs.pop('bag_command') == 'play'
+    assert theirs == ours and ours['topic'] == ['/a', '/b'] and ours['wait'] == 0.5
+    assert ours['run'].__name__ == 'run_replay'
+    recorded = vars(parser.parse_args(['bag', 'record', '-a', '-o', 'x.mcap']))
+    assert (recorded['all'], recorded['output']) == (True, 'x.mcap')
 
 
 def test_bag_report_shows_who_touches_the_object(fault_bag, tmp_path) -> None:

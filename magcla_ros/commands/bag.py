@@ -1,4 +1,4 @@
-"""``magcla bag info|report|replay``: look at a recorded bag, plot it, or publish it again.
+"""``magcla bag info|report|replay|render|record``: look at, plot, replay or record a bag.
 
 - ``info BAG``: topics (count, type), duration, whether the file is finalized, episodes (whole
   and skipped, with the reason), successes, faults and stale agents per episode.
@@ -6,7 +6,8 @@
   about Z and its speed; every agent's commands; fault shading, success marks) and a markdown
   summary (:mod:`magcla_ros.bag.report`).
 - ``replay BAG [--rate 2.0] [--domain-id N] [--topic T ...]``: publish the recorded messages
-  at their recorded timing (:mod:`magcla_ros.bag.replay`).
+  at their recorded timing (:mod:`magcla_ros.bag.replay`). ``play BAG -r 2.0 --topics T ...
+  -d 1`` is the same in ros2 bag play's spelling.
 - ``render BAG [--episode N ...] [--out x.mp4|x.gif] [--keyframes K --out x.png]``: a video
   of the recorded states, no re-simulation (:func:`magcla_ros.commands.render.render_bag`).
 - ``record [-o x.mcap] [--domain-id N]``: ``ros2 bag record -a``: every topic of a running
@@ -40,19 +41,25 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
                         help='plot only this episode number (repeatable; default: all)')
     report.add_argument('--task', default='block', help='hand task (joint and actuator names)')
     report.set_defaults(run=run_report)
-    replay = actions.add_parser('replay', help='publish the recorded topics again')
+    # `play` and its short options are ros2 bag play's, so its commands work with magcla.
+    replay = actions.add_parser('replay', aliases=['play'],
+                                help='publish the recorded topics again (ros2 bag play)')
     replay.add_argument('bag')
-    replay.add_argument('--rate', type=float, default=1.0,
+    replay.add_argument('-r', '--rate', type=float, default=1.0,
                         help='speed factor: 2.0 plays twice as fast')
     add_domain_argument(replay)
     replay.add_argument('--topic', action='append', help='replay only this topic (repeatable)')
-    replay.add_argument('--wait', type=float, default=1.0,
-                        help='seconds to wait for subscribers before publishing')
+    replay.add_argument('--topics', nargs='+', action='extend', dest='topic', metavar='TOPIC',
+                        help='replay only these topics (as ros2 bag play --topics)')
+    replay.add_argument('-d', '--wait', '--delay', type=float, default=1.0,
+                        help='seconds to wait for subscribers before publishing (default: 1)')
     replay.add_argument('--wait-for-subscribers', action='store_true',
                         help='start as soon as every topic has a subscriber (at most --wait)')
     replay.set_defaults(run=run_replay)
     record = actions.add_parser(
         'record', help='record every topic of a running graph until Ctrl-C (ros2 bag record -a)')
+    record.add_argument('-a', '--all', action='store_true',
+                        help='as ros2 bag record -a: every topic is recorded, with it or not')
     record.add_argument('-o', '--output',
                         help='the bag file (default: <bag-dir>/magcla_<task>_<date>.mcap)')
     record.add_argument('--bag-dir', default='bags', help='folder of the default name (bags)')
