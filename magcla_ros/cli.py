@@ -31,6 +31,7 @@ COMMANDS: dict[str, str] = {
     'service': 'service',
     'node': 'node',
     'param': 'param',
+    'interface': 'interface',
     'render': 'render',
 }
 

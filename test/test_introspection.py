@@ -1,13 +1,15 @@
-"""``magcla topic`` and ``magcla service``: ros2cli's topic and service verbs, without ros2cli.
+"""``magcla topic|service|node|param|interface``: ros2cli's verbs, without ros2cli.
 
 The first half checks the pure logic (:mod:`magcla_ros.nodes.introspection`): messages to YAML
 and back, every value checked against its field type, type names that import nothing else,
-the reader QoS, the rate statistics. The second half (``slow``) runs the commands as their own
-processes against publishers, subscribers and a service of this process, on a domain of their
-own, as a user would against a running graph.
+the reader QoS, the rate statistics, definitions printed as ``ros2 interface show`` does.
+The second half (``slow``) runs the commands as their own processes against publishers,
+subscribers and a service of this process, on a domain of their own, as a user would against a
+running graph.
 """
 from __future__ import annotations
 
+import io
 import math
 import os
 import pathlib
@@ -148,6 +150,7 @@ def test_yaml_of_a_message_cuts_long_arrays_and_strings_as_ros2_topic_echo() -> 
     ('std_srvs/msg/SetBool', 'srv', 'is not a srv type name'),
     ('../std_msgs/msg/String', 'msg', 'is not a msg type name'),
     ('std_msgs/msg/Nope', 'msg', 'no std_msgs/msg/Nope.msg is installed'),
+    ('action_msgs/action/GoalInfo', 'msg', 'is not a msg type name'),
     ('os/msg/Path', 'msg', 'no os/msg/Path.msg is installed'),
 ])
 def test_a_type_name_that_is_not_installed_is_refused(type_name: str, kind: str,
@@ -174,6 +177,120 @@ def test_a_type_name_imports_only_an_installed_interface_package(
     with pytest.raises(MessageDefinitionError, match='no trap_pkg/msg/X.msg is installed'):
         interface_class('trap_pkg/msg/X')
     assert not marker.exists()
+
+
+# ros2cli's output for these, from its documentation and a Jazzy user's terminal.
+POSE_STAMPED = """\
+# A Pose with reference coordinate frame and timestamp
+
+std_msgs/Header header
+\tbuiltin_interfaces/Time stamp
+\t\tint32 sec
+\t\tuint32 nanosec
+\tstring frame_id
+Pose pose
+\tPoint position
+\t\tfloat64 x
+\t\tfloat64 y
+\t\tfloat64 z
+\tQuaternion orientation
+\t\tfloat64 x 0
+\t\tfloat64 y 0
+\t\tfloat64 z 0
+\t\tfloat64 w 1
+"""
+SET_PARAMETERS = """\
+# A list of parameters to set.
+Parameter[] parameters
+\tstring name
+\tParameterValue value
+\t\tuint8 type
+\t\tbool bool_value
+\t\tint64 integer_value
+\t\tfloat64 double_value
+\t\tstring string_value
+\t\tbyte[] byte_array_value
+\t\tbool[] bool_array_value
+\t\tint64[] integer_array_value
+\t\tfloat64[] double_array_value
+\t\tstring[] string_array_value
+
+---
+# Indicates whether setting each parameter succeeded or not and why.
+SetParametersResult[] results
+\tbool successful
+\tstring reason
+"""
+
+
+def test_interface_show_prints_what_ros2_interface_show_prints(
+        capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    assert magcla(['interface', 'show', 'geometry_msgs/msg/PoseStamped']) == 0
+    assert capsys.readouterr().out == POSE_STAMPED
+    monkeypatch.setattr(sys, 'stdin', io.StringIO('rcl_interfaces/srv/SetParameters\n'))
+    assert magcla(['interface', 'show', '-']) == 0  # ros2 topic type /x | ... show -
+    assert capsys.readouterr().out == SET_PARAMETERS
+    assert magcla(['interface', 'show', 'std_srvs/srv/SetBool', '--no-comments']) == 0
+    assert capsys.readouterr().out == 'bool data\n---\nbool success\nstring message\n'
+    assert magcla(['interface', 'show', 'std_msgs/msg/Header', '--all-comments']) == 0
+    shown = capsys.readouterr().out
+    assert '\t# The seconds component, valid over all int32 values.\n\tint32 sec\n' in shown
+    assert magcla(['interface', 'show', 'std_msgs/msg/Nope']) == 2
+    assert 'magcla interface show: ' in capsys.readouterr().err
+
+
+def test_interface_show_finds_every_nested_type_rosidl_finds() -> None:
+    """Every field line of every installed definition, against rosidl's own parser."""
+    parser = pytest.importorskip('rosidl_adapter.parser')
+    from magcla_ros.bag.msgdefs import definition_file, installed_interfaces, nested_type
+
+    lines = 0
+    for kind in ('msg', 'srv'):
+        for type_name in installed_interfaces()[kind]:
+            package, _, path = definition_file(type_name)
+            for line in path.read_text().splitlines():
+                if line.strip() == '---' or not line.split('#', 1)[0].strip():
+                    continue
+                field = parser.parse_message_string(package, 'X', line)
+                if not field.fields:
+                    assert nested_type(line, package) is None, line  # a constant
+                    continue
+                their = field.fields[0].type
+                expected = None
+                if not their.is_primitive_type():
+                    expected = f'{their.pkg_name}/msg/{their.type}'
+                assert nested_type(line, package) == expected, (type_name, line)
+                lines += 1
+    assert lines > 500  # 566 in Jazzy's common_interfaces
+
+
+def test_comments_end_at_a_hash_outside_quotes() -> None:
+    from magcla_ros.bag.msgdefs import without_comment
+
+    assert without_comment('string FOO="a#b" # c') == 'string FOO="a#b" '
+    assert without_comment("string BAR='#' #") == "string BAR='#' "
+    assert without_comment('int32 x  # x') == 'int32 x  '
+    assert without_comment('# all of it') == ''
+
+
+def test_interface_list_and_packages_show_the_installed_definitions(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    assert magcla(['interface', 'list', '-s']) == 0
+    listed = capsys.readouterr().out.splitlines()
+    assert listed[0] == 'Services:' and '    std_srvs/srv/SetBool' in listed
+    assert not any(line.endswith(':') for line in listed[1:])
+    assert magcla(['interface', 'list']) == 0
+    headings = [line for line in capsys.readouterr().out.splitlines() if line.endswith(':')]
+    assert headings == ['Messages:', 'Services:', 'Actions:']
+    assert magcla(['interface', 'package', 'std_srvs']) == 0
+    assert capsys.readouterr().out == \
+        'std_srvs/srv/Empty\nstd_srvs/srv/SetBool\nstd_srvs/srv/Trigger\n'
+    assert magcla(['interface', 'packages']) == 0
+    packages = capsys.readouterr().out.splitlines()
+    assert {'std_msgs', 'sensor_msgs', 'std_srvs'} <= set(packages)
+    assert 'magcla_ros' not in packages  # it has no interfaces of its own
+    assert magcla(['interface', 'package', 'nope_msgs']) == 1
+    assert "no interfaces of a package 'nope_msgs'" in capsys.readouterr().err
 
 
 def test_the_reader_qos_matches_every_publisher() -> None:

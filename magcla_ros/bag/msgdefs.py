@@ -24,8 +24,11 @@ PRIMITIVES = frozenset({
 })
 _FIELD_TYPE = re.compile(r'^\s*([A-Za-z][\w/]*)')
 _STRING_BOUND = re.compile(r'^w?string<=\d+$')
-INTERFACE_NAME = re.compile(r'^([a-z][a-z0-9_]*)/(?:(msg|srv)/)?([A-Z][A-Za-z0-9]*)$')
-"""``pkg/msg/Type``, ``pkg/srv/Type`` or the short ``pkg/Type``, as ros2cli accepts them."""
+INTERFACE_NAME = re.compile(r'^([a-z][a-z0-9_]*)/(?:(msg|srv|action)/)?([A-Z][A-Za-z0-9]*)$')
+"""``pkg/msg/Type``, ``pkg/srv/Type``, ``pkg/action/Type`` or the short ``pkg/Type`` (a msg)."""
+INTERFACE_KINDS = ('msg', 'srv', 'action')
+SECTION_SEPARATOR = '---'
+"""The line between a service's request and response (and an action's goal, result, feedback)."""
 
 
 class MessageDefinitionError(LookupError):
@@ -164,3 +167,83 @@ def interface_class(type_name: str, kind: str = 'msg') -> Any:
             kind == 'srv' and not hasattr(cls, 'Request')):
         raise MessageDefinitionError(f'{type_name!r}: {package}.{kind} has no type {name}')
     return cls
+
+
+def definition_file(type_name: str) -> tuple[str, str, pathlib.Path]:
+    """Return package, kind and installed file of ``pkg/msg|srv|action/Type`` (or ``pkg/Type``).
+
+    :class:`MessageDefinitionError` for a malformed name or one with no file under share/.
+    """
+    match = INTERFACE_NAME.match(type_name)
+    if not match:
+        raise MessageDefinitionError(
+            f'{type_name!r} is not an interface type name (like std_msgs/msg/String)')
+    package, kind, name = match.group(1), match.group(2) or 'msg', match.group(3)
+    for share in share_directories():
+        path = share / package / kind / f'{name}.{kind}'
+        if path.is_file():
+            return package, kind, path
+    raise MessageDefinitionError(
+        f'{type_name!r}: no {package}/{kind}/{name}.{kind} is installed under the share/ '
+        f'folders of AMENT_PREFIX_PATH or {sys.prefix}')
+
+
+def without_comment(line: str) -> str:
+    """Return ``line`` up to its ``#`` comment, if any; a ``#`` inside a quoted value stays."""
+    quote = ''
+    for index, char in enumerate(line):
+        if quote:
+            quote = '' if char == quote else quote
+        elif char in '"\'':
+            quote = char
+        elif char == '#':
+            return line[:index]
+    return line
+
+
+def nested_type(line: str, package: str) -> str | None:
+    """Return ``pkg/msg/Type`` of a field line whose type is a message, else None.
+
+    ``package`` is the definition's own: ``Pose pose`` in geometry_msgs is geometry_msgs's.
+    """
+    found = dependencies(without_comment(line), package)
+    if not found:
+        return None
+    dep_package, dep_name = split_type_name(found[0])
+    return f'{dep_package}/msg/{dep_name}'
+
+
+def definition_lines(type_name: str, comments: bool = True, nested_comments: bool = False,
+                     depth: int = 0) -> list[str]:
+    """Return the definition as ``ros2 interface show`` prints it.
+
+    Each field of a message type is followed by that type's fields, one tab deeper. Without
+    ``comments`` the comment lines, the blank lines and trailing comments go;
+    ``nested_comments`` is the same for the nested definitions (ros2cli: off unless
+    ``--all-comments``).
+    """
+    package, _, path = definition_file(type_name)
+    lines: list[str] = []
+    for raw in path.read_text().splitlines():
+        text = raw.rstrip()
+        if not comments and text != SECTION_SEPARATOR:
+            text = without_comment(text).strip()
+            if not text:
+                continue
+        lines.append('\t' * depth + text if text else '')
+        nested = nested_type(text, package) if text != SECTION_SEPARATOR else None
+        if nested is not None:
+            lines.extend(definition_lines(nested, nested_comments, nested_comments, depth + 1))
+    return lines
+
+
+def installed_interfaces() -> dict[str, list[str]]:
+    """Return every installed ``pkg/kind/Type`` under the share/ folders, by kind, sorted."""
+    found: dict[str, set[str]] = {kind: set() for kind in INTERFACE_KINDS}
+    for share in share_directories():
+        for kind in INTERFACE_KINDS:
+            for path in share.glob(f'*/{kind}/*.{kind}'):
+                name = f'{path.parent.parent.name}/{kind}/{path.stem}'
+                if INTERFACE_NAME.match(name):
+                    found[kind].add(name)
+    return {kind: sorted(names) for kind, names in found.items()}
