@@ -326,11 +326,12 @@ def test_a_terminated_train_says_which_checkpoint_it_keeps(
 
 
 GRAPH_COMMANDS = [
-    ['fault', 'thumb', '--timeout', '0.1'], ['topic', 'list'], ['topic', 'echo', '/x'],
+    ['fault', 'thumb', '--timeout', '0.1'], ['topic', 'list'], ['topic', 'info', '/x'],
+    ['topic', 'type', '/x'], ['topic', 'find', 'std_msgs/msg/String'], ['topic', 'echo', '/x'],
     ['topic', 'hz', '/x'], ['topic', 'pub', '/x', 'std_msgs/msg/String'], ['service', 'list'],
     ['service', 'call', '/sim/step', 'std_srvs/srv/Trigger'], ['node', 'list'],
-    ['param', 'list', '/sim_node'], ['param', 'get', '/sim_node', 'episodes'],
-    ['bag', 'record']]
+    ['node', 'info', '/sim_node'], ['param', 'list', '/sim_node'],
+    ['param', 'get', '/sim_node', 'episodes'], ['param', 'dump', '/sim_node'], ['bag', 'record']]
 """Every command that joins a running graph (:mod:`magcla_ros.commands.graph_client`)."""
 
 

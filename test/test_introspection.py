@@ -293,6 +293,25 @@ def test_interface_list_and_packages_show_the_installed_definitions(
     assert "no interfaces of a package 'nope_msgs'" in capsys.readouterr().err
 
 
+def test_a_params_dump_nests_dotted_names_and_leaves_out_what_is_not_set() -> None:
+    from rclpy.parameter import Parameter
+
+    from magcla_ros.nodes.introspection import node_info_lines, parameters_yaml
+
+    values = {name: Parameter(name, value=value).get_parameter_value() for name, value in (
+        ('model', 'models/x'), ('qos.depth', 10), ('qos.reliable', True),
+        ('gains', [0.5, 2.0]), ('names', ['a', 'b']))}
+    values['unset'] = Parameter('unset', Parameter.Type.NOT_SET).get_parameter_value()
+    assert yaml.safe_load(parameters_yaml('/agent_thumb', values)) == {'/agent_thumb': {
+        'ros__parameters': {'model': 'models/x', 'qos': {'depth': 10, 'reliable': True},
+                            'gains': [0.5, 2.0], 'names': ['a', 'b']}}}
+    lines = node_info_lines('/x', {'Publishers': [('/b', ['std_msgs/msg/String']),
+                                                  ('/a', ['a/msg/A', 'b/msg/B'])]})
+    assert lines == ['/x', '  Subscribers:', '', '  Publishers:', '    /a: a/msg/A, b/msg/B',
+                     '    /b: std_msgs/msg/String', '  Service Servers:', '',
+                     '  Service Clients:', '', '  Action Servers:', '', '  Action Clients:', '']
+
+
 def test_the_reader_qos_matches_every_publisher() -> None:
     from rclpy.qos import DurabilityPolicy as D, QoSProfile, ReliabilityPolicy as R
 
@@ -428,16 +447,16 @@ class Peer:
                               text=True, timeout=timeout)
 
     def listing(self, *argv: str, expected: str, tries: int = 5) -> list[str]:
-        """Lines of ``magcla ARGV list`` once they hold ``expected`` (at most ``tries`` runs).
+        """Lines of ``magcla ARGV`` once they hold the line ``expected`` (at most ``tries`` runs).
 
-        What a list shows is what discovery found in its ``--wait``; on a loaded machine this
-        process may answer discovery late, so a run that found less is repeated.
+        What a list (or an info) shows is what discovery found in its ``--wait``; on a loaded
+        machine this process may answer discovery late, so a run that found less is repeated.
         """
         for _ in range(tries):
             result = self.magcla(*argv, '--wait', '3')
-            assert result.returncode == 0, result.stderr
-            if expected in result.stdout.splitlines():
+            if result.returncode == 0 and expected in result.stdout.splitlines():
                 break
+        assert result.returncode == 0, result.stderr
         return result.stdout.splitlines()
 
     def close(self) -> None:
@@ -505,6 +524,64 @@ def test_echo_finds_the_type_and_prints_latched_and_streamed_messages(peer: Peer
 
 
 @pytest.mark.slow
+def test_topic_info_type_find_and_node_info_describe_a_running_node(peer: Peer) -> None:
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+
+    from magcla_ros.bag.msgdefs import type_hash
+
+    latched_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    peer.node.create_publisher(String, '/faults/latched', latched_qos)
+    peer.node.create_subscription(String, '/fault', lambda _: None, 10)
+    peer.node.create_service(Trigger, '/sim/step', lambda _, response: response)
+
+    lines = peer.listing('topic', 'info', '/faults/latched', expected='Publisher count: 1')
+    assert lines == ['Type: std_msgs/msg/String', 'Publisher count: 1', 'Subscription count: 0']
+    lines = peer.listing('topic', 'info', '-v', '/faults/latched', expected='Publisher count: 1')
+    assert lines[:4] == ['Type: std_msgs/msg/String', '', 'Publisher count: 1', '']
+    assert lines[4:8] == ['Node name: introspection_peer', 'Node namespace: /magcla',
+                          'Topic type: std_msgs/msg/String',
+                          f'Topic type hash: {type_hash("std_msgs/msg/String")}']
+    assert lines[8] == 'Endpoint type: PUBLISHER'
+    # Discovery carries no history of a remote endpoint: ros2cli says UNKNOWN too.
+    assert {'  Reliability: RELIABLE', '  Durability: TRANSIENT_LOCAL'} <= set(lines)
+    assert lines[-2:] == ['Subscription count: 0', '']
+    assert peer.listing('topic', 'type', '/fault', expected='std_msgs/msg/String') == \
+        ['std_msgs/msg/String']
+    assert '/faults/latched' in peer.listing('topic', 'find', 'std_msgs/String',
+                                             expected='/faults/latched')
+    # A topic that appears after --wait: the command waits on for it (up to --timeout).
+    late = subprocess.Popen([str(BIN / 'magcla'), 'topic', 'type', '/late', '--wait', '1',
+                             '--timeout', '60'], env=peer.env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while ('magcla_topic_type', '/') not in peer.node.get_node_names_and_namespaces():
+        assert time.monotonic() < deadline and late.poll() is None, late.communicate()
+        time.sleep(0.1)
+    time.sleep(2)  # past its --wait
+    peer.node.create_publisher(String, '/late', 10)
+    out, errors = late.communicate(timeout=60)
+    assert (late.returncode, out) == (0, 'std_msgs/msg/String\n'), errors
+    result = peer.magcla('topic', 'info', '/nobody', '--wait', '1', '--timeout', '2')
+    assert result.returncode == 1
+    assert f'magcla topic info: unknown topic /nobody (ROS_DOMAIN_ID={peer.domain})' \
+        in result.stderr
+
+    lines = peer.listing('node', 'info', '/magcla/introspection_peer',
+                         expected='    /sim/step: std_srvs/srv/Trigger')
+    assert lines[:4] == ['/magcla/introspection_peer', '  Subscribers:',
+                         '    /fault: std_msgs/msg/String', '  Publishers:']
+    assert '    /faults/latched: std_msgs/msg/String' in lines
+    assert '    /magcla/introspection_peer/get_parameters: rcl_interfaces/srv/GetParameters' \
+        in lines
+    assert lines[-4:] == ['  Action Servers:', '', '  Action Clients:', '']
+    result = peer.magcla('node', 'info', '/agent_nobody', '--wait', '1', '--timeout', '2')
+    assert result.returncode == 1 and 'unknown node /agent_nobody' in result.stderr
+
+
+@pytest.mark.slow
 def test_pub_sends_once_after_a_subscriber_matched(peer: Peer) -> None:
     from std_msgs.msg import String
 
@@ -566,6 +643,12 @@ def test_node_list_and_param_get_read_a_running_node(peer: Peer) -> None:
     result = peer.magcla('param', 'get', '/magcla/introspection_peer', 'nope')
     assert result.returncode == 1
     assert "/magcla/introspection_peer has no parameter 'nope'" in result.stderr
+    peer.node.declare_parameter('gains.thumb', [0.5, 1.5])
+    result = peer.magcla('param', 'dump', 'magcla/introspection_peer')
+    assert result.returncode == 0, result.stderr
+    assert yaml.safe_load(result.stdout) == {'/magcla/introspection_peer': {'ros__parameters': {
+        'episodes': 20, 'model': 'models/block-magcla-sher', 'gains': {'thumb': [0.5, 1.5]},
+        'start_type_description_service': True, 'use_sim_time': False}}}
     result = peer.magcla('param', 'get', '/agent_nobody', 'model', '--timeout', '1')
     assert result.returncode == 1
     assert 'node /agent_nobody not found (no service /agent_nobody/get_parameters came in 1 s' \

@@ -13,7 +13,7 @@ import contextlib
 import functools
 import sys
 import time
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, TypeVar
 
 from magcla_ros.launcher import domain_id_argument, environment_domain_id, \
     keep_discovery_local
@@ -21,7 +21,13 @@ from magcla_ros.launcher import domain_id_argument, environment_domain_id, \
 DISCOVERY_S = 2.0
 """How long ``list`` (and a topic's type lookup) waits for the graph to be discovered."""
 
+DISCOVERY_TIMEOUT_S = 10.0
+"""How long discovery may go on while what it finds still changes (:func:`discovered`)."""
+SETTLED_S = 2.0
+"""What discovery finds is taken as complete when it has not changed for this long."""
+
 Run = Callable[[argparse.Namespace], int]
+Snapshot = TypeVar('Snapshot')
 
 
 class CommandFailed(Exception):
@@ -87,14 +93,22 @@ def positive_int(text: str) -> int:
     return value
 
 
+def add_discovery_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--wait S`` and ``--timeout S`` of discovery (:func:`discovered`) and ``--domain-id``."""
+    parser.add_argument('--wait', type=positive_float, default=DISCOVERY_S,
+                        help=f'seconds of discovery at least (default: {DISCOVERY_S:g})')
+    parser.add_argument('--timeout', type=positive_float, default=DISCOVERY_TIMEOUT_S,
+                        help='seconds of discovery at most, while what it finds still changes '
+                             f'(default: {DISCOVERY_TIMEOUT_S:g})')
+    add_domain_argument(parser)
+
+
 def add_list_parser(actions: Any, what: str, run: Run, show_types: bool = True) -> None:
     """Register ``list [-t] [--wait S] [--domain-id N]`` for ``what`` (topics, services, nodes)."""
     listing = actions.add_parser('list', help=f'the {what} on the domain')
     if show_types:
         listing.add_argument('-t', '--show-types', action='store_true', help='with their types')
-    listing.add_argument('--wait', type=positive_float, default=DISCOVERY_S,
-                         help=f'seconds of discovery before listing (default: {DISCOVERY_S})')
-    add_domain_argument(listing)
+    add_discovery_arguments(listing)
     listing.set_defaults(run=run)
 
 
@@ -133,9 +147,44 @@ def spin_until(executor: Any, done: Callable[[], bool], timeout: float | None) -
     return True
 
 
-def discovered(args: argparse.Namespace, command: str, found: Callable[[Any], Any]) -> Any:
-    """Return ``found(node)`` after ``--wait`` seconds of discovery on the graph's domain."""
+def endpoints_of_every_node_seen(node: Any) -> bool:
+    """Tell whether discovery has found the readers and writers of every node it knows of.
+
+    Nodes come with ROS's own discovery topic, their endpoints with DDS' endpoint discovery,
+    seconds later on a loaded machine (here: 8 nodes at 1.3 s, the agents' subscriptions from
+    4.8 to 6.2 s), and a process's writers and its readers in two separate exchanges. Every
+    rclpy node has a writer (``/parameter_events``) and readers (its parameter services'
+    requests), so a node with a publisher and a service seen has been seen whole, or nearly.
+    """
+    own = (node.get_name(), node.get_namespace())
+    return all(node.get_publisher_names_and_types_by_node(name, namespace)
+               and node.get_service_names_and_types_by_node(name, namespace)
+               for name, namespace in node.get_node_names_and_namespaces()
+               if (name, namespace) != own)
+
+
+def discovered(args: argparse.Namespace, command: str, look: Callable[[Any], Snapshot],
+               known: Callable[[Snapshot], bool] = lambda _: True) -> Snapshot:
+    """Return ``look(node)`` once discovery on the graph's domain has settled.
+
+    That is after ``--wait`` seconds at least, once every node's endpoints have been seen
+    (:func:`endpoints_of_every_node_seen`), ``look``'s answer has not changed for
+    :data:`SETTLED_S` and ``known(answer)`` holds (the topic or node asked about is there);
+    or after ``--timeout`` seconds. On this machine, loaded, the 2 s that suffice on a quiet
+    one found 4 of the 6 agents' subscriptions of a running graph. ``look`` is called often
+    and must not raise; ``command`` names this command's node (``magcla_node_info``).
+    """
     domain = graph_domain(args)
-    with command_node(f'magcla_{command}_list', domain) as (node, executor):
-        spin_until(executor, lambda: False, args.wait)
-        return found(node)
+    with command_node(f'magcla_{command}', domain) as (node, executor):
+        started = changed = time.monotonic()
+        answer = look(node)
+        deadline = started + max(args.wait, args.timeout)
+        while True:
+            now = time.monotonic()
+            if now >= deadline or (now - started >= args.wait and now - changed >= SETTLED_S
+                                   and known(answer) and endpoints_of_every_node_seen(node)):
+                return answer
+            executor.spin_once(timeout_sec=0.05)
+            latest = look(node)
+            if latest != answer:
+                answer, changed = latest, time.monotonic()

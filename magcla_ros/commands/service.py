@@ -51,10 +51,10 @@ def run_list(args: argparse.Namespace) -> int:
     def services(node: Any) -> list[tuple[str, list[str]]]:
         own = {name for name, _ in node.get_service_names_and_types_by_node(
             node.get_name(), node.get_namespace())}
-        return [(name, types) for name, types in node.get_service_names_and_types()
-                if name not in own]
+        return sorted((name, types) for name, types in node.get_service_names_and_types()
+                      if name not in own)
 
-    for line in topic_lines(discovered(args, 'service', services), args.show_types):
+    for line in topic_lines(discovered(args, 'service_list', services), args.show_types):
         print(line)
     return 0
 

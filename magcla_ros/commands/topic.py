@@ -4,6 +4,7 @@ The same arguments as ros2cli's, so the docs' commands for a Jazzy install work 
 in place of ``ros2``::
 
     magcla topic list -t
+    magcla topic info -v /faults/active
     magcla topic echo /faults/active --once
     magcla topic hz /agents/observation
     magcla topic pub --once /fault std_msgs/msg/String "{data: thumb}"
@@ -18,20 +19,38 @@ import time
 from typing import Any, Callable
 
 from magcla_ros.commands.graph_client import (
-    DISCOVERY_S, CommandFailed, add_domain_argument, add_list_parser, command_node, discovered,
-    graph_domain, positive_float, positive_int, reports_failure, spin_until)
+    DISCOVERY_S, CommandFailed, add_discovery_arguments, add_domain_argument, add_list_parser,
+    command_node, discovered, graph_domain, positive_float, positive_int, reports_failure,
+    spin_until)
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     """Register ``magcla topic`` and its actions."""
     parser = subparsers.add_parser(
         name, help='list, echo, measure or publish topics of a running graph (ros2 topic)',
-        description='ros2 topic list|echo|hz|pub for a running graph, with ros2cli\'s '
-                    'arguments.')
+        description='ros2 topic list|info|type|find|echo|hz|pub for a running graph, with '
+                    'ros2cli\'s arguments.')
     actions = parser.add_subparsers(dest='topic_command', metavar='ACTION')
     actions.required = True
 
     add_list_parser(actions, 'topics', run_list)
+
+    info = actions.add_parser('info', help="a topic's type and its publishers and subscribers")
+    info.add_argument('topic')
+    info.add_argument('-v', '--verbose', action='store_true',
+                      help='each endpoint: node, type hash, GID and QoS')
+    add_discovery_arguments(info)
+    info.set_defaults(run=run_info)
+
+    type_ = actions.add_parser('type', help="a topic's type")
+    type_.add_argument('topic')
+    add_discovery_arguments(type_)
+    type_.set_defaults(run=run_type)
+
+    find = actions.add_parser('find', help='the topics of a type')
+    find.add_argument('type', help='e.g. sensor_msgs/msg/JointState')
+    add_discovery_arguments(find)
+    find.set_defaults(run=run_find)
 
     echo = actions.add_parser('echo', help='print the messages of a topic as YAML')
     echo.add_argument('topic')
@@ -86,9 +105,76 @@ def run_list(args: argparse.Namespace) -> int:
     """Print every topic on the domain."""
     from magcla_ros.nodes.introspection import topic_lines
 
-    found = discovered(args, 'topic', lambda node: node.get_topic_names_and_types())
+    found = discovered(args, 'topic_list', lambda node: sorted(node.get_topic_names_and_types()))
     for line in topic_lines(found, args.show_types):
         print(line)
+    return 0
+
+
+def topic_types(node: Any, topic: str) -> list[str] | None:
+    """Return the types ``topic`` has on the graph, None while it is not known."""
+    for name, types in node.get_topic_names_and_types():
+        if name == topic:
+            return list(types)
+    return None
+
+
+def by_gid(endpoints: list[Any]) -> list[Any]:
+    """Sort ``TopicEndpointInfo``s by their GID: one order, however rmw lists them."""
+    return sorted(endpoints, key=lambda info: list(info.endpoint_gid))
+
+
+def unknown_topic(topic: str, domain: int) -> CommandFailed:
+    """Say that discovery did not find ``topic``."""
+    return CommandFailed(f'unknown topic {topic} (ROS_DOMAIN_ID={domain})', 1)
+
+
+@reports_failure('topic info')
+def run_info(args: argparse.Namespace) -> int:
+    """Print ``ros2 topic info [-v]``: the type, how many publish and subscribe, and who."""
+    from magcla_ros.nodes.introspection import topic_info_lines
+
+    domain = graph_domain(args)
+
+    def endpoints(node: Any) -> tuple[list[str] | None, list[Any], list[Any]]:
+        return (topic_types(node, args.topic),
+                by_gid(node.get_publishers_info_by_topic(args.topic)),
+                by_gid(node.get_subscriptions_info_by_topic(args.topic)))
+
+    types, publishers, subscriptions = discovered(args, 'topic_info', endpoints,
+                                                  lambda answer: answer[0] is not None)
+    if types is None:
+        raise unknown_topic(args.topic, domain)
+    for line in topic_info_lines(types, publishers, subscriptions, args.verbose):
+        print(line)
+    return 0
+
+
+@reports_failure('topic type')
+def run_type(args: argparse.Namespace) -> int:
+    """Print the topic's type (each, where it has several)."""
+    domain = graph_domain(args)
+    types = discovered(args, 'topic_type', lambda node: topic_types(node, args.topic),
+                       lambda answer: answer is not None)
+    if types is None:
+        raise unknown_topic(args.topic, domain)
+    for type_name in types:
+        print(type_name)
+    return 0
+
+
+@reports_failure('topic find')
+def run_find(args: argparse.Namespace) -> int:
+    """Print the topics published or subscribed with the type, sorted."""
+    from magcla_ros.bag.msgdefs import INTERFACE_NAME
+
+    match = INTERFACE_NAME.match(args.type)
+    if not match or (match.group(2) or 'msg') != 'msg':
+        raise CommandFailed(f'{args.type!r} is not a msg type name (like std_msgs/msg/String)')
+    wanted = f'{match.group(1)}/msg/{match.group(3)}'  # as the graph names it
+    for name in discovered(args, 'topic_find', lambda node: sorted(
+            name for name, types in node.get_topic_names_and_types() if wanted in types)):
+        print(name)
     return 0
 
 

@@ -266,3 +266,59 @@ def topic_lines(names_and_types: Sequence[tuple[str, Sequence[str]]],
     """``ros2 topic list [-t]``'s lines, sorted by name."""
     return [f'{name} [{", ".join(types)}]' if show_types else name
             for name, types in sorted(names_and_types)]
+
+
+def topic_info_lines(types: Sequence[str], publishers: Sequence[Any],
+                     subscriptions: Sequence[Any], verbose: bool) -> list[str]:
+    """``ros2 topic info [-v]``'s lines: the type, the counts, with ``verbose`` each endpoint.
+
+    ``publishers`` and ``subscriptions`` are rclpy ``TopicEndpointInfo``: their ``str`` is the
+    node, type hash, GID and QoS block ros2cli prints.
+    """
+    type_text = types[0] if len(types) == 1 else str(list(types))
+    if not verbose:
+        return [f'Type: {type_text}', f'Publisher count: {len(publishers)}',
+                f'Subscription count: {len(subscriptions)}']
+    lines = [f'Type: {type_text}', '', f'Publisher count: {len(publishers)}', '']
+    for info in publishers:
+        lines += [*str(info).splitlines(), '']
+    lines += [f'Subscription count: {len(subscriptions)}', '']
+    for info in subscriptions:
+        lines += [*str(info).splitlines(), '']
+    return lines
+
+
+NODE_INFO_SECTIONS = ('Subscribers', 'Publishers', 'Service Servers', 'Service Clients',
+                      'Action Servers', 'Action Clients')
+"""The sections of ``ros2 node info``, in its order."""
+
+
+def node_info_lines(path: str,
+                    sections: Mapping[str, Sequence[tuple[str, Sequence[str]]]]) -> list[str]:
+    """``ros2 node info``'s lines: the node, then each section's ``name: type``, sorted."""
+    lines = [path]
+    for section in NODE_INFO_SECTIONS:
+        entries = [f'    {name}: {", ".join(types)}'
+                   for name, types in sorted(sections.get(section, ()))]
+        lines += [f'  {section}:', *(entries or [''])]  # ros2cli: a blank line for none
+    return lines
+
+
+def parameters_yaml(path: str, values: Mapping[str, Any]) -> str:
+    """``ros2 param dump``'s YAML of a node's parameters (``ParameterValue`` messages).
+
+    Dotted names nest (``qos.depth: 10`` is ``qos: {depth: 10}``), as ros2cli writes them and
+    a ``--params-file`` reads them; a parameter not set is left out.
+    """
+    tree: dict[str, Any] = {}
+    for name in sorted(values):
+        value = values[name]
+        if value.type not in PARAMETER_FIELDS:
+            continue
+        *parents, leaf = name.split('.')
+        branch = tree
+        for part in parents:
+            branch = branch.setdefault(part, {})
+        branch[leaf] = message_to_data(getattr(value, PARAMETER_FIELDS[value.type][0]), None)
+    return yaml.safe_dump({path: {'ros__parameters': tree}}, default_flow_style=False,
+                          sort_keys=True)
