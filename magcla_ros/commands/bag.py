@@ -26,8 +26,9 @@ from magcla_ros.commands.graph_client import add_domain_argument, graph_domain, 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     """Register ``magcla bag`` and its subcommands."""
     parser = subparsers.add_parser(
-        name, help='inspect, plot or replay a recorded bag',
-        description='Look at a bag of the graph: info, report (PNG plots + markdown), replay.')
+        name, help='record, inspect, plot, render or replay bags (ros2 bag)',
+        description='Bags of the graph: record, info, report (PNG plots + markdown), render, '
+                    'replay (or play).')
     actions = parser.add_subparsers(dest='bag_command', metavar='ACTION')
     actions.required = True
     info = actions.add_parser('info', help='topics, counts, duration, episodes, faults')
