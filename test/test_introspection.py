@@ -293,6 +293,17 @@ def test_interface_list_and_packages_show_the_installed_definitions(
     assert "no interfaces of a package 'nope_msgs'" in capsys.readouterr().err
 
 
+def test_topic_info_says_the_type_and_counts_and_with_verbose_each_endpoint() -> None:
+    from magcla_ros.nodes.introspection import topic_info_lines
+
+    endpoints = [type('Endpoint', (), {'__str__': lambda self: 'Node name: a\nGID: 01'})()]
+    assert topic_info_lines(['std_msgs/msg/String'], endpoints, [], False) == [
+        'Type: std_msgs/msg/String', 'Publisher count: 1', 'Subscription count: 0']
+    assert topic_info_lines(['a/msg/A', 'b/msg/B'], [], endpoints * 2, True) == [
+        "Type: ['a/msg/A', 'b/msg/B']", '', 'Publisher count: 0', '', 'Subscription count: 2',
+        '', 'Node name: a', 'GID: 01', '', 'Node name: a', 'GID: 01', '']
+
+
 def test_a_params_dump_nests_dotted_names_and_leaves_out_what_is_not_set() -> None:
     from rclpy.parameter import Parameter
 
@@ -449,11 +460,11 @@ class Peer:
     def listing(self, *argv: str, expected: str, tries: int = 5) -> list[str]:
         """Lines of ``magcla ARGV`` once they hold the line ``expected`` (at most ``tries`` runs).
 
-        What a list (or an info) shows is what discovery found in its ``--wait``; on a loaded
+        What a list (or an info) shows is what discovery found before it settled; on a loaded
         machine this process may answer discovery late, so a run that found less is repeated.
         """
         for _ in range(tries):
-            result = self.magcla(*argv, '--wait', '3')
+            result = self.magcla(*argv, '--wait', '1')
             if result.returncode == 0 and expected in result.stdout.splitlines():
                 break
         assert result.returncode == 0, result.stderr
@@ -537,8 +548,6 @@ def test_topic_info_type_find_and_node_info_describe_a_running_node(peer: Peer) 
     peer.node.create_subscription(String, '/fault', lambda _: None, 10)
     peer.node.create_service(Trigger, '/sim/step', lambda _, response: response)
 
-    lines = peer.listing('topic', 'info', '/faults/latched', expected='Publisher count: 1')
-    assert lines == ['Type: std_msgs/msg/String', 'Publisher count: 1', 'Subscription count: 0']
     lines = peer.listing('topic', 'info', '-v', '/faults/latched', expected='Publisher count: 1')
     assert lines[:4] == ['Type: std_msgs/msg/String', '', 'Publisher count: 1', '']
     assert lines[4:8] == ['Node name: introspection_peer', 'Node namespace: /magcla',
@@ -560,7 +569,7 @@ def test_topic_info_type_find_and_node_info_describe_a_running_node(peer: Peer) 
     while ('magcla_topic_type', '/') not in peer.node.get_node_names_and_namespaces():
         assert time.monotonic() < deadline and late.poll() is None, late.communicate()
         time.sleep(0.1)
-    time.sleep(2)  # past its --wait
+    time.sleep(1.5)  # past its --wait
     peer.node.create_publisher(String, '/late', 10)
     out, errors = late.communicate(timeout=60)
     assert (late.returncode, out) == (0, 'std_msgs/msg/String\n'), errors
