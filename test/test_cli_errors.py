@@ -329,6 +329,7 @@ GRAPH_COMMANDS = [
     ['fault', 'thumb', '--timeout', '0.1'], ['topic', 'list'], ['topic', 'info', '/x'],
     ['topic', 'type', '/x'], ['topic', 'find', 'std_msgs/msg/String'], ['topic', 'echo', '/x'],
     ['topic', 'hz', '/x'], ['topic', 'pub', '/x', 'std_msgs/msg/String'], ['service', 'list'],
+    ['service', 'type', '/sim/step'], ['service', 'find', 'std_srvs/srv/Trigger'],
     ['service', 'call', '/sim/step', 'std_srvs/srv/Trigger'], ['node', 'list'],
     ['node', 'info', '/sim_node'], ['param', 'list', '/sim_node'],
     ['param', 'get', '/sim_node', 'episodes'], ['param', 'dump', '/sim_node'], ['bag', 'record']]

@@ -391,6 +391,8 @@ def test_parameter_values_read_as_ros2_param_get_says_them() -> None:
     (['service', 'call', '/sim/pause', 'std_srvs/srv/SetBool', '{data: yes please}'],
      "data: expected true or false, got 'yes please'"),
     (['service', 'call', '/sim/pause', 'std_msgs/msg/String'], 'is not a srv type name'),
+    (['topic', 'find', 'std_srvs/srv/Trigger'], "'std_srvs/srv/Trigger' is not a msg type name"),
+    (['service', 'find', 'std_msgs/msg/String'], "'std_msgs/msg/String' is not a srv type name"),
 ])
 def test_bad_input_is_refused_before_anything_starts(
         argv: list[str], says: str, capsys: pytest.CaptureFixture[str],
@@ -573,6 +575,10 @@ def test_topic_info_type_find_and_node_info_describe_a_running_node(peer: Peer) 
     peer.node.create_publisher(String, '/late', 10)
     out, errors = late.communicate(timeout=60)
     assert (late.returncode, out) == (0, 'std_msgs/msg/String\n'), errors
+    assert peer.listing('service', 'type', '/sim/step', expected='std_srvs/srv/Trigger') == \
+        ['std_srvs/srv/Trigger']
+    assert peer.listing('service', 'find', 'std_srvs/Trigger', expected='/sim/step') == \
+        ['/sim/step']
     result = peer.magcla('topic', 'info', '/nobody', '--wait', '1', '--timeout', '2')
     assert result.returncode == 1
     assert f'magcla topic info: unknown topic /nobody (ROS_DOMAIN_ID={peer.domain})' \

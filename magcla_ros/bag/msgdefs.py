@@ -138,6 +138,17 @@ def type_hash(type_name: str) -> str:
     return ''
 
 
+def full_type_name(type_name: str, kind: str = 'msg') -> str:
+    """Return ``pkg/<kind>/Type`` as the graph names it, for ``pkg/Type`` or ``pkg/<kind>/Type``.
+
+    :class:`MessageDefinitionError` for a name that is not one of ``kind`` (``msg``, ``srv``).
+    """
+    match = INTERFACE_NAME.match(type_name)
+    if not match or (match.group(2) or kind) != kind:
+        raise MessageDefinitionError(f'{type_name!r} is not a {kind} type name')
+    return f'{match.group(1)}/{kind}/{match.group(3)}'
+
+
 def interface_class(type_name: str, kind: str = 'msg') -> Any:
     """Return the class of an installed message (``kind='msg'``) or service (``'srv'``) type.
 

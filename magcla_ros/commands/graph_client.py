@@ -188,3 +188,16 @@ def discovered(args: argparse.Namespace, command: str, look: Callable[[Any], Sna
             latest = look(node)
             if latest != answer:
                 answer, changed = latest, time.monotonic()
+
+
+def names_of_type(args: argparse.Namespace, command: str, kind: str,
+                  names_and_types: Callable[[Any], list[tuple[str, list[str]]]]) -> list[str]:
+    """Return the names (topics, services) whose types include ``args.type``, sorted."""
+    from magcla_ros.bag.msgdefs import full_type_name, MessageDefinitionError
+
+    try:
+        wanted = full_type_name(args.type, kind)
+    except MessageDefinitionError as error:
+        raise CommandFailed(error) from None
+    return discovered(args, command, lambda node: sorted(
+        name for name, types in names_and_types(node) if wanted in types))

@@ -16,20 +16,30 @@ import time
 from typing import Any, Callable
 
 from magcla_ros.commands.graph_client import (
-    CommandFailed, add_domain_argument, add_list_parser, command_node, discovered, graph_domain,
-    positive_float, reports_failure, spin_until)
+    CommandFailed, add_discovery_arguments, add_domain_argument, add_list_parser, command_node,
+    discovered, graph_domain, names_of_type, positive_float, reports_failure, spin_until)
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     """Register ``magcla service`` and its actions."""
     parser = subparsers.add_parser(
         name, help='list or call the services of a running graph (ros2 service)',
-        description='ros2 service list|call for a running graph (sim_node offers /sim/reset, '
-                    '/sim/pause and /sim/step).')
+        description='ros2 service list|type|find|call for a running graph (sim_node offers '
+                    '/sim/reset, /sim/pause and /sim/step).')
     actions = parser.add_subparsers(dest='service_command', metavar='ACTION')
     actions.required = True
 
     add_list_parser(actions, 'services', run_list)
+
+    type_ = actions.add_parser('type', help="a service's type")
+    type_.add_argument('service')
+    add_discovery_arguments(type_)
+    type_.set_defaults(run=run_type)
+
+    find = actions.add_parser('find', help='the services of a type')
+    find.add_argument('type', help='e.g. std_srvs/srv/Trigger')
+    add_discovery_arguments(find)
+    find.set_defaults(run=run_find)
 
     call = actions.add_parser('call', help='call a service with a YAML request')
     call.add_argument('service')
@@ -56,6 +66,34 @@ def run_list(args: argparse.Namespace) -> int:
 
     for line in topic_lines(discovered(args, 'service_list', services), args.show_types):
         print(line)
+    return 0
+
+
+@reports_failure('service type')
+def run_type(args: argparse.Namespace) -> int:
+    """Print the service's type (each, where it has several)."""
+    domain = graph_domain(args)
+
+    def service_types(node: Any) -> list[str] | None:
+        for name, types in node.get_service_names_and_types():
+            if name == args.service:
+                return list(types)
+        return None
+
+    types = discovered(args, 'service_type', service_types, lambda answer: answer is not None)
+    if types is None:
+        raise CommandFailed(f'unknown service {args.service} (ROS_DOMAIN_ID={domain})', 1)
+    for type_name in types:
+        print(type_name)
+    return 0
+
+
+@reports_failure('service find')
+def run_find(args: argparse.Namespace) -> int:
+    """Print the services of the type, sorted."""
+    for name in names_of_type(args, 'service_find', 'srv',
+                              lambda node: node.get_service_names_and_types()):
+        print(name)
     return 0
 
 

@@ -20,8 +20,8 @@ from typing import Any, Callable
 
 from magcla_ros.commands.graph_client import (
     DISCOVERY_S, CommandFailed, add_discovery_arguments, add_domain_argument, add_list_parser,
-    command_node, discovered, graph_domain, positive_float, positive_int, reports_failure,
-    spin_until)
+    command_node, discovered, graph_domain, names_of_type, positive_float, positive_int,
+    reports_failure, spin_until)
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -166,14 +166,8 @@ def run_type(args: argparse.Namespace) -> int:
 @reports_failure('topic find')
 def run_find(args: argparse.Namespace) -> int:
     """Print the topics published or subscribed with the type, sorted."""
-    from magcla_ros.bag.msgdefs import INTERFACE_NAME
-
-    match = INTERFACE_NAME.match(args.type)
-    if not match or (match.group(2) or 'msg') != 'msg':
-        raise CommandFailed(f'{args.type!r} is not a msg type name (like std_msgs/msg/String)')
-    wanted = f'{match.group(1)}/msg/{match.group(3)}'  # as the graph names it
-    for name in discovered(args, 'topic_find', lambda node: sorted(
-            name for name, types in node.get_topic_names_and_types() if wanted in types)):
+    for name in names_of_type(args, 'topic_find', 'msg',
+                              lambda node: node.get_topic_names_and_types()):
         print(name)
     return 0
 
