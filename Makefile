@@ -22,8 +22,9 @@ demo: $(STAMP)
 	$(BIN)/magcla demo
 
 # The whole suite, slow end-to-end tests included (CI runs exactly this).
+# --durations: the slowest tests at the end of the log, to keep the suite's time in view.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q $(PYTEST_ARGS) test
+	$(BIN)/python -m pytest -q --durations=15 $(PYTEST_ARGS) test
 
 # Everything but the tests marked slow, for a quick loop while editing.
 test-fast: $(STAMP)
