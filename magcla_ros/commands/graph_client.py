@@ -151,8 +151,8 @@ def endpoints_of_every_node_seen(node: Any) -> bool:
     """Tell whether discovery has found the readers and writers of every node it knows of.
 
     Nodes come with ROS's own discovery topic, their endpoints with DDS' endpoint discovery,
-    seconds later on a loaded machine (here: 8 nodes at 1.3 s, the agents' subscriptions from
-    4.8 to 6.2 s), and a process's writers and its readers in two separate exchanges. Every
+    up to seconds later on a loaded machine, and a process's writers and its readers in two
+    separate exchanges. Every
     rclpy node has a writer (``/parameter_events``) and readers (its parameter services'
     requests), so a node with a publisher and a service seen has been seen whole, or nearly.
     """
@@ -170,9 +170,10 @@ def discovered(args: argparse.Namespace, command: str, look: Callable[[Any], Sna
     That is after ``--wait`` seconds at least, once every node's endpoints have been seen
     (:func:`endpoints_of_every_node_seen`), ``look``'s answer has not changed for
     :data:`SETTLED_S` and ``known(answer)`` holds (the topic or node asked about is there);
-    or after ``--timeout`` seconds. On this machine, loaded, the 2 s that suffice on a quiet
-    one found 4 of the 6 agents' subscriptions of a running graph. ``look`` is called often
-    and must not raise; ``command`` names this command's node (``magcla_node_info``).
+    or after ``--timeout`` seconds. On this machine, with a graph running, a fixed 2 s found
+    as few as 2 of the 6 agents' subscriptions of ``/agents/observation`` (docs/graph.md).
+    ``look`` is called often and must not raise; ``command`` names this command's node
+    (``magcla_node_info``).
     """
     domain = graph_domain(args)
     with command_node(f'magcla_{command}', domain) as (node, executor):
