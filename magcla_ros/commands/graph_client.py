@@ -191,6 +191,30 @@ def discovered(args: argparse.Namespace, command: str, look: Callable[[Any], Sna
                 answer, changed = latest, time.monotonic()
 
 
+def types_of(names_and_types: list[tuple[str, list[str]]], name: str) -> list[str] | None:
+    """Return the types ``name`` has in a names-and-types listing, None while it is not in it."""
+    for listed, types in names_and_types:
+        if listed == name:
+            return list(types)
+    return None
+
+
+def print_types(args: argparse.Namespace, command: str, noun: str, name: str,
+                names_and_types: Callable[[Any], list[tuple[str, list[str]]]]) -> int:
+    """Print the types of the topic or service ``name`` (each, where it has several).
+
+    :class:`CommandFailed` (code 1) when discovery did not find it, as ``ros2 topic type``.
+    """
+    domain = graph_domain(args)
+    types = discovered(args, command, lambda node: types_of(names_and_types(node), name),
+                       lambda answer: answer is not None)
+    if types is None:
+        raise CommandFailed(f'unknown {noun} {name} (ROS_DOMAIN_ID={domain})', 1)
+    for type_name in types:
+        print(type_name)
+    return 0
+
+
 def names_of_type(args: argparse.Namespace, command: str, kind: str,
                   names_and_types: Callable[[Any], list[tuple[str, list[str]]]]) -> list[str]:
     """Return the names (topics, services) whose types include ``args.type``, sorted."""

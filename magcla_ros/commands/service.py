@@ -17,7 +17,8 @@ from typing import Any, Callable
 
 from magcla_ros.commands.graph_client import (
     CommandFailed, add_discovery_arguments, add_domain_argument, add_list_parser, command_node,
-    discovered, graph_domain, names_of_type, positive_float, reports_failure, spin_until)
+    discovered, graph_domain, names_of_type, positive_float, print_types, reports_failure,
+    spin_until)
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -72,20 +73,8 @@ def run_list(args: argparse.Namespace) -> int:
 @reports_failure('service type')
 def run_type(args: argparse.Namespace) -> int:
     """Print the service's type (each, where it has several)."""
-    domain = graph_domain(args)
-
-    def service_types(node: Any) -> list[str] | None:
-        for name, types in node.get_service_names_and_types():
-            if name == args.service:
-                return list(types)
-        return None
-
-    types = discovered(args, 'service_type', service_types, lambda answer: answer is not None)
-    if types is None:
-        raise CommandFailed(f'unknown service {args.service} (ROS_DOMAIN_ID={domain})', 1)
-    for type_name in types:
-        print(type_name)
-    return 0
+    return print_types(args, 'service_type', 'service', args.service,
+                       lambda node: node.get_service_names_and_types())
 
 
 @reports_failure('service find')

@@ -21,7 +21,7 @@ from typing import Any, Callable
 from magcla_ros.commands.graph_client import (
     DISCOVERY_S, CommandFailed, add_discovery_arguments, add_domain_argument, add_list_parser,
     command_node, discovered, graph_domain, names_of_type, positive_float, positive_int,
-    reports_failure, spin_until)
+    print_types, reports_failure, spin_until, types_of)
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -111,14 +111,6 @@ def run_list(args: argparse.Namespace) -> int:
     return 0
 
 
-def topic_types(node: Any, topic: str) -> list[str] | None:
-    """Return the types ``topic`` has on the graph, None while it is not known."""
-    for name, types in node.get_topic_names_and_types():
-        if name == topic:
-            return list(types)
-    return None
-
-
 def by_gid(endpoints: list[Any]) -> list[Any]:
     """Sort ``TopicEndpointInfo``s by their GID: one order, however rmw lists them."""
     return sorted(endpoints, key=lambda info: list(info.endpoint_gid))
@@ -137,7 +129,7 @@ def run_info(args: argparse.Namespace) -> int:
     domain = graph_domain(args)
 
     def endpoints(node: Any) -> tuple[list[str] | None, list[Any], list[Any]]:
-        return (topic_types(node, args.topic),
+        return (types_of(node.get_topic_names_and_types(), args.topic),
                 by_gid(node.get_publishers_info_by_topic(args.topic)),
                 by_gid(node.get_subscriptions_info_by_topic(args.topic)))
 
@@ -153,14 +145,8 @@ def run_info(args: argparse.Namespace) -> int:
 @reports_failure('topic type')
 def run_type(args: argparse.Namespace) -> int:
     """Print the topic's type (each, where it has several)."""
-    domain = graph_domain(args)
-    types = discovered(args, 'topic_type', lambda node: topic_types(node, args.topic),
-                       lambda answer: answer is not None)
-    if types is None:
-        raise unknown_topic(args.topic, domain)
-    for type_name in types:
-        print(type_name)
-    return 0
+    return print_types(args, 'topic_type', 'topic', args.topic,
+                       lambda node: node.get_topic_names_and_types())
 
 
 @reports_failure('topic find')
