@@ -10,7 +10,7 @@ import pathlib
 import pytest
 
 from magcla_ros.cli import main as magcla
-from magcla_ros.core.checkpoint import atomic_write_text, file_mode, output_file_problem
+from magcla_ros.core.atomic_files import atomic_write_text, file_mode, output_file_problem
 
 from test_evaluate import export_untrained, fake_result
 

@@ -31,3 +31,29 @@ def test_no_core_source_mentions_rclpy() -> None:
     offenders = [p.name for p in CORE.rglob('*.py')
                  if 'import rclpy' in p.read_text() or 'from rclpy' in p.read_text()]
     assert offenders == []
+
+
+def test_an_agent_node_runs_its_policy_without_torch() -> None:
+    # Six agents start with every graph, and an agent's actor runs in numpy: importing torch
+    # would cost each of them seconds of CPU and 200 MB for nothing. A fresh interpreter
+    # builds a real agent node and runs its policy once.
+    from magcla_ros.launcher import free_domain_id, graph_environment
+
+    code = (
+        'import sys\n'
+        'import numpy as np\n'
+        'import rclpy\n'
+        'from magcla_ros.nodes.agent_node import AgentNode\n'
+        "rclpy.init(args=['--ros-args', '-p', 'finger:=thumb', '-p', 'discovery_wait:=0.1'])\n"
+        'node = AgentNode()\n'
+        'policy = node.policy\n'
+        'action = policy(np.zeros(policy.obs_dim), np.zeros(policy.goal_dim),\n'
+        '                np.zeros(policy.n_actuators))\n'
+        'assert action.shape == (policy.action_size,) and np.isfinite(action).all(), action\n'
+        'node.destroy_node()\n'
+        'rclpy.shutdown()\n'
+        "print('torch' in sys.modules)\n")
+    result = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                            timeout=120, env=graph_environment(free_domain_id(start=60)))
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert result.stdout.split() == ['False'], f'the agent imported torch: {result.stdout}'

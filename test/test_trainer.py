@@ -7,7 +7,7 @@ import shutil
 import pytest
 import torch
 
-from magcla_ros.core import checkpoint
+from magcla_ros.core import atomic_files, checkpoint
 from magcla_ros.core.checkpoint import CheckpointError
 from magcla_ros.core.policy import load_policy
 from magcla_ros.core.train_config import load_train_config
@@ -156,14 +156,14 @@ def test_a_truncated_checkpoint_is_refused(tmp_path: pathlib.Path) -> None:
 def test_atomic_write_leaves_the_old_file_when_writing_fails(
         tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch) -> None:
     target = tmp_path / 'state.json'
-    checkpoint.atomic_write_text(target, 'old')
+    atomic_files.atomic_write_text(target, 'old')
 
     def failing_fsync(fd: int) -> None:
         raise OSError('disk full')
 
-    monkeypatch.setattr(checkpoint.os, 'fsync', failing_fsync)
+    monkeypatch.setattr(atomic_files.os, 'fsync', failing_fsync)
     with pytest.raises(OSError, match='disk full'):
-        checkpoint.atomic_write_text(target, 'new')
+        atomic_files.atomic_write_text(target, 'new')
     assert target.read_text() == 'old'
     assert [p.name for p in tmp_path.iterdir()] == ['state.json']
 

@@ -40,8 +40,8 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from magcla_ros.core import evaluate  # noqa: E402
-from magcla_ros.core.checkpoint import atomic_write_text, CheckpointError  # noqa: E402
-from magcla_ros.core.checkpoint import output_options_problem  # noqa: E402
+from magcla_ros.core.checkpoint import CheckpointError  # noqa: E402
+from magcla_ros.core.atomic_files import atomic_write_text, output_options_problem  # noqa: E402
 from magcla_ros.core.config import ConfigError  # noqa: E402
 from magcla_ros.core.learner import MultiAgentDDPG  # noqa: E402
 from magcla_ros.core.plots import configuration_label  # noqa: E402

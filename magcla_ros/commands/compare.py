@@ -85,7 +85,7 @@ def _eval_result_problem(result: dict[str, Any]) -> str | None:
 
 def run(args: argparse.Namespace) -> int:
     """Print Table II; write the files asked for."""
-    from magcla_ros.core.checkpoint import atomic_write_text, output_options_problem
+    from magcla_ros.core.atomic_files import atomic_write_text, output_options_problem
     from magcla_ros.core.stats import pairwise_p_values, select_configurations
     from magcla_ros.core.stats import table_ii_markdown
 

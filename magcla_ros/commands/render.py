@@ -80,7 +80,7 @@ def add_output_arguments(parser: argparse.ArgumentParser, out_required: bool = T
 def check_output(out: pathlib.Path, keyframes: int | None, command: str,
                  plot: bool = False) -> str | None:
     """Return why ``--out``/``--keyframes``/``--plot`` do not fit together, or None."""
-    from magcla_ros.core.checkpoint import output_file_problem
+    from magcla_ros.core.atomic_files import output_file_problem
 
     unwritable = output_file_problem(out)
     if unwritable:

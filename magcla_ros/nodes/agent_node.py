@@ -44,7 +44,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from magcla_ros.core.hand import partition_from_model
-from magcla_ros.core.hand_env import EPISODE_STEPS
+from magcla_ros.core.tasks import EPISODE_STEPS
 from magcla_ros.nodes import conversions, spinning, topics
 from magcla_ros.nodes.parameter_checks import check_agent_parameters
 
@@ -83,7 +83,7 @@ class AgentNode(Node):
         if inputs not in INPUTS:
             raise ValueError(f'inputs must be one of {INPUTS}, got {inputs!r}')
         check_agent_parameters({'noise': noise, 'discovery_wait': discovery_wait})
-        # Imported here, not at the top: torch loads while the discovery runs.
+        # Imported here, not at the top: the model loads while the discovery runs.
         from magcla_ros.core.policy import load_agent_policy
         from magcla_ros.core.shipped import default_model, find_model
 

@@ -41,9 +41,8 @@ import numpy as np
 import torch
 
 import magcla_ros
+from magcla_ros.core.atomic_files import atomic_write_json, atomic_write_text
 from magcla_ros.core.checkpoint import (
-    atomic_write_json,
-    atomic_write_text,
     CheckpointError,
     flatten_state,
     generator_state,
