@@ -3,11 +3,12 @@
 Every graph starts six agents at once on the machine's cores, so what one agent costs to come
 up is paid six times per launch. Each sample is a fresh interpreter that builds a real
 ``AgentNode`` (the shipped model unless ``--model``) and runs its actor once; its user + system
-CPU seconds and peak RSS come from ``wait4``. ``--compare-torch`` adds, round-robin with the
-plain samples, ones that import torch first: what the agent paid while the policy loader still
-pulled torch in (through the checkpoint module, before 2026-12-24).
+CPU seconds and peak RSS come from ``wait4``. ``--compare MODULE ...`` adds, round-robin with
+the plain samples, agents that import each module first: what an agent paid while it still
+imported torch (the policy loader pulled it in through the checkpoint module) and
+gymnasium_robotics (for the path of the hand's MJCF file), both until 2026-12-24.
 
-    .venv/bin/python bench/bench_agent_start.py --samples 5 --compare-torch
+    .venv/bin/python bench/bench_agent_start.py --samples 5 --compare torch gymnasium_robotics
 """
 
 from __future__ import annotations
@@ -48,26 +49,27 @@ def main() -> None:
     parser.add_argument('--samples', type=int, default=5)
     parser.add_argument('--finger', default='thumb')
     parser.add_argument('--model', default='', help='a model folder (default: the shipped one)')
-    parser.add_argument('--compare-torch', action='store_true',
-                        help='also time agents that import torch first, round-robin')
+    parser.add_argument('--compare', nargs='+', default=[], metavar='MODULE',
+                        help='also time agents that import MODULE first, round-robin')
     args = parser.parse_args()
     model = f', "-p", "model:={args.model}"' if args.model else ''
     variants = {'agent': BUILD.format(finger=args.finger, model=model)}
-    if args.compare_torch:
-        variants['agent + import torch'] = 'import torch\n' + variants['agent']
+    for module in args.compare:
+        variants[f'agent + import {module}'] = f'import {module}\n' + variants['agent']
     env = graph_environment(free_domain_id(start=60))
     results: dict[str, list[tuple[float, float]]] = {name: [] for name in variants}
     for _ in range(args.samples):
         for name, code in variants.items():
             results[name].append(sample(code, env))
-    print(f'{"variant":<24} {"CPU s (median)":>15} {"min":>6} {"max":>6} {"peak RSS MB":>12}')
+    width = max(len(name) for name in variants) + 2
+    plain = statistics.median(c for c, _ in results['agent'])
+    print(f'{"variant":<{width}} {"CPU s (median)":>15} {"min":>6} {"max":>6} '
+          f'{"peak RSS MB":>12} {"CPU / agent":>12}')
     for name, runs in results.items():
         cpu = [c for c, _ in runs]
-        print(f'{name:<24} {statistics.median(cpu):>15.2f} {min(cpu):>6.2f} {max(cpu):>6.2f} '
-              f'{statistics.median(r for _, r in runs):>12.0f}')
-    if args.compare_torch:
-        plain, torch_first = (statistics.median(c for c, _ in results[n]) for n in variants)
-        print(f'ratio (with torch / without): {torch_first / plain:.2f}')
+        print(f'{name:<{width}} {statistics.median(cpu):>15.2f} {min(cpu):>6.2f} '
+              f'{max(cpu):>6.2f} {statistics.median(r for _, r in runs):>12.0f} '
+              f'{statistics.median(cpu) / plain:>12.2f}')
 
 
 if __name__ == '__main__':

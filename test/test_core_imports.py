@@ -33,10 +33,11 @@ def test_no_core_source_mentions_rclpy() -> None:
     assert offenders == []
 
 
-def test_an_agent_node_runs_its_policy_without_torch() -> None:
-    # Six agents start with every graph, and an agent's actor runs in numpy: importing torch
-    # would cost each of them seconds of CPU and 200 MB for nothing. A fresh interpreter
-    # builds a real agent node and runs its policy once.
+def test_an_agent_node_runs_its_policy_without_torch_or_gymnasium() -> None:
+    # Six agents start with every graph, and an agent's actor runs in numpy: torch would cost
+    # each of them seconds of CPU and 200 MB for nothing, and gymnasium-robotics (which
+    # registers all its envs on import) 0.4 s; the agent reads only the hand's MJCF file. A
+    # fresh interpreter builds a real agent node and runs its policy once.
     from magcla_ros.launcher import free_domain_id, graph_environment
 
     code = (
@@ -52,8 +53,9 @@ def test_an_agent_node_runs_its_policy_without_torch() -> None:
         'assert action.shape == (policy.action_size,) and np.isfinite(action).all(), action\n'
         'node.destroy_node()\n'
         'rclpy.shutdown()\n'
-        "print('torch' in sys.modules)\n")
+        "print(sorted(m for m in ('torch', 'gymnasium', 'gymnasium_robotics')\n"
+        '             if m in sys.modules))\n')
     result = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                             timeout=120, env=graph_environment(free_domain_id(start=60)))
     assert result.returncode == 0, result.stdout + result.stderr
-    assert result.stdout.split() == ['False'], f'the agent imported torch: {result.stdout}'
+    assert result.stdout.splitlines()[-1:] == ['[]'], f'the agent imported {result.stdout}'

@@ -9,6 +9,7 @@ reproduces bit for bit.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import pathlib
 from typing import Any, Mapping
 
@@ -54,9 +55,14 @@ class TaskSpec:
     @property
     def model_path(self) -> pathlib.Path:
         """Absolute path of the MJCF file the reference env loads."""
-        import gymnasium_robotics.envs as robotics_envs  # local: the table imports fast
-
-        return pathlib.Path(robotics_envs.__file__).resolve().parent / 'assets' / self.model_xml
+        # Found, not imported: importing gymnasium_robotics registers every env it has (0.4 s
+        # of CPU), and an agent node reads this only to know the hand's names.
+        spec = importlib.util.find_spec('gymnasium_robotics')
+        if spec is None or not spec.submodule_search_locations:
+            raise ModuleNotFoundError('gymnasium_robotics is not installed',
+                                      name='gymnasium_robotics')
+        package = pathlib.Path(next(iter(spec.submodule_search_locations))).resolve()
+        return package / 'envs' / 'assets' / self.model_xml
 
 
 TASKS: dict[str, TaskSpec] = {
