@@ -199,6 +199,11 @@ def types_of(names_and_types: list[tuple[str, list[str]]], name: str) -> list[st
     return None
 
 
+def unknown(noun: str, name: str, domain: int) -> CommandFailed:
+    """Say that discovery did not find the topic or service ``name`` (code 1, as ros2cli)."""
+    return CommandFailed(f'unknown {noun} {name} (ROS_DOMAIN_ID={domain})', 1)
+
+
 def print_types(args: argparse.Namespace, command: str, noun: str, name: str,
                 names_and_types: Callable[[Any], list[tuple[str, list[str]]]]) -> int:
     """Print the types of the topic or service ``name`` (each, where it has several).
@@ -209,7 +214,7 @@ def print_types(args: argparse.Namespace, command: str, noun: str, name: str,
     types = discovered(args, command, lambda node: types_of(names_and_types(node), name),
                        lambda answer: answer is not None)
     if types is None:
-        raise CommandFailed(f'unknown {noun} {name} (ROS_DOMAIN_ID={domain})', 1)
+        raise unknown(noun, name, domain)
     for type_name in types:
         print(type_name)
     return 0

@@ -139,8 +139,8 @@ def snapshot_run(source: str | pathlib.Path, destination: pathlib.Path) -> Any:
     The source may go on training (its checkpoint is replaced atomically every epoch): the
     copy is one complete version, and the rounds and ``models/init`` all use that one.
     """
-    from magcla_ros.core.checkpoint import CheckpointError
     from magcla_ros.core.atomic_files import atomic_write_bytes, atomic_write_json
+    from magcla_ros.core.checkpoint import CheckpointError
     from magcla_ros.core.trainer import (CHECKPOINT_FILE, init_checkpoint_path,
                                          read_init_source, RUN_FILE, SNAPSHOT_FILE)
 
@@ -261,8 +261,8 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.bag.report import rotation_error_degrees
     from magcla_ros.commands.collect import collect, options_from_args
     from magcla_ros.commands.train import load_recorded
-    from magcla_ros.core.checkpoint import CheckpointError
     from magcla_ros.core.atomic_files import atomic_write_json
+    from magcla_ros.core.checkpoint import CheckpointError
     from magcla_ros.core.config import ConfigError
     from magcla_ros.core.policy import PolicyError, read_manifest
     from magcla_ros.core.train_config import load_train_config

@@ -21,7 +21,7 @@ from typing import Any, Callable
 from magcla_ros.commands.graph_client import (
     DISCOVERY_S, CommandFailed, add_discovery_arguments, add_domain_argument, add_list_parser,
     command_node, discovered, graph_domain, names_of_type, positive_float, positive_int,
-    print_types, reports_failure, spin_until, types_of)
+    print_types, reports_failure, spin_until, types_of, unknown)
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -116,11 +116,6 @@ def by_gid(endpoints: list[Any]) -> list[Any]:
     return sorted(endpoints, key=lambda info: list(info.endpoint_gid))
 
 
-def unknown_topic(topic: str, domain: int) -> CommandFailed:
-    """Say that discovery did not find ``topic``."""
-    return CommandFailed(f'unknown topic {topic} (ROS_DOMAIN_ID={domain})', 1)
-
-
 @reports_failure('topic info')
 def run_info(args: argparse.Namespace) -> int:
     """Print ``ros2 topic info [-v]``: the type, how many publish and subscribe, and who."""
@@ -136,7 +131,7 @@ def run_info(args: argparse.Namespace) -> int:
     types, publishers, subscriptions = discovered(args, 'topic_info', endpoints,
                                                   lambda answer: answer[0] is not None)
     if types is None:
-        raise unknown_topic(args.topic, domain)
+        raise unknown('topic', args.topic, domain)
     for line in topic_info_lines(types, publishers, subscriptions, args.verbose):
         print(line)
     return 0
