@@ -583,10 +583,10 @@ def test_topic_info_type_find_and_node_info_describe_a_running_node(peer: Peer) 
     assert result.returncode == 1
     assert f'magcla topic info: unknown topic /nobody (ROS_DOMAIN_ID={peer.domain})' \
         in result.stderr
-    for command, noun in (('topic', 'topic'), ('service', 'service')):
-        result = peer.magcla(command, 'type', '/nobody', '--wait', '1', '--timeout', '2')
+    for noun in ('topic', 'service'):
+        result = peer.magcla(noun, 'type', '/nobody', '--wait', '1', '--timeout', '2')
         assert result.returncode == 1
-        assert f'magcla {command} type: unknown {noun} /nobody (ROS_DOMAIN_ID={peer.domain})' \
+        assert f'magcla {noun} type: unknown {noun} /nobody (ROS_DOMAIN_ID={peer.domain})' \
             in result.stderr
 
     lines = peer.listing('node', 'info', '/magcla/introspection_peer',
