@@ -1,6 +1,7 @@
 #!/bin/bash
-# Issue 17: a real (paper-preset) run folder written by the pre-split code resumes bit-exactly.
+# A real (paper-preset) run folder written by the pre-split code resumes bit-exactly.
 # The old code: git worktree add /tmp/oldcode d26ad92 (the commit before the split).
+# Then: .venv/bin/python tools/trainer_split_compare.py /tmp/rf/old /tmp/rf/new
 set -e
 PY=/work/main/.venv/bin/python
 R=/tmp/rf; rm -rf $R; mkdir -p $R

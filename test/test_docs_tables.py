@@ -1,0 +1,107 @@
+"""Every generated table in the docs is what tools/results_tables.py prints from the results."""
+import json
+import pathlib
+import re
+import shutil
+from types import ModuleType
+from typing import Callable
+
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+DOCS = [REPO / 'README.md', REPO / 'CONTRIBUTING.md', REPO / 'bench' / 'README.md',
+        *sorted((REPO / 'docs').glob('*.md'))]
+FENCE = re.compile(r'^```.*?^```', re.S | re.M)
+ALL_GENERATED = [REPO / 'README.md', REPO / 'docs' / 'results.md']
+"""Pages whose every table is generated (the others may hold measured or hand-made ones)."""
+
+
+@pytest.fixture
+def tables(load_tool: Callable[[str], ModuleType],
+           monkeypatch: pytest.MonkeyPatch) -> ModuleType:
+    monkeypatch.chdir(REPO)  # the tables name run folders relative to the repository root
+    return load_tool('results_tables')
+
+
+@pytest.mark.parametrize('doc', [d for d in DOCS if d.exists()],
+                         ids=[str(d.relative_to(REPO)) for d in DOCS if d.exists()])
+def test_marked_tables_are_what_the_tool_prints(tables: ModuleType, doc: pathlib.Path) -> None:
+    text = doc.read_text()
+    stale = [name for name, start, end in tables.marked_tables(text)
+             if text[start:end] != tables.render(name)]
+    assert not stale, (f'{doc.relative_to(REPO)}: regenerate {", ".join(stale)} with '
+                       f'.venv/bin/python tools/results_tables.py --write '
+                       f'{doc.relative_to(REPO)}')
+
+
+@pytest.mark.parametrize('doc', ALL_GENERATED, ids=[d.name for d in ALL_GENERATED])
+def test_each_table_is_generated_and_its_command_named_above_it(tables: ModuleType,
+                                                                doc: pathlib.Path) -> None:
+    text = doc.read_text()
+    spans = list(tables.marked_tables(text))
+    assert spans, f'{doc.name} has no generated table'
+    previous_end = 0
+    for name, start, end in spans:
+        assert f'{tables.COMMAND} {name}' in text[previous_end:start], (
+            f'{doc.name}: no `{tables.COMMAND} {name}` above table {name}')
+        previous_end = end
+    outside = text
+    for _, start, end in reversed(spans):
+        outside = outside[:start] + outside[end:]
+    loose = [line for line in FENCE.sub('', outside).splitlines() if line.startswith('|')]
+    assert not loose, f'{doc.name}: a table outside the generated ones: {loose[0]}'
+
+
+def test_a_paper_budget_run_joins_the_tables_when_its_evaluation_appears(
+        tables: ModuleType, tmp_path: pathlib.Path) -> None:
+    shutil.copy(REPO / 'results' / 'paper.json', tmp_path)
+    for algo, replay in tables.CONFIGURATIONS:
+        run = f'egg-{algo}-{replay}-s0'
+        (tmp_path / run).mkdir()
+        shutil.copy(REPO / 'results' / run / 'eval.json', tmp_path / run)
+    results = tables.Results(tmp_path)
+    assert 'DDPG+HER, ours, paper budget' not in tables.render('table1-egg', results)
+    assert 'egg DDPG+HER' not in tables.render('paper-budget', results)
+    # A later session's four-worker egg DDPG+HER evaluation (here: the one-worker one, moved).
+    evaluation = json.loads((tmp_path / 'egg-ddpg-her-s0' / 'eval.json').read_text())
+    evaluation['malfunctions']['none'].update(successes=90, sr=0.9)
+    (tmp_path / 'egg-ddpg-her-paper-4w-s0').mkdir()
+    (tmp_path / 'egg-ddpg-her-paper-4w-s0' / 'eval.json').write_text(json.dumps(evaluation))
+
+    table1 = tables.render('table1-egg', results)
+    row = next(line for line in table1.splitlines() if 'DDPG+HER, ours, paper budget' in line)
+    assert row.split(' | ')[1] == '.90'
+    glance = next(line for line in tables.render('glance', results).splitlines()
+                  if line.startswith('| egg | DDPG+HER'))
+    assert glance.split(' | ')[2:5] == ['.96', '.90', '.83']  # one worker, four, the paper
+    comparisons = tables.render('paper-budget', results)
+    assert 'egg DDPG+HER, four workers against the paper' in comparisons
+
+
+def test_an_evaluation_in_the_wrong_folder_is_refused(tables: ModuleType,
+                                                      tmp_path: pathlib.Path) -> None:
+    (tmp_path / 'egg-magcla-sher-s0').mkdir()
+    shutil.copy(REPO / 'results' / 'egg-ddpg-her-s0' / 'eval.json',
+                tmp_path / 'egg-magcla-sher-s0')
+    with pytest.raises(SystemExit, match='not its folder'):
+        tables.Results(tmp_path).evaluation('egg', 'magcla', 'sher', tables.ONE_WORKER)
+
+
+def test_write_regenerates_a_stale_table_and_check_reports_it(tables: ModuleType,
+                                                              tmp_path: pathlib.Path) -> None:
+    doc = tmp_path / 'page.md'
+    doc.write_text('Before.\n\n`tools/results_tables.py table2-egg`\n\n'
+                   '<!-- table: table2-egg -->\n| an old table |\n<!-- /table -->\n\nAfter.\n')
+    assert tables.main(['--check', str(doc)]) == 1
+    assert tables.main(['--write', str(doc)]) == 0
+    text = doc.read_text()
+    assert text.startswith('Before.\n') and text.endswith('<!-- /table -->\n\nAfter.\n')
+    assert tables.render('table2-egg') in text and 'an old table' not in text
+    assert tables.main(['--check', str(doc)]) == 0
+
+
+def test_unknown_table_and_unclosed_marker_are_refused(tables: ModuleType) -> None:
+    with pytest.raises(SystemExit, match='no table'):
+        tables.render('table9')
+    with pytest.raises(SystemExit, match='has no'):
+        list(tables.marked_tables('<!-- table: glance -->\n| x |\n'))
