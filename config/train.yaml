@@ -16,6 +16,9 @@ defaults:
   validate_every: 5     # epochs; 50 trials ~ one epoch of collection, see TrainConfig
   validation_trials: 50
   checkpoint_every: 1   # epochs; a killed run loses at most one epoch
+  lifeboat_every: 10    # epochs between lifeboats (with --lifeboat): a lost machine loses <= 10
+  lifeboat_refill_epochs: 10  # on a lifeboat resume: epochs of exploring episodes refill replay
+  lifeboat_adam_warmup: 100   # ... and updates at lr 0 refill Adam's moments
   batch_size: 256       # per worker
   buffer_transitions: 1000000  # per worker
   hidden_sizes: [256, 256, 256]
@@ -47,6 +50,9 @@ presets:
   # Four baselines workers emulated in one process: 8 episodes per cycle, batch 1024.
   paper-4w:
     emulated_workers: 4
+    # One precision for every run of the budget campaign, whatever CPU a session lands on
+    # (auto is bf16 only with AMX): the first run at this budget finished in fp32.
+    precision: fp32
   # A budget of about 20-30 minutes on the development machine (2 shared cores): the paper's
   # epoch structure, 25 of its 400 epochs. Measured there: a cycle (2 hand episodes, 25 bf16
   # updates) takes about 1.5 s, a 50-trial validation about 20 s, so 25 x 25 cycles and 5

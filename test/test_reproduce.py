@@ -12,8 +12,14 @@ def test_campaign_order_names_and_folders(load_tool) -> None:
     names = [run.name for run in runs]
     assert names[:8] == [f'{task}-{config}' for task in ('block', 'egg') for config in (
         'magcla-sher', 'ddpg-her', 'magcla-her', 'maddpg-sher')]
-    assert names[8:] == ['block-magcla-sher-agent', 'block-magcla-sher-paper-4w']
-    four_workers = runs[-1]
+    assert names[8:] == ['block-magcla-sher-agent', 'block-magcla-sher-paper-4w',
+                         'block-ddpg-her-paper-4w', 'block-maddpg-sher-paper-4w',
+                         'egg-magcla-sher-paper-4w', 'egg-ddpg-her-paper-4w',
+                         'block-magcla-her-paper-4w']
+    assert all(run.preset == 'paper-4w' for run in runs[9:])
+    assert runs[10].lifeboat == (REPO / 'results' / 'lifeboats'
+                                 / 'block-ddpg-her-paper-4w-s0.safetensors')
+    four_workers = runs[9]
     assert (four_workers.preset, four_workers.random_scope) == ('paper-4w', None)
     assert four_workers.run_id == 'block-magcla-sher-paper-4w-s0'
     assert four_workers.model == REPO / 'models' / 'block-magcla-sher-paper-4w'

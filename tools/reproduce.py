@@ -21,9 +21,16 @@ the working tree: a session cut off before it could copy them by hand keeps them
 A training run stopped by SIGTERM or Ctrl-C (``pkill -TERM -f 'magcla train'``) keeps its last
 checkpoint; reproduce.py then says so, starts no further run and exits with 143.
 Killed at any point, it picks up where it stopped the next time (``--resume``); a run folder
-only lives on the machine that wrote it, because replay buffers are not committed. A partial
-folder left by an attempt whose run folder is gone (a new machine) is not overwritten: it is
-renamed ``results/T-A-R-sS-lost-eN/`` (N: its last epoch) before the new attempt mirrors.
+only lives on the machine that wrote it, because replay buffers are not committed. So every
+run also leaves a lifeboat, ``results/lifeboats/T-A-R-sS.safetensors`` (its compact resumable
+state, a few MB: ``magcla train --lifeboat``, every ``lifeboat_every`` epochs and when it
+stops), to be committed at the end of every session in which it advanced: on a machine
+without the run folder the run goes on from there, refilling its replay buffer, and its
+sessions.csv says so (``restored_from``). A finished run's lifeboat moves to
+``results/T-A-R-sS/lifeboat.safetensors``. A partial
+folder left by an attempt whose run folder is gone (a new machine) and that left no lifeboat
+is not overwritten: it is renamed ``results/T-A-R-sS-lost-eN/`` (N: its last epoch) before the
+new attempt mirrors.
 
 ``--parallel N`` keeps N runs going side by side, each on one torch thread and one env thread
 (``--threads 1 --env-threads 1``), starting the next run of the list when one ends. On the
@@ -57,11 +64,20 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 from magcla_ros.core.run_files import (  # noqa: E402 (after the path it is found on)
     FAULTS_FILE, PROGRESS_FILE, RUN_FILE, SESSIONS_FILE)
+from magcla_ros.core.training.lifeboat import (  # noqa: E402
+    lifeboat_first_progress_row)
 CONFIGS = (('magcla', 'sher'), ('ddpg', 'her'), ('magcla', 'her'), ('maddpg', 'sher'))
 TASKS = ('block', 'egg')
 # (task, algo, replay, random_scope, preset): runs beyond the paper's eight, after them.
+# The paper-4w campaign after the first four-worker run: the paper's other configurations at
+# its budget, in the order they answer its claims (docs/training.md).
 EXTRA_RUNS = (('block', 'magcla', 'sher', 'agent', None),
-              ('block', 'magcla', 'sher', None, 'paper-4w'))
+              ('block', 'magcla', 'sher', None, 'paper-4w'),
+              ('block', 'ddpg', 'her', None, 'paper-4w'),
+              ('block', 'maddpg', 'sher', None, 'paper-4w'),
+              ('egg', 'magcla', 'sher', None, 'paper-4w'),
+              ('egg', 'ddpg', 'her', None, 'paper-4w'),
+              ('block', 'magcla', 'her', None, 'paper-4w'))
 PRINT_LOCK = threading.Lock()
 MIRRORED = (PROGRESS_FILE, RUN_FILE, SESSIONS_FILE, FAULTS_FILE)
 """A run folder's text logs, mirrored into results/<run>-partial/ while it trains."""
@@ -101,6 +117,11 @@ class Run:
     def results(self) -> pathlib.Path:
         """Results folder: ``results/task-algo-replay-sS``."""
         return REPO / 'results' / self.run_id
+
+    @property
+    def lifeboat(self) -> pathlib.Path:
+        """The run's compact resumable state while it trains: ``results/lifeboats/<run>``."""
+        return REPO / 'results' / 'lifeboats' / f'{self.run_id}.safetensors'
 
     @property
     def partial(self) -> pathlib.Path:
@@ -147,15 +168,21 @@ def mirror_logs(run_dir: pathlib.Path, partial: pathlib.Path) -> list[str]:
     return copied
 
 
-def set_aside_lost_partial(run_dir: pathlib.Path, partial: pathlib.Path) -> pathlib.Path | None:
+def set_aside_lost_partial(run_dir: pathlib.Path, partial: pathlib.Path,
+                           lifeboat: pathlib.Path | None = None) -> pathlib.Path | None:
     """Rename a partial folder that belongs to another attempt of the run; return where to.
 
     The mirror of this attempt has the same first progress row (epoch 1, with its wall time
-    to the millisecond) as the run folder; an attempt whose run folder was lost (a new
-    machine) does not. Its folder becomes ``<run>-lost-e<last epoch>`` (``-2``, ... if taken).
+    to the millisecond) as the run folder, or, where the run folder is gone, as the
+    ``lifeboat`` the attempt goes on from; an attempt whose run folder was lost (a new
+    machine) and left no lifeboat does not. Its folder becomes ``<run>-lost-e<last epoch>``
+    (``-2``, ... if taken).
     """
     mine = _first_row(partial / PROGRESS_FILE)
-    if mine is None or mine == _first_row(run_dir / PROGRESS_FILE):
+    ours = _first_row(run_dir / PROGRESS_FILE)
+    if ours is None and lifeboat is not None:
+        ours = lifeboat_first_progress_row(lifeboat)
+    if mine is None or mine == ours:
         return None
     rows = _complete_rows((partial / PROGRESS_FILE).read_bytes()).split(b'\n')
     last_epoch = rows[-2].split(b',')[0].decode()
@@ -172,8 +199,9 @@ class LogMirror:
     """While the block runs, mirror ``run_dir``'s logs into ``partial`` every ``every_s``."""
 
     def __init__(self, run_dir: pathlib.Path, partial: pathlib.Path,
-                 every_s: float = MIRROR_EVERY_S) -> None:
+                 every_s: float = MIRROR_EVERY_S, lifeboat: pathlib.Path | None = None) -> None:
         self.run_dir, self.partial, self.every_s = run_dir, partial, every_s
+        self.lifeboat = lifeboat
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._loop, daemon=True)
 
@@ -188,7 +216,7 @@ class LogMirror:
             self._copy()
 
     def __enter__(self) -> LogMirror:
-        moved = set_aside_lost_partial(self.run_dir, self.partial)
+        moved = set_aside_lost_partial(self.run_dir, self.partial, self.lifeboat)
         if moved is not None:
             where = moved.relative_to(REPO) if moved.is_relative_to(REPO) else moved
             say(f'reproduce: {self.partial.name} held an earlier attempt whose run folder is '
@@ -251,22 +279,27 @@ def selected_runs(only: list[str] | None, seeds: list[int]) -> list[Run]:
 
 
 def do_run(run: Run, preset: str, epochs: int, epochs_override: bool, parallel: int,
-           log: IO[str] | None) -> None:
+           log: IO[str] | None, one_core: bool = False) -> None:
     """Train (or resume) ``run``, copy its log to results/, export and evaluate it."""
     extra = ['--epochs', str(epochs)] if epochs_override else []
     if run.random_scope:
         extra += ['--random-scope', run.random_scope]
-    if parallel > 1:
+    if parallel > 1 or one_core:
         # Side by side, each run gets one core: two OpenMP threads per run on two shared cores
         # stall at barriers (train_config.TrainConfig.threads).
         extra += ['--threads', '1', '--env-threads', '1']
     run_dir = REPO / 'runs' / run.run_id
-    with LogMirror(run_dir, run.partial):
+    run.lifeboat.parent.mkdir(parents=True, exist_ok=True)
+    with LogMirror(run_dir, run.partial, lifeboat=run.lifeboat):
         magcla(['train', '--task', run.task, '--algo', run.algo, '--replay', run.replay,
                 '--seed', str(run.seed), '--preset', preset, '--run-dir', f'runs/{run.run_id}',
-                '--resume', '--export', str(run.model.relative_to(REPO)), '--no-progress',
-                *extra], log)
+                '--resume', '--lifeboat', str(run.lifeboat.relative_to(REPO)),
+                '--export', str(run.model.relative_to(REPO)), '--no-progress', *extra], log)
     run.results.mkdir(parents=True, exist_ok=True)
+    if run.lifeboat.exists():
+        # The finished run's compact state (its networks, for analyses such as critic_bias)
+        # stays beside its results; the lifeboat's place is for runs in progress.
+        os.replace(run.lifeboat, run.results / 'lifeboat.safetensors')
     for item in MIRRORED:
         if (run_dir / item).exists():  # sessions.csv: since 2026-12-22; faults.csv: if any
             shutil.copy(run_dir / item, run.results / item)
@@ -288,6 +321,9 @@ def main() -> int:
                         help='runs to do, as task-algo-replay (block-magcla-sher ...)')
     parser.add_argument('--parallel', type=int, default=1,
                         help='runs side by side, one torch and one env thread each (default 1)')
+    parser.add_argument('--one-core', action='store_true',
+                        help='one torch and one env thread per run even when a run is alone '
+                             '(another job holds the other core)')
     args = parser.parse_args()
     if args.parallel < 1:
         parser.error('--parallel must be at least 1')
@@ -323,12 +359,12 @@ def main() -> int:
             try:
                 if parallel == 1:
                     do_run(run, preset_of(run), epochs_of(run), args.epochs is not None, 1,
-                           None)
+                           None, args.one_core)
                 else:
                     (REPO / 'runs').mkdir(exist_ok=True)
                     with open(REPO / 'runs' / f'{run.run_id}.log', 'a') as log:
                         do_run(run, preset_of(run), epochs_of(run), args.epochs is not None,
-                               parallel, log)
+                               parallel, log, args.one_core)
             except subprocess.CalledProcessError as error:
                 if stopped_by_signal(error.returncode):
                     # A stop is for the whole campaign: the other slots start nothing new.

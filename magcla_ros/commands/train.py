@@ -67,6 +67,11 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
                         help='warm start: a new run starting from the learner of this run '
                              'folder (or its checkpoint.safetensors); same task, algorithm '
                              'and network sizes')
+    parser.add_argument('--lifeboat', metavar='FILE',
+                        help='compact resumable state (a few MB, for committing): written here '
+                             'every lifeboat_every epochs, at the end and when stopped; with '
+                             '--resume and no checkpoint in --run-dir (a new machine) the run '
+                             'goes on from it, refilling its replay buffer')
     parser.add_argument('--export', metavar='DIR',
                         help='write the final policy here, for example models/block-magcla')
     group = parser.add_argument_group('overrides of the preset')
@@ -243,6 +248,7 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.core.config import ConfigError
     from magcla_ros.core.train_config import load_train_config
     from magcla_ros.core.trainer import CHECKPOINT_FILE, format_profile, train
+    from magcla_ros.core.training.lifeboat import lifeboat_epoch
 
     if args.env_threads is not None and args.env_threads < 1:
         print(f'magcla train: --env-threads must be at least 1, got {args.env_threads}',
@@ -252,7 +258,15 @@ def run(args: argparse.Namespace) -> int:
     if run_dir.exists() and not run_dir.is_dir():
         print(f'magcla train: --run-dir {run_dir} is a file, not a folder', file=sys.stderr)
         return 2
-    if args.resume and not (run_dir / CHECKPOINT_FILE).is_file():
+    boat_epoch = lifeboat_epoch(args.lifeboat) if args.lifeboat else None
+    if args.lifeboat and pathlib.Path(args.lifeboat).exists() and boat_epoch is None:
+        print(f'magcla train: --lifeboat {args.lifeboat} is not a lifeboat file', file=sys.stderr)
+        return 2
+    if args.resume and not (run_dir / CHECKPOINT_FILE).is_file() and boat_epoch is not None:
+        print(f'magcla train: no checkpoint in {run_dir}: resuming from the lifeboat '
+              f'{args.lifeboat} (epoch {boat_epoch}), refilling the replay buffer first',
+              file=sys.stderr)
+    elif args.resume and not (run_dir / CHECKPOINT_FILE).is_file():
         # Not an error: tools/reproduce.py starts every run with --resume. But a mistyped
         # folder should not start hours of training unnoticed.
         print(f'magcla train: nothing to resume in {run_dir} (no checkpoint): starting a new '
@@ -276,7 +290,7 @@ def run(args: argparse.Namespace) -> int:
             result = train(config, args.run_dir, resume=args.resume, export_dir=args.export,
                            preset=args.preset, progress_bar=not args.no_progress,
                            env_threads=args.env_threads, recorded=recorded, collect=collect,
-                           init_from=args.init_from)
+                           init_from=args.init_from, lifeboat=args.lifeboat)
     except (ConfigError, CheckpointError) as error:
         print(f'magcla train: {error}', file=sys.stderr)
         return 2

@@ -44,7 +44,7 @@ critic losses within 0.1 %, actor losses within 1e-3 (test_learner). Measured on
 from __future__ import annotations
 
 import copy
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 import torch
@@ -391,6 +391,30 @@ class MultiAgentDDPG:
         weight = 1.0 - self.config.polyak
         for main, target in ((self.actor, self.target_actor), (self.critic, self.target_critic)):
             torch._foreach_lerp_(list(target.parameters()), list(main.parameters()), weight)
+
+    def refill_optimizer_moments(self, sample: Callable[[], TransitionBatch], updates: int
+                                 ) -> None:
+        """Re-estimate both Adams' moments from ``updates`` minibatches, moving no weight.
+
+        For a learner restored without its optimizer state (a lifeboat): a fresh Adam's first
+        steps are bias-corrected to about ``lr`` per weight whatever the gradient's noise, many
+        times the steps of a trained run. Updates at learning rate 0 fill the moments (and step
+        counts, so bias correction goes on from them) first; ``n_updates`` is left as it was.
+        """
+        optimizers = (self.actor_optim, self.critic_optim)
+        rates = [[group['lr'] for group in optim.param_groups] for optim in optimizers]
+        n_updates = self.n_updates
+        try:
+            for optim in optimizers:
+                for group in optim.param_groups:
+                    group['lr'] = 0.0
+            for _ in range(updates):
+                self.update(sample())
+        finally:
+            for optim, lrs in zip(optimizers, rates):
+                for group, lr in zip(optim.param_groups, lrs):
+                    group['lr'] = lr
+            self.n_updates = n_updates
 
     # ----------------------------------------------------------------------------------------
     # Checkpoints and export

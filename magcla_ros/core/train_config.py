@@ -59,6 +59,16 @@ class TrainConfig:
     """Deterministic (noise-free) episodes per validation."""
     checkpoint_every: int = 1
     """Epochs between checkpoints (the trainer also writes one at the end)."""
+    lifeboat_every: int = 10
+    """With a lifeboat path (``magcla train --lifeboat``): epochs between lifeboats, the compact
+    resumable state a run leaves in the repository (:mod:`~.training.lifeboat`); also written
+    at the end and when the run is stopped."""
+    lifeboat_refill_epochs: int = 10
+    """Resuming from a lifeboat: epochs' worth of exploring episodes the restored policy
+    collects into the empty replay buffer before updates go on (not counted as training)."""
+    lifeboat_adam_warmup: int = 100
+    """Resuming from a lifeboat without Adam states: updates at learning rate 0 that
+    re-estimate Adam's moments before training goes on."""
 
     batch_size: int = 256
     """Minibatch size per worker and per update."""
@@ -161,13 +171,15 @@ class TrainConfig:
             if getattr(self, key) not in allowed:
                 raise ConfigError(f'{key}: {getattr(self, key)!r} is not one of {list(allowed)}')
         positive = ('epochs', 'cycles_per_epoch', 'batches_per_cycle', 'episodes_per_cycle',
-                    'emulated_workers', 'validate_every', 'checkpoint_every', 'batch_size',
+                    'emulated_workers', 'validate_every', 'checkpoint_every', 'lifeboat_every',
+                    'batch_size',
                     'buffer_transitions', 'actor_lr', 'critic_lr', 'clip_obs', 'norm_clip',
                     'norm_eps')
         for key in positive:
             if getattr(self, key) <= 0:
                 raise ConfigError(f'{key}: must be positive, got {getattr(self, key)!r}')
-        non_negative = ('replay_k', 'validation_trials', 'action_l2', 'noise_eps')
+        non_negative = ('replay_k', 'validation_trials', 'action_l2', 'noise_eps',
+                        'lifeboat_refill_epochs', 'lifeboat_adam_warmup')
         for key in non_negative:
             if getattr(self, key) < 0:
                 raise ConfigError(f'{key}: must not be negative, got {getattr(self, key)!r}')

@@ -16,6 +16,7 @@ import math
 import os
 import pathlib
 import socket
+import sys
 import time
 from typing import Any, Iterator
 
@@ -24,7 +25,7 @@ import torch
 
 import magcla_ros
 from magcla_ros.core import evaluate
-from magcla_ros.core.checkpoint import CheckpointError
+from magcla_ros.core.checkpoint import CheckpointError, load_metadata
 from magcla_ros.core.config import ConfigError
 from magcla_ros.core.layout import ObservationLayout
 from magcla_ros.core.learner import MultiAgentDDPG
@@ -34,6 +35,8 @@ from magcla_ros.core.torch_settings import cpu_model, denormals_flushed, precisi
 from magcla_ros.core.train_config import TrainConfig
 from magcla_ros.core.training.collection import TrainingEpisodes, Validation
 from magcla_ros.core.training.epoch_log import EpochLog, SectionTimer
+from magcla_ros.core.training.lifeboat import (Lifeboat, lifeboat_epoch, read_lifeboat,
+                                               write_lifeboat)
 from magcla_ros.core.training.recorded import normalize_recorded, RecordedEpisodes
 from magcla_ros.core.training.run_folder import export_manifest, Progress, run_manifest, RunFolder
 from magcla_ros.core.training.warm_start import (init_checkpoint_path, read_init_source,
@@ -48,8 +51,8 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
           export_dir: str | os.PathLike[str] | None = None, preset: str | None = None,
           progress_bar: bool = True, stop_after_epoch: int | None = None,
           env_threads: int | None = None, recorded: RecordedEpisodes | None = None,
-          collect: bool = True, init_from: str | os.PathLike[str] | None = None
-          ) -> TrainResult:
+          collect: bool = True, init_from: str | os.PathLike[str] | None = None,
+          lifeboat: str | os.PathLike[str] | None = None) -> TrainResult:
     """Train ``config`` into ``run_dir`` (:mod:`~.run_folder`: the files, resume).
 
     ``stop_after_epoch`` ends the run after that epoch's checkpoint as if the process were
@@ -59,7 +62,10 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
     ``recorded`` fills the replay buffer before the first cycle; ``collect=False`` trains on
     them alone (no env episodes, only updates and validation). ``init_from`` (a run folder or
     its checkpoint file) warm-starts a new run from that learner (:mod:`~.warm_start`); on
-    resume it may be left out.
+    resume it may be left out. ``lifeboat`` (a file path): the run's compact resumable state
+    (:mod:`~.lifeboat`) is written there every ``lifeboat_every`` epochs, at the end and when
+    training stops; on resume without a checkpoint in ``run_dir`` (a new machine) the run goes
+    on from it, with a refilled replay buffer.
     """
     if export_dir is not None:
         from magcla_ros.core.policy import export_target_problem
@@ -69,7 +75,7 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
             raise ConfigError(f'cannot export there: {problem}')
     last_epoch = config.epochs if stop_after_epoch is None else min(config.epochs,
                                                                     stop_after_epoch)
-    run = TrainingRun(config, run_dir, preset, env_threads, recorded, collect)
+    run = TrainingRun(config, run_dir, preset, env_threads, recorded, collect, lifeboat)
     try:
         run.open(resume, init_from, progress_bar)  # fresh, warm-started or resumed
         for epoch in range(run.progress.epoch, last_epoch):
@@ -90,6 +96,7 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
                 run.checkpoint(wall_time)
     finally:
         run.close()
+        run.leave_lifeboat()  # also when stopped: the last checkpoint's, if newer
     return run.finish(export_dir)
 
 
@@ -147,8 +154,12 @@ class TrainingRun:
 
     def __init__(self, config: TrainConfig, run_dir: str | os.PathLike[str],
                  preset: str | None, env_threads: int | None,
-                 recorded: RecordedEpisodes | None, collect: bool) -> None:
+                 recorded: RecordedEpisodes | None, collect: bool,
+                 lifeboat: str | os.PathLike[str] | None = None) -> None:
         self.config, self.preset, self.collect_online = config, preset, collect
+        self.lifeboat = None if lifeboat is None else pathlib.Path(lifeboat)
+        self.restored_from = 'new'
+        """How this process started the run: sessions.csv's ``restored_from``."""
         self.workers = workers = start_workers(config)
         if recorded is not None and recorded.episodes.n_episodes < workers.world_size:
             raise ConfigError(f'{recorded.episodes.n_episodes} recorded episodes for '
@@ -204,6 +215,10 @@ class TrainingRun:
                                                       self.my_recorded)
             if self.workers.is_main:
                 folder.truncate_faults(self.progress.epoch)  # rows after the checkpoint go
+            self.restored_from = 'checkpoint'
+        elif resume and self.lifeboat is not None and self.lifeboat.exists():
+            # A new machine: the run folder went with the old one, its lifeboat did not.
+            self._board(read_lifeboat(self.lifeboat), init_path)
         else:
             if folder.has_checkpoint() and not resume:
                 raise CheckpointError(f'{folder.path} already holds a run; pass --resume to '
@@ -239,6 +254,7 @@ class TrainingRun:
             'cpu_capability': torch.backends.cpu.get_cpu_capability(),
             'torch': torch.__version__, 'mujoco': mujoco.__version__,
             'package_version': magcla_ros.__version__, 'host': socket.gethostname(),
+            'restored_from': self.restored_from,
         }
 
     def _start(self, init_path: pathlib.Path | None) -> None:
@@ -265,6 +281,46 @@ class TrainingRun:
             # training does); episodes they already saw through the source are not added twice.
             normalize_recorded(learner, recorded, seen_by_normalizers, workers)
             self.progress.chunk_start = self.buffer.episodes_stored
+
+    def _board(self, boat: Lifeboat, init_path: pathlib.Path | None) -> None:
+        """Go on from a lifeboat: text files, learner and RNGs, then refill replay and Adam."""
+        config, folder, workers = self.config, self.folder, self.workers
+        if workers.world_size != 1:
+            raise CheckpointError(f'{boat.path}: lifeboats resume single-process runs only')
+        saved = boat.run_manifest
+        folder.check_resumable(saved, config, self.manifest, init_path)
+        self.manifest = saved
+        folder.start(saved)
+        boat.write_text_files(folder.path)
+        for epoch in range(boat.epoch):  # faults.csv is a function of (seed, epoch, cycle)
+            if self.episodes.fault_agents is not None:
+                folder.append_faults(self.episodes.fault_rows(epoch, workers.world_size))
+        boat.restore_learner(self.learner)
+        boat.restore_rngs(self.explore_rng, self.sample_rng, self.learner.normalizer_rng)
+        meta = boat.metadata
+        self.progress = Progress(epoch=boat.epoch, episodes=int(meta['episodes']),
+                                 env_steps=int(meta['env_steps']),
+                                 wall_time_s=float(meta['wall_time_s']),
+                                 validation_success=meta.get('validation_success'))
+        if self.my_recorded is not None:
+            self.buffer.store(self.my_recorded)  # the normalizers saw them before
+        refill_cycles = config.lifeboat_refill_epochs * config.cycles_per_epoch \
+            if self.collect_online else 0
+        with self.timer('lifeboat refill'):
+            for k in range(refill_cycles):
+                # Seeds of cycles past the epoch's last: episodes no training cycle collects.
+                episodes, _ = self.episodes.collect(self.learner, boat.epoch,
+                                                    config.cycles_per_epoch + k)
+                self.buffer.store(episodes)  # the normalizers keep the sums they had
+        refilled = self.buffer.episodes_stored
+        warmup = 0
+        if boat.contents != 'full' and self.buffer.n_episodes:
+            warmup = config.lifeboat_adam_warmup
+            with self.timer('lifeboat Adam warm-up'), denormals_flushed(config.flush_denormals):
+                self.learner.refill_optimizer_moments(self.sample, warmup)
+        self.restored_from = (f'lifeboat {boat.path.name} (epoch {boat.epoch}, '
+                              f'{boat.contents}; {refilled} episodes refilled, Adam warmed '
+                              f'by {warmup} updates)')
 
     # ---------------------------------------------------------------------------- a cycle
 
@@ -351,6 +407,28 @@ class TrainingRun:
         with self.timer('checkpoint'):
             self.folder.save_checkpoint(self.learner, self.buffer, self.progress,
                                         self.explore_rng, self.sample_rng, wall_time)
+        epoch = self.progress.epoch
+        if self.lifeboat is not None and self.workers.is_main and (
+                epoch % self.config.lifeboat_every == 0 or epoch == self.config.epochs):
+            with self.timer('lifeboat'):
+                write_lifeboat(self.folder.path, self.lifeboat)
+
+    def leave_lifeboat(self) -> None:
+        """Write the lifeboat of the last checkpoint if the one at the path is older.
+
+        Runs on the way out of :func:`train`, also when it is stopped or fails: a failure to
+        write is reported, never raised over what stopped the run.
+        """
+        if self.lifeboat is None or not self.workers.is_main or \
+                not self.folder.has_checkpoint():
+            return
+        try:
+            epoch = int(load_metadata(self.folder.checkpoint_file)['epoch'])
+            if epoch > (lifeboat_epoch(self.lifeboat) or -1):
+                write_lifeboat(self.folder.path, self.lifeboat)
+        except (OSError, CheckpointError) as error:
+            print(f'magcla train: could not write the lifeboat {self.lifeboat}: {error}',
+                  file=sys.stderr)
 
     # ----------------------------------------------------------------------------- the end
 

@@ -67,12 +67,15 @@ CSV_FIELDS = ('epoch', 'episodes', 'env_steps', 'updates', 'wall_time_s', 'train
 """progress.csv columns; everything but wall_time_s is identical for a resumed run."""
 # Config fields a resumed run may change: how far to train, how often to log, where to run.
 RESUMABLE_CHANGES = ('epochs', 'validate_every', 'checkpoint_every', 'device', 'threads',
-                     'flush_denormals')
+                     'flush_denormals', 'lifeboat_every', 'lifeboat_refill_epochs',
+                     'lifeboat_adam_warmup')
 SESSION_FIELDS = ('started_utc', 'from_epoch', 'precision', 'device', 'torch_threads',
                   'env_threads', 'cpu', 'cpu_capability', 'torch', 'mujoco', 'package_version',
-                  'host')
+                  'host', 'restored_from')
 """sessions.csv columns: one row per process that trained the run, for its provenance only
-(nothing reads them back; a run resumed elsewhere continues whatever they say)."""
+(nothing reads them back; a run resumed elsewhere continues whatever they say).
+``restored_from``: 'new', 'checkpoint', or 'lifeboat' with what the resume refilled (a file
+written before the column existed gets it, empty in its old rows, at the next append)."""
 # What a replay chunk keeps of each episode (EpisodeReplayBuffer arrays of the same names).
 EPISODE_FIELDS = ('obs', 'achieved_goal', 'desired_goal', 'actions')
 
@@ -271,8 +274,17 @@ class RunFolder:
 
     def append_session(self, row: Mapping[str, Any]) -> None:
         """Append the row of the process that starts training now (rank 0), synced to disk."""
-        if self.workers.is_main:
-            _append_rows(self.sessions_file, [row], SESSION_FIELDS)
+        if not self.workers.is_main:
+            return
+        if self.sessions_file.exists():
+            with open(self.sessions_file, newline='') as stream:
+                reader = csv.DictReader(stream)
+                rows = list(reader)
+            if tuple(reader.fieldnames or ()) != SESSION_FIELDS:
+                # Columns added since the file was started: rewritten once, old rows kept.
+                atomic_write_text(self.sessions_file,
+                                  _csv_text(rows, header=True, fields=SESSION_FIELDS))
+        _append_rows(self.sessions_file, [row], SESSION_FIELDS)
 
     # ------------------------------------------------------------------------- checkpoints
 
