@@ -12,8 +12,10 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 DOCS = [REPO / 'README.md', REPO / 'CONTRIBUTING.md', REPO / 'bench' / 'README.md',
         *sorted((REPO / 'docs').glob('*.md'))]
 FENCE = re.compile(r'^```.*?^```', re.S | re.M)
-ALL_GENERATED = [REPO / 'README.md', REPO / 'docs' / 'results.md']
-"""Pages whose every table is generated (the others may hold measured or hand-made ones)."""
+WITH_RESULTS = [REPO / 'README.md', REPO / 'docs' / 'results.md']
+"""Pages that show results: each has generated tables, each named by its command."""
+ALL_GENERATED = REPO / 'docs' / 'results.md'
+"""The page whose every table is generated (the README keeps a hand-made map of the code)."""
 
 
 @pytest.fixture
@@ -34,9 +36,9 @@ def test_marked_tables_are_what_the_tool_prints(tables: ModuleType, doc: pathlib
                        f'{doc.relative_to(REPO)}')
 
 
-@pytest.mark.parametrize('doc', ALL_GENERATED, ids=[d.name for d in ALL_GENERATED])
-def test_each_table_is_generated_and_its_command_named_above_it(tables: ModuleType,
-                                                                doc: pathlib.Path) -> None:
+@pytest.mark.parametrize('doc', WITH_RESULTS, ids=[d.name for d in WITH_RESULTS])
+def test_each_generated_table_has_its_command_named_above_it(tables: ModuleType,
+                                                             doc: pathlib.Path) -> None:
     text = doc.read_text()
     spans = list(tables.marked_tables(text))
     assert spans, f'{doc.name} has no generated table'
@@ -45,11 +47,14 @@ def test_each_table_is_generated_and_its_command_named_above_it(tables: ModuleTy
         assert f'{tables.COMMAND} {name}' in text[previous_end:start], (
             f'{doc.name}: no `{tables.COMMAND} {name}` above table {name}')
         previous_end = end
-    outside = text
-    for _, start, end in reversed(spans):
-        outside = outside[:start] + outside[end:]
-    loose = [line for line in FENCE.sub('', outside).splitlines() if line.startswith('|')]
-    assert not loose, f'{doc.name}: a table outside the generated ones: {loose[0]}'
+
+
+def test_every_table_of_the_results_page_is_generated(tables: ModuleType) -> None:
+    text = ALL_GENERATED.read_text()
+    for _, start, end in reversed(list(tables.marked_tables(text))):
+        text = text[:start] + text[end:]
+    loose = [line for line in FENCE.sub('', text).splitlines() if line.startswith('|')]
+    assert not loose, f'results.md: a table outside the generated ones: {loose[0]}'
 
 
 def test_a_paper_budget_run_joins_the_tables_when_its_evaluation_appears(

@@ -194,22 +194,34 @@ def table2_paper_budget(results: Results) -> str:
     return table_ii_markdown(rows)
 
 
+def finger_successes(result: Mapping[str, Any]) -> tuple[int, int]:
+    """Return the successes and trials of the five finger malfunction tests, pooled."""
+    tests = [result['malfunctions'][m] for m in result['malfunctions']
+             if m not in ('none', 'wrist')]
+    return (sum(t.get('successes', round(t['sr'] * result['trials'])) for t in tests),
+            sum(t.get('trials', result['trials']) for t in tests))
+
+
 def comparison(pairs: Sequence[tuple[str, Mapping[str, Any], str, Mapping[str, Any]]]) -> str:
-    """Pairs of results: sr and Ave rd of each, with the N-1 chi-squared p of the difference."""
-    lines = ['| a against b | sr a / b | p | Ave rd a / b | p |', '|---|---|---|---|---|']
+    """Pairs of results: sr, Ave rd and the pooled finger-fault successes, each with its p."""
+    lines = ['| a against b | sr a / b | p | Ave rd a / b | p | finger faults: successes a / b '
+             '| p |', '|---|---|---|---|---|---|---|']
     for label_a, a, label_b, b in pairs:
         base_a, base_b = a['malfunctions']['none'], b['malfunctions']['none']
         gen = generalizability_p(base_a['successes'], base_a['trials'], base_b['successes'],
                                  base_b['trials'])
         ada = adaptability_p(a['average_rd'], b['average_rd'], base_a['trials'],
                              base_b['trials'])
+        (won_a, of_a), (won_b, of_b) = finger_successes(a), finger_successes(b)
+        pooled = generalizability_p(won_a, of_a, won_b, of_b)
         lines.append(f'| {label_a} against {label_b} | {two_digits(base_a["sr"])} / '
                      f'{two_digits(base_b["sr"])} | {format_p(gen)} | '
                      f'{two_digits(a["average_rd"])} / {two_digits(b["average_rd"])} | '
-                     f'{format_p(ada)} |')
+                     f'{format_p(ada)} | {won_a} / {won_b} of {of_a} | {format_p(pooled)} |')
     lines.append('')
-    lines.append('p: N-1 chi-squared, two-tailed, as Table II (sr: test successes; Ave rd: as a '
-                 'proportion of the 100 trials); the paper\'s row taken as 100 trials too.')
+    lines.append('p: N-1 chi-squared, two-tailed, as in Table II (sr: the test successes; Ave rd: '
+                 'as a proportion of the 100 trials; the five finger malfunction tests pooled); '
+                 'the paper\'s row taken as 100 trials per test.')
     return '\n'.join(lines) + '\n'
 
 
@@ -336,6 +348,12 @@ TABLES: dict[str, Callable[[Results], str]] = {
         ('control', f'{FAULT_AWARE}/eval-control-at30.json'),
         ('source', f'{FAULT_AWARE}/eval-source-at30.json')]),
     'fault-aware-p': fault_aware_p,
+    'fault-aware-pooled': lambda r: comparison([
+        (f'fault-aware, from step {at}', r.json(f'{FAULT_AWARE}/eval-faultaware-at{at}.json'),
+         'control', r.json(f'{FAULT_AWARE}/eval-control-at{at}.json')) for at in (0, 30)] + [
+        (f'{label}, from step 0', r.json(f'{FAULT_AWARE}/eval-{name}-at0.json'), 'the source',
+         r.json('block-magcla-sher-s0/eval.json'))
+        for label, name in (('fault-aware', 'faultaware'), ('control', 'control'))]),
     'critic-bias': critic_bias,
     'motion-egg': lambda r: motion(r, 'motion-egg'),
     'motion-egg-thumb': lambda r: motion(r, 'motion-egg-thumb'),
