@@ -175,7 +175,7 @@ def table2(results: Results, task: str) -> str:
     lines.append('')
     lines.append(', '.join(f'({x}) {label}' for x, label in zip(letters, labels)) + '. '
                  f'Ours: `results/table2-{task}.json` (one worker); the paper\'s: '
-                 '`results/paper.json`. Bold: p < 0.05 (ours), as the paper bolds (its).')
+                 '`results/paper.json`. Bold: our p < 0.05, and the paper\'s as it bolds them.')
     return '\n'.join(lines) + '\n'
 
 
@@ -248,6 +248,31 @@ def window_means(results: Results, folders: Sequence[str], window: int,
     from validation_means import means_markdown
 
     return means_markdown([results.progress_dir(f) for f in folders], window, x_axis)
+
+
+def q_means(results: Results, folders: Sequence[str], window: int = 100) -> str:
+    """Each run's mean critic Q on its replay batches (``q_mean``) per window of epochs."""
+    import csv
+
+    rows = []
+    for folder in folders:
+        with open(results.folder / folder / 'progress.csv', newline='') as stream:
+            values = [(int(r['epoch']), float(r['q_mean'])) for r in csv.DictReader(stream)]
+        windows: dict[int, list[float]] = {}
+        for epoch, q in values:
+            windows.setdefault((epoch - 1) // window, []).append(q)
+        rows.append((folder, windows))
+    spans = sorted({k for _, windows in rows for k in windows})
+    header = ['run', *(f'epochs {k * window + 1}-{(k + 1) * window}' for k in spans)]
+    lines = ['| ' + ' | '.join(header) + ' |', '|' + '---|' * len(header)]
+    for folder, windows in rows:
+        cells = [f'{sum(windows[k]) / len(windows[k]):.1f}' if k in windows else '-'
+                 for k in spans]
+        lines.append('| ' + ' | '.join([f'`{results.progress_dir(folder)}`', *cells]) + ' |')
+    lines.append('')
+    lines.append('Mean of `q_mean` (the critics\' mean Q on each epoch\'s replay batches, from '
+                 'progress.csv) over the epochs of each window.')
+    return '\n'.join(lines) + '\n'
 
 
 def fig5(results: Results, task: str) -> str:
@@ -355,6 +380,7 @@ TABLES: dict[str, Callable[[Results], str]] = {
          r.json('block-magcla-sher-s0/eval.json'))
         for label, name in (('fault-aware', 'faultaware'), ('control', 'control'))]),
     'critic-bias': critic_bias,
+    'q-mean-block': lambda r: q_means(r, [f'block-{a}-{p}-s0' for a, p in CONFIGURATIONS]),
     'motion-egg': lambda r: motion(r, 'motion-egg'),
     'motion-egg-thumb': lambda r: motion(r, 'motion-egg-thumb'),
     'motion-egg-little': lambda r: motion(r, 'motion-egg-little'),
