@@ -110,3 +110,23 @@ def test_unknown_table_and_unclosed_marker_are_refused(tables: ModuleType) -> No
         tables.render('table9')
     with pytest.raises(SystemExit, match='has no'):
         list(tables.marked_tables('<!-- table: glance -->\n| x |\n'))
+
+
+def test_the_papers_transcribed_numbers_agree_with_each_other() -> None:
+    # A transcription typo in results/paper.json shows as an rd that its two srs do not give.
+    paper = json.loads((REPO / 'results' / 'paper.json').read_text())
+    fingers = ('thumb', 'index', 'middle', 'ring', 'little')
+    for task, rows in paper['table1'].items():
+        for row in rows:
+            where = f'{task} {row["configuration"]}'
+            for name, test in row['malfunctions'].items():
+                if test['rd'] is not None:  # None: the paper lists no entry (no reduction)
+                    assert abs(1 - test['sr'] / row['sr'] - test['rd']) <= 0.011, (where, name)
+            finger_rds = [row['malfunctions'][f]['rd'] or 0.0 for f in fingers]
+            # The paper averages unrounded rds: its block MAGCLA+HER .32 is .012 off its row.
+            assert abs(sum(finger_rds) / len(fingers) - row['average_rd']) <= 0.015, where
+    for task, table in paper['table2'].items():
+        for measure in ('generalizability', 'adaptability'):
+            cells = table[measure]
+            assert all(cells[i][j] == cells[j][i] for i in range(4) for j in range(4)), (
+                task, measure)  # Table II is symmetric
