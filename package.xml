@@ -28,6 +28,7 @@
   <exec_depend>python3-mujoco-pip</exec_depend>
   <exec_depend>python3-torch-pip</exec_depend>
   <exec_depend>python3-mcap-pip</exec_depend>
+  <!-- foxglove_node's foxglove-sdk has no rosdep key: requirements.txt installs it. -->
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>

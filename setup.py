@@ -13,8 +13,11 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        # graph.yaml and the rest; foxglove_layout.json, the Foxglove app's layout.
+        ('share/' + package_name + '/config', glob('config/*.yaml') + glob('config/*.json')),
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
+        # The hand's meshes (/hand/markers names them package://magcla_ros/meshes/hand/...).
+        ('share/' + package_name + '/meshes/hand', glob('meshes/hand/*')),
         # The shipped policies (models/<name>/*): installed, agent_node and the launchers find
         # them in share/magcla_ros/models (magcla_ros/core/shipped.py).
         *[('share/' + package_name + '/' + folder, glob(folder + '/*'))
@@ -33,6 +36,7 @@ setup(
             'fault_node = magcla_ros.nodes.fault_node:main',
             'recorder_node = magcla_ros.nodes.recorder_node:main',
             'camera_node = magcla_ros.nodes.camera_node:main',
+            'foxglove_node = magcla_ros.nodes.foxglove_node:main',
             'magcla = magcla_ros.cli:main',
         ],
     },

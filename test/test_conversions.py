@@ -251,15 +251,46 @@ def test_episode_status_and_diagnostics() -> None:
     assert diagnostics.status[1].name == 'magcla/agent/index'
 
 
-def test_markers_follow_bodies_object_and_goal() -> None:
+def test_markers_draw_the_hand_meshes_at_mujocos_geom_poses() -> None:
+    import mujoco
+
+    from magcla_ros.core.config import load_yaml
+    from magcla_ros.core.hand_meshes import mesh_directory, package_file, quat_rotate
+
+    from rclpy.serialization import deserialize_message
+    from visualization_msgs.msg import MarkerArray
+
     env = HandEnv('block')
     obs = env.reset(5)
-    builder = markers.MarkerBuilder(NAMES)
-    array = builder.update(env.data.xpos, obs['achieved_goal'], obs['desired_goal'], 7)
-    bodies, links, obj, goal = array.markers
-    assert len(bodies.points) == len(NAMES.body_ids)
-    assert bodies.points[0].x == env.data.xpos[NAMES.body_ids[0]][0]
-    assert len(links.points) % 2 == 0 and links.points
+    builder = markers.MarkerBuilder(MODEL)
+    first = builder.update(env.data, obs['achieved_goal'], obs['desired_goal'], 3)
+    obs = env.step(np.linspace(1, -1, 20))[0]
+    data = builder.update(env.data, obs['achieved_goal'], obs['desired_goal'], 7)
+    assert len(data) == len(first) and data != first  # the same message, other poses
+    array = deserialize_message(data, MarkerArray)
+    *hand, obj, goal = array.markers
+    assert len(hand) == 23 and all(m.type == m.MESH_RESOURCE for m in hand)
+    assert all(package_file(m.mesh_resource) is not None for m in hand)
+    assert obj.type == obj.CUBE and obj.scale.x == pytest.approx(0.05)
     assert obj.pose.position.z == obs['achieved_goal'][2]
     assert goal.pose.orientation.w == obs['desired_goal'][3]
+    beside = load_yaml('render.yaml')['goal_offset'][0]  # drawn beside the object
+    assert beside > 0 and goal.pose.position.x == pytest.approx(obs['desired_goal'][0] + beside)
     assert all(conv.stamp_to_tick(m.header.stamp) == 7 for m in array.markers)
+    # The palm's STL file drawn at its marker's pose covers MuJoCo's own vertices of the geom.
+    palm = next(m for m in hand if m.mesh_resource.endswith('/palm.stl'))
+    stl = (mesh_directory() / 'palm.stl').read_bytes()
+    count = int.from_bytes(stl[80:84], 'little')
+    facet = np.dtype([('n', '<f4', 3), ('v', '<f4', (3, 3)), ('a', '<u2')])
+    facets = np.frombuffer(stl, dtype=facet, count=count, offset=84)
+    vertices = facets['v'].reshape(-1, 3).astype(np.float64) * palm.scale.x
+    p, q = palm.pose.position, palm.pose.orientation
+    world = np.array([p.x, p.y, p.z]) + quat_rotate(
+        np.tile([q.w, q.x, q.y, q.z], (len(vertices), 1)), vertices)
+    geom = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_GEOM, 'robot0:V_palm')
+    mesh = env.model.geom_dataid[geom]
+    start, n = env.model.mesh_vertadr[mesh], env.model.mesh_vertnum[mesh]
+    rotation = env.data.geom_xmat[geom].reshape(3, 3)
+    mujoco_world = env.data.geom_xpos[geom] + env.model.mesh_vert[start:start + n] @ rotation.T
+    np.testing.assert_allclose(world.min(0), mujoco_world.min(0), atol=1e-6)
+    np.testing.assert_allclose(world.max(0), mujoco_world.max(0), atol=1e-6)

@@ -10,7 +10,7 @@ import pytest
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 NODE_EXECUTABLES = ('sim_node', 'agent_node', 'fault_node', 'recorder_node', 'camera_node',
-                    'magcla')
+                    'foxglove_node', 'magcla')
 
 
 @pytest.mark.slow
@@ -38,6 +38,8 @@ def test_colcon_build_installs_node_executables_and_ament_index(tmp_path: pathli
             / 'magcla_ros').is_file()
     assert (prefix / 'share' / 'magcla_ros' / 'package.xml').is_file()
     assert (prefix / 'share' / 'magcla_ros' / 'config' / 'hand.yaml').is_file()
+    # /hand/markers' meshes, where package://magcla_ros/meshes/hand/... resolves (RViz).
+    assert (prefix / 'share' / 'magcla_ros' / 'meshes' / 'hand' / 'palm.stl').is_file()
 
     # What `ros2 run magcla_ros magcla --help` does after sourcing the workspace: find the
     # package prefix through the ament index, then run lib/<package>/<executable>.
@@ -56,7 +58,7 @@ def test_colcon_build_installs_node_executables_and_ament_index(tmp_path: pathli
 
     # The shipped policy is installed, and an agent started from the install space with only
     # its finger (the design's command) loads it from there.
-    shipped = prefix / 'share' / 'magcla_ros' / 'models' / 'block-magcla-sher'
+    shipped = prefix / 'share' / 'magcla_ros' / 'models' / 'block-magcla-sher-paper-4w'
     assert (shipped / 'manifest.json').is_file() and (shipped / 'thumb.safetensors').is_file()
     from magcla_ros.launcher import free_domain_id
 
@@ -102,8 +104,8 @@ def test_models_are_found_from_any_folder_and_a_missing_one_names_where_it_looke
     from magcla_ros.core.shipped import default_model, find_model
 
     monkeypatch.chdir(tmp_path)  # no models/ here: found in the checkout
-    shipped = REPO / 'models' / 'block-magcla-sher'
-    assert find_model('models/block-magcla-sher') == shipped
+    assert find_model('models/block-magcla-sher') == REPO / 'models' / 'block-magcla-sher'
+    shipped = REPO / 'models' / 'block-magcla-sher-paper-4w'
     assert default_model() == default_model('block') == shipped
     with pytest.raises(PolicyError) as missing:
         find_model('models/nope')

@@ -1,7 +1,8 @@
 """``magcla launch``: run the whole ROS 2 graph as separate processes, on one domain.
 
 Processes: ``recorder`` (unless ``--no-record``), ``fault``, one agent per agent of the model
-(``wrist``, ``thumb``, ... or ``all``), ``camera`` (with ``--camera``) and ``sim``.
+(``wrist``, ``thumb``, ... or ``all``), ``camera`` (with ``--camera``), ``foxglove`` (with
+``--foxglove``: the topics served to the Foxglove app on ``ws://127.0.0.1:8765``) and ``sim``.
 Parameters come from ``config/graph.yaml``; the options here override them. The simulator
 runs ``--episodes`` episodes and exits; then the launcher stops the rest (SIGTERM, then
 SIGKILL) and prints the exit codes and a summary. Ctrl-C, SIGINT, SIGTERM and SIGHUP stop
@@ -30,6 +31,7 @@ from magcla_ros.launcher import (
     describe_exit, domain_id_argument, domain_is_free, environment_domain_id, fifo_core_warning,
     free_domain_id, graph_environment, keep_discovery_local, Launcher, node_command, ProcessSpec,
     SchedulingError, stop_signals, StopRequested)
+from magcla_ros.core.foxglove_relay import DEFAULT_PORT
 from magcla_ros.nodes.parameter_checks import check_agent_parameters, check_sim_parameters, MODES
 
 
@@ -69,6 +71,11 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     parser.add_argument('--camera', action='store_true',
                         help='also run camera_node: pictures of the hand on /hand/image '
                              '(CompressedImage, graph.yaml camera_node.rate; into the bag)')
+    parser.add_argument('--foxglove', action='store_true',
+                        help='also run foxglove_node: the topics served live to the Foxglove '
+                             'app (WebSocket on localhost, docs/graph.md)')
+    parser.add_argument('--foxglove-port', type=port_argument, metavar='PORT',
+                        help=f'its port (default {DEFAULT_PORT}; 0: a free one)')
     parser.set_defaults(run=run)
     return parser
 
@@ -99,6 +106,21 @@ class GraphOptions:
     """Run camera_node (pictures on /hand/image)."""
     camera_overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
     """Any other camera_node parameter (tests and the benchmark use this)."""
+    foxglove: bool = False
+    """Run foxglove_node (the topics on a Foxglove WebSocket server)."""
+    foxglove_overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """foxglove_node parameters (``port``, ``host``, ...)."""
+
+
+def port_argument(text: str) -> int:
+    """Parse ``--foxglove-port`` (an argparse ``type``): 0 to 65535."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a port number') from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f'{port} is not a port (0-65535)')
+    return port
 
 
 def node_parameters(config: Mapping[str, Any], node: str) -> dict[str, Any]:
@@ -181,6 +203,10 @@ def graph_specs(options: GraphOptions, config: Mapping[str, Any] | None = None
         camera = {**node_parameters(config, 'camera_node'), 'task': task,
                   **options.camera_overrides}
         specs.append(ProcessSpec('camera', node_command('camera_node', camera)))
+    if options.foxglove:
+        # Ordinary scheduling: a viewer is not on a step's path either.
+        foxglove = {'agents': ','.join(agents), **options.foxglove_overrides}
+        specs.append(ProcessSpec('foxglove', node_command('foxglove_node', foxglove)))
     # The recorder and fault_node stay ordinary: neither is on a step's path.
     specs.append(ProcessSpec('sim', node_command('sim_node', sim), fifo_priority=fifo))
     return specs, {'model': str(model), 'task': task, 'agents': agents,
@@ -310,7 +336,9 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed, record=args.record, bag_dir=args.bag_dir, faults=args.faults,
             fault_schedule=args.fault_schedule, noise=args.noise,
             agent_timeout=args.agent_timeout, respawn_agents=args.respawn_agents,
-            results_path=str(results), fifo_priority=args.fifo_priority, camera=args.camera)
+            results_path=str(results), fifo_priority=args.fifo_priority, camera=args.camera,
+            foxglove=args.foxglove or args.foxglove_port is not None,
+            foxglove_overrides={} if args.foxglove_port is None else {'port': args.foxglove_port})
         try:
             specs, about = graph_specs(options)
         except (ConfigError, PolicyError) as error:

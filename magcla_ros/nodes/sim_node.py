@@ -111,7 +111,7 @@ class SimNode(Node):
         self.env = HandEnv(self.task)
         self.partition = self.env.partition
         self.names = conversions.HandNames.from_model(self.env.model)
-        self.markers = MarkerBuilder(self.names)
+        self.markers = MarkerBuilder(self.env.model)
         command_partition = (self.partition.single_agent() if agents_text.strip() == SINGLE_AGENT
                              else self.partition)
         agents = ([a.strip() for a in agents_text.split(',') if a.strip()]
@@ -468,7 +468,7 @@ class SimNode(Node):
         self.status_pub.publish(status)
         if self.markers_every > 0 and step % self.markers_every == 0:
             self.markers_pub.publish(self.markers.update(
-                self.env.data.xpos, obs['achieved_goal'], obs['desired_goal'], tick))
+                self.env.data, obs['achieved_goal'], obs['desired_goal'], tick))
 
     def publish_effective(self, tick: int, executed: np.ndarray) -> None:
         """Publish what the hand executed at ``tick`` (after timeouts and faults).
