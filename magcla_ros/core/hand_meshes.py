@@ -31,6 +31,10 @@ SHAPES = {6: 'box', 2: 'sphere', 4: 'ellipsoid', 5: 'cylinder'}
 """MuJoCo geom types (``mjtGeom``) an object or goal may have, by the name a marker draws."""
 MESH_TYPE = 7
 """``mjtGeom.mjGEOM_MESH``."""
+OBJECT_RGBA = (0.2, 0.5, 0.9, 1.0)
+"""The object's colour in a viewer (its material is a texture a marker cannot carry)."""
+GOAL_RGBA = (0.2, 0.9, 0.3, 0.35)
+"""The goal's: translucent, so the object shows through where they overlap."""
 
 
 def right_product_matrices(b: np.ndarray) -> np.ndarray:

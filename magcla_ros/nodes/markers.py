@@ -16,13 +16,9 @@ import numpy as np
 from visualization_msgs.msg import Marker, MarkerArray
 
 from magcla_ros.core.config import load_yaml
-from magcla_ros.core.hand_meshes import VisualGeoms
+from magcla_ros.core.hand_meshes import GOAL_RGBA, OBJECT_RGBA, VisualGeoms
 from magcla_ros.nodes.conversions import tick_to_stamp, WORLD_FRAME
 
-OBJECT_RGBA = (0.2, 0.5, 0.9, 1.0)
-"""The object's colour (its material is a texture a marker cannot carry)."""
-GOAL_RGBA = (0.2, 0.9, 0.3, 0.35)
-"""The goal: translucent, so the object shows through where they overlap."""
 MARKER_TYPES = {'mesh': Marker.MESH_RESOURCE, 'box': Marker.CUBE, 'sphere': Marker.SPHERE,
                 'ellipsoid': Marker.SPHERE, 'cylinder': Marker.CYLINDER}
 
