@@ -43,8 +43,9 @@ from magcla_ros.core.learner import MultiAgentDDPG  # noqa: E402
 from magcla_ros.core.replay import (  # noqa: E402
     EpisodeReplayBuffer, HindsightSampler, TransitionBatch)
 from magcla_ros.core.stats import generalizability_p  # noqa: E402
-from magcla_ros.core.trainer import collect_episodes, learner_from_checkpoint  # noqa: E402
-from magcla_ros.core.trainer import read_init_source  # noqa: E402
+from magcla_ros.core.training.collection import collect_episodes  # noqa: E402
+from magcla_ros.core.training.warm_start import (  # noqa: E402
+    learner_from_checkpoint, read_init_source)
 
 PRECISIONS = ('bf16', 'fp32')
 BATCH, EPISODES, SEED = 2048, 20, 1234

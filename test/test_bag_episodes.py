@@ -348,7 +348,7 @@ def toy_recorded(n: int, seed: int = 5):
     """Toy-task episodes recorded by running the env (as a bag would hold them)."""
     from magcla_ros.core.replay import EpisodeBatch
     from magcla_ros.core.toy_task import BatchedToyEnv
-    from magcla_ros.core.trainer import RecordedEpisodes
+    from magcla_ros.core.training.recorded import RecordedEpisodes
 
     env = BatchedToyEnv(n)
     rng = np.random.default_rng(seed)
@@ -376,7 +376,8 @@ def test_offline_training_uses_only_recorded_episodes_and_resumes_exactly(tmp_pa
     from magcla_ros.core import checkpoint
     from magcla_ros.core.checkpoint import CheckpointError
     from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.core.trainer import CHECKPOINT_FILE, train
+    from magcla_ros.core.run_files import CHECKPOINT_FILE
+    from magcla_ros.core.training.loop import train
 
     config = load_train_config('smoke', {
         'task': 'toy', 'epochs': 3, 'cycles_per_epoch': 2, 'batches_per_cycle': 3,
@@ -412,7 +413,7 @@ def test_offline_training_uses_only_recorded_episodes_and_resumes_exactly(tmp_pa
 
 def test_online_training_adds_collected_episodes_to_recorded_ones(tmp_path) -> None:
     from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.core.trainer import train
+    from magcla_ros.core.training.loop import train
 
     config = load_train_config('smoke', {'task': 'toy', 'epochs': 1, 'cycles_per_epoch': 2,
                                          'validation_trials': 2, 'threads': 1})

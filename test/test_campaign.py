@@ -366,11 +366,11 @@ def train(run_dir: pathlib.Path, *extra: str, code: str | None = None) -> subpro
 
 def final_state(run_dir: pathlib.Path) -> tuple[dict[str, Any], list[str]]:
     from magcla_ros.core.checkpoint import load_tensors
-    from magcla_ros.core.trainer import CHECKPOINT_FILE
+    from magcla_ros.core.run_files import CHECKPOINT_FILE
 
     tensors, _ = load_tensors(run_dir / CHECKPOINT_FILE)
     rows = (run_dir / 'progress.csv').read_text().splitlines()
-    # Every column but the wall time is the same for a resumed run (trainer.CSV_FIELDS).
+    # Every column but the wall time is the same for a resumed run (run_folder.CSV_FIELDS).
     wall = rows[0].split(',').index('wall_time_s')
     return tensors, [','.join(v for i, v in enumerate(row.split(',')) if i != wall)
                      for row in rows]
@@ -391,7 +391,7 @@ def test_killed_training_resumes_to_the_same_parameters(
         straight_run: tuple[dict[str, Any], list[str]], tmp_path: pathlib.Path,
         moment: str) -> None:
     from magcla_ros.core.checkpoint import load_metadata
-    from magcla_ros.core.trainer import CHECKPOINT_FILE
+    from magcla_ros.core.run_files import CHECKPOINT_FILE
 
     run_dir = tmp_path / 'run'
     if moment == 'during-checkpoint-write':

@@ -175,9 +175,9 @@ def test_train_refuses_a_file_as_run_folder_and_says_when_resume_starts_anew(
 def test_an_interrupted_train_says_which_checkpoint_it_keeps_and_resumes(
         tmp_path: pathlib.Path, capsys: pytest.CaptureFixture,
         monkeypatch: pytest.MonkeyPatch) -> None:
-    from magcla_ros.core import trainer
+    from magcla_ros.core.training import loop as training_loop
 
-    real_train = trainer.train
+    real_train = training_loop.train
 
     def ctrl_c_after_epoch(epoch: int):  # Ctrl-C while epoch + 1 is in progress
         def train(config, run_dir, **options):
@@ -189,15 +189,15 @@ def test_an_interrupted_train_says_which_checkpoint_it_keeps_and_resumes(
     run_dir = tmp_path / 'run'
     args = ['train', '--task', 'toy', '--preset', 'smoke', '--epochs', '3', '--run-dir',
             str(run_dir), '--no-progress', '--threads', '1']
-    monkeypatch.setattr(trainer, 'train', ctrl_c_after_epoch(0))
+    monkeypatch.setattr(training_loop, 'train', ctrl_c_after_epoch(0))
     assert magcla(args) == 130
     assert f'interrupted; {run_dir} holds no checkpoint yet' in capsys.readouterr().err
-    monkeypatch.setattr(trainer, 'train', ctrl_c_after_epoch(2))
+    monkeypatch.setattr(training_loop, 'train', ctrl_c_after_epoch(2))
     assert magcla(args) == 130
     assert (f'interrupted; {run_dir} keeps its checkpoint of epoch 2 (the epoch in progress '
             'is lost): the same command with --resume continues from there') \
         in capsys.readouterr().err
-    monkeypatch.setattr(trainer, 'train', real_train)
+    monkeypatch.setattr(training_loop, 'train', real_train)
     assert magcla([*args, '--resume']) == 0
     with open(run_dir / 'progress.csv') as stream:
         assert [line.split(',')[0] for line in stream][1:] == ['1', '2', '3']
@@ -305,9 +305,9 @@ def test_a_terminated_train_says_which_checkpoint_it_keeps(
     import signal
     import time
 
-    from magcla_ros.core import trainer
+    from magcla_ros.core.training import loop as training_loop
 
-    real_train = trainer.train
+    real_train = training_loop.train
 
     def terminated_after_epoch_2(config, run_dir, **options):
         real_train(config, run_dir, **{**options, 'stop_after_epoch': 2})
@@ -317,7 +317,7 @@ def test_a_terminated_train_says_which_checkpoint_it_keeps(
 
     before = signal.getsignal(signal.SIGTERM)
     run_dir = tmp_path / 'run'
-    monkeypatch.setattr(trainer, 'train', terminated_after_epoch_2)
+    monkeypatch.setattr(training_loop, 'train', terminated_after_epoch_2)
     assert magcla(['train', '--task', 'toy', '--preset', 'smoke', '--epochs', '3',
                    '--run-dir', str(run_dir), '--no-progress', '--threads', '1']) == 143
     assert (f'terminated (SIGTERM); {run_dir} keeps its checkpoint of epoch 2'

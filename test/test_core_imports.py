@@ -1,4 +1,5 @@
 """The core is ROS-free: importing every core module loads no rclpy and no message package."""
+import ast
 import pathlib
 import subprocess
 import sys
@@ -30,6 +31,31 @@ def test_core_modules_import_without_any_ros_module() -> None:
 def test_no_core_source_mentions_rclpy() -> None:
     offenders = [p.name for p in CORE.rglob('*.py')
                  if 'import rclpy' in p.read_text() or 'from rclpy' in p.read_text()]
+    assert offenders == []
+
+
+def imported_modules(path: pathlib.Path) -> set[str]:
+    """Every module a file imports, at any depth (function-level imports too), made absolute."""
+    package = '.'.join(('magcla_ros', 'core', *path.relative_to(CORE).parent.parts))
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = package.split('.')[:len(package.split('.')) - node.level + 1] \
+                if node.level else []
+            module = '.'.join([*base, *([node.module] if node.module else [])])
+            names.update([module, *(f'{module}.{alias.name}' for alias in node.names)])
+    return names
+
+
+def test_core_imports_nothing_from_the_layers_above_it() -> None:
+    # The CLI, its commands, the nodes and the launcher are built on the core; the core calling
+    # back up into them (even inside a function) would make it depend on what depends on it.
+    above = ('magcla_ros.cli', 'magcla_ros.commands', 'magcla_ros.nodes', 'magcla_ros.launcher')
+    offenders = sorted(f'{path.relative_to(CORE)}: {name}' for path in CORE.rglob('*.py')
+                       for name in imported_modules(path)
+                       if name in above or name.startswith(tuple(f'{a}.' for a in above)))
     assert offenders == []
 
 

@@ -28,7 +28,7 @@ def worker(rank: int, world_size: int, port: int, out: str) -> None:
     import torch.distributed as dist
 
     from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.core.trainer import train
+    from magcla_ros.core.training.loop import train
 
     try:
         result = train(load_train_config('smoke', TOY), pathlib.Path(out) / 'run',
@@ -69,7 +69,7 @@ def test_two_workers_keep_identical_parameters(tmp_path: pathlib.Path) -> None:
 
 def test_torchrun_runs_the_trainer_module(tmp_path: pathlib.Path) -> None:
     command = [sys.executable, '-m', 'torch.distributed.run', '--nproc_per_node', '2',
-               '--master_port', str(free_port()), '-m', 'magcla_ros.core.trainer',
+               '--master_port', str(free_port()), '-m', 'magcla_ros.commands.train',
                '--task', 'toy', '--preset', 'smoke', '--threads', '1', '--no-progress',
                '--run-dir', str(tmp_path / 'run'), '--export', str(tmp_path / 'model')]
     result = subprocess.run(command, capture_output=True, text=True, timeout=240,

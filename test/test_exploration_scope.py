@@ -9,7 +9,7 @@ from magcla_ros.commands.train import resume_overrides
 from magcla_ros.core.checkpoint import CheckpointError
 from magcla_ros.core.config import ConfigError
 from magcla_ros.core.train_config import TrainConfig, load_train_config
-from magcla_ros.core.trainer import train
+from magcla_ros.core.training.loop import train
 
 TOY = {'task': 'toy', 'epochs': 1, 'cycles_per_epoch': 2, 'batches_per_cycle': 2,
        'episodes_per_cycle': 2, 'validate_every': 1, 'validation_trials': 2,

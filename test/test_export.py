@@ -14,8 +14,9 @@ import pytest
 from magcla_ros.cli import main as magcla
 from magcla_ros.core.config import ConfigError
 from magcla_ros.core.policy import export_target_problem, MANIFEST_FILE, PolicyError
-from magcla_ros.core.trainer import (CHECKPOINT_FILE, learner_from_checkpoint, PROGRESS_FILE,
-                                     train)
+from magcla_ros.core.run_files import CHECKPOINT_FILE, PROGRESS_FILE
+from magcla_ros.core.training.loop import train
+from magcla_ros.core.training.warm_start import learner_from_checkpoint
 
 from test_trainer import toy_config
 
@@ -62,7 +63,7 @@ def test_train_refuses_an_export_folder_it_would_empty_before_training(
 
 def test_export_policy_itself_refuses_a_folder_that_filled_up_meanwhile(
         tmp_path: pathlib.Path) -> None:
-    from magcla_ros.core.trainer import export_checkpoint_policy
+    from magcla_ros.core.training.warm_start import export_checkpoint_policy
 
     train(toy_config(epochs=1), tmp_path / 'run', progress_bar=False, env_threads=1)
     target = tmp_path / 'target'

@@ -403,7 +403,7 @@ def test_faulted_exploration_stores_the_open_pose_and_the_schedule(
         tmp_path: pathlib.Path) -> None:
     from test_trainer import read_csv, toy_config
 
-    from magcla_ros.core.trainer import train
+    from magcla_ros.core.training.loop import train
 
     config = toy_config(epochs=2, train_faults=1.0, train_fault_agents='b,c')
     train(config, tmp_path / 'run', progress_bar=False)
@@ -440,7 +440,7 @@ def test_faulted_exploration_stores_the_open_pose_and_the_schedule(
 def test_without_faults_the_run_folder_keeps_its_layout(tmp_path: pathlib.Path) -> None:
     from test_trainer import toy_config
 
-    from magcla_ros.core.trainer import train
+    from magcla_ros.core.training.loop import train
 
     train(toy_config(epochs=1), tmp_path / 'run', progress_bar=False)
     assert not (tmp_path / 'run' / faults.FAULTS_FILE).exists()
@@ -457,7 +457,7 @@ def test_resume_with_faults_is_bit_exact(tmp_path: pathlib.Path, variant: dict) 
 
     from test_trainer import learner_tensors, read_csv, toy_config
 
-    from magcla_ros.core.trainer import train
+    from magcla_ros.core.training.loop import train
 
     config = toy_config(train_faults=0.5, **variant)
     straight, resumed = tmp_path / 'straight', tmp_path / 'resumed'
@@ -487,7 +487,8 @@ def faulted_recorded(n: int, seed: int):
     from test_trainer import toy_config
 
     from magcla_ros.core.toy_task import BatchedToyEnv
-    from magcla_ros.core.trainer import collect_episodes, RecordedEpisodes
+    from magcla_ros.core.training.collection import collect_episodes
+    from magcla_ros.core.training.recorded import RecordedEpisodes
 
     env = BatchedToyEnv(n)
     learner = MultiAgentDDPG(ObservationLayout(env.partition, 'magcla', 4, 2), toy_config())
@@ -503,7 +504,7 @@ def test_offline_training_on_faulted_recordings_masks_and_resumes(
         tmp_path: pathlib.Path) -> None:
     from test_trainer import learner_tensors, toy_config
 
-    from magcla_ros.core.trainer import train
+    from magcla_ros.core.training.loop import train
 
     recorded = faulted_recorded(8, 3)
     assert recorded.episodes.disabled.any()
@@ -566,7 +567,7 @@ def test_training_with_faults_improves_success_under_a_fault(tmp_path: pathlib.P
     two more seeds (docs/training.md).
     """
     from magcla_ros.core.stats import n_minus_1_chi_squared
-    from magcla_ros.core.trainer import train
+    from magcla_ros.core.training.loop import train
 
     torch_threads = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -19,7 +19,8 @@ import pytest
 
 from magcla_ros.core.checkpoint import CheckpointError
 from magcla_ros.core.train_config import load_train_config
-from magcla_ros.core.trainer import CHECKPOINT_FILE, train
+from magcla_ros.core.run_files import CHECKPOINT_FILE
+from magcla_ros.core.training.loop import train
 
 USED_DOMAINS: list[int] = []
 
@@ -54,7 +55,8 @@ def test_an_exported_checkpoint_acts_as_its_learner_and_the_test_set_records_fin
     from magcla_ros.core.evaluate import evaluate_model, run_test_set, test_seeds
     from magcla_ros.core.hand_env import HandEnv, is_success
     from magcla_ros.core.policy import load_policy
-    from magcla_ros.core.trainer import export_checkpoint_policy, learner_from_checkpoint
+    from magcla_ros.core.training.warm_start import (export_checkpoint_policy,
+                                                     learner_from_checkpoint)
 
     model = export_checkpoint_policy(block_source, tmp_path / 'model')
     learner = learner_from_checkpoint(block_source)
@@ -184,6 +186,6 @@ def test_a_killed_loop_resumes_without_collecting_its_round_again(
 
 
 def _export(run_dir: pathlib.Path, model: pathlib.Path) -> pathlib.Path:
-    from magcla_ros.core.trainer import export_checkpoint_policy
+    from magcla_ros.core.training.warm_start import export_checkpoint_policy
 
     return export_checkpoint_policy(run_dir, model)

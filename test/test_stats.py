@@ -191,7 +191,7 @@ def test_validation_means_average_each_window_and_refuse_a_non_run(tmp_path,
 
 def test_critic_bias_returns_and_a_toy_run(tmp_path, load_tool) -> None:
     from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.core.trainer import train
+    from magcla_ros.core.training.loop import train
 
     import numpy as np
 
@@ -217,7 +217,7 @@ def test_critic_bias_returns_and_a_toy_run(tmp_path, load_tool) -> None:
     import torch
 
     from magcla_ros.core.replay import TransitionBatch
-    from magcla_ros.core.trainer import learner_from_checkpoint
+    from magcla_ros.core.training.warm_start import learner_from_checkpoint
 
     learner = learner_from_checkpoint(run_dir)
     layout, rng, size = learner.layout, np.random.default_rng(0), 16

@@ -12,8 +12,9 @@ from magcla_ros.core.checkpoint import CheckpointError
 from magcla_ros.core.policy import load_policy
 from magcla_ros.core.train_config import load_train_config
 from magcla_ros.core.torch_settings import cpu_has_amx
-from magcla_ros.core.trainer import CHECKPOINT_FILE, CSV_FIELDS, train
-from magcla_ros.core.training.run_folder import SESSION_FIELDS
+from magcla_ros.core.run_files import CHECKPOINT_FILE
+from magcla_ros.core.training.loop import train
+from magcla_ros.core.training.run_folder import CSV_FIELDS, SESSION_FIELDS
 
 # Small enough for seconds, big enough to wrap the replay ring (capacity 10 episodes, 6 stored
 # per epoch), so resuming must rebuild a ring that has overwritten its oldest episodes.
@@ -218,7 +219,7 @@ def test_an_acting_snapshot_keeps_acting_as_the_learner_did() -> None:
     from magcla_ros.core.learner import MultiAgentDDPG
     from magcla_ros.core.replay import EpisodeReplayBuffer, HindsightSampler
     from magcla_ros.core.toy_task import BatchedToyEnv, compute_reward
-    from magcla_ros.core.trainer import collect_episodes
+    from magcla_ros.core.training.collection import collect_episodes
 
     env = BatchedToyEnv(4)
     config = toy_config()
@@ -253,7 +254,8 @@ def toy_recorded(seed: int, n: int, name: str):
     from magcla_ros.core.layout import ObservationLayout
     from magcla_ros.core.learner import MultiAgentDDPG
     from magcla_ros.core.toy_task import BatchedToyEnv
-    from magcla_ros.core.trainer import collect_episodes, RecordedEpisodes
+    from magcla_ros.core.training.collection import collect_episodes
+    from magcla_ros.core.training.recorded import RecordedEpisodes
 
     env = BatchedToyEnv(n)
     layout = ObservationLayout(env.partition, 'magcla', env.obs_dim, env.goal_dim)
@@ -269,7 +271,7 @@ def joined(*parts):
     import numpy as np
 
     from magcla_ros.core.replay import EpisodeBatch
-    from magcla_ros.core.trainer import RecordedEpisodes
+    from magcla_ros.core.training.recorded import RecordedEpisodes
 
     batch = EpisodeBatch(*(np.concatenate([getattr(p.episodes, f) for p in parts])
                            for f in ('obs', 'achieved_goal', 'desired_goal', 'actions')))

@@ -40,7 +40,10 @@ from magcla_ros.core import checkpoint
 from magcla_ros.core.checkpoint import CheckpointError
 from magcla_ros.core.train_config import LEGACY_DEFAULTS, load_train_config
 from magcla_ros.core.training.run_folder import RESUMABLE_CHANGES
-from magcla_ros.core.trainer import CHECKPOINT_FILE, collect_episodes, RecordedEpisodes, train
+from magcla_ros.core.run_files import CHECKPOINT_FILE
+from magcla_ros.core.training.collection import collect_episodes
+from magcla_ros.core.training.loop import train
+from magcla_ros.core.training.recorded import RecordedEpisodes
 
 FIXTURES = pathlib.Path(__file__).resolve().parent / 'fixtures'
 DIGESTS = FIXTURES / 'trainer_equivalence.json'

@@ -45,8 +45,9 @@ from magcla_ros.core.atomic_files import atomic_write_text, output_options_probl
 from magcla_ros.core.config import ConfigError  # noqa: E402
 from magcla_ros.core.learner import MultiAgentDDPG  # noqa: E402
 from magcla_ros.core.plots import configuration_label  # noqa: E402
-from magcla_ros.core.trainer import CHECKPOINT_FILE, collect_episodes  # noqa: E402
-from magcla_ros.core.trainer import learner_from_checkpoint  # noqa: E402
+from magcla_ros.core.run_files import CHECKPOINT_FILE  # noqa: E402
+from magcla_ros.core.training.collection import collect_episodes  # noqa: E402
+from magcla_ros.core.training.warm_start import learner_from_checkpoint  # noqa: E402
 
 
 def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:

@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     from magcla_ros.core import evaluate
     from magcla_ros.core.stats import n_minus_1_chi_squared
     from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.core.trainer import train
+    from magcla_ros.core.training.loop import train
 
     torch.set_num_threads(1)
     trials = evaluate.test_seeds(100)

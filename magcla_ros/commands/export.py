@@ -29,8 +29,8 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.core.checkpoint import CheckpointError
     from magcla_ros.core.policy import export_target_problem, PolicyError
     from magcla_ros.core.run_files import RUN_FILE
-    from magcla_ros.core.trainer import (export_checkpoint_policy, init_checkpoint_path,
-                                         read_init_source)
+    from magcla_ros.core.training.warm_start import (export_checkpoint_policy,
+                                                     init_checkpoint_path, read_init_source)
 
     checkpoint = init_checkpoint_path(args.run_dir)
     if not checkpoint.is_file():

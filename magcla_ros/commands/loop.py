@@ -13,7 +13,8 @@ Round ``r`` (0-based), all under ``--work-dir``:
    - ``--continue`` (the default with ``--init-run``): round 0 from ``--init-run``'s
      checkpoint (from scratch without it), round ``r > 0`` from round ``r - 1``'s final
      checkpoint: the learner goes on learning round after round (a warm start, see
-     :mod:`magcla_ros.core.trainer`); round ``r`` trains with seed ``--train-seed + r``;
+     :mod:`magcla_ros.core.training.warm_start`); round ``r`` trains with seed
+     ``--train-seed + r``;
    - ``--fresh`` (the default without ``--init-run``): every round from the same point:
      ``--init-run``'s checkpoint, or from scratch; every round with seed ``--train-seed``;
 
@@ -141,8 +142,9 @@ def snapshot_run(source: str | pathlib.Path, destination: pathlib.Path) -> Any:
     """
     from magcla_ros.core.atomic_files import atomic_write_bytes, atomic_write_json
     from magcla_ros.core.checkpoint import CheckpointError
-    from magcla_ros.core.trainer import (CHECKPOINT_FILE, init_checkpoint_path,
-                                         read_init_source, RUN_FILE, SNAPSHOT_FILE)
+    from magcla_ros.core.run_files import CHECKPOINT_FILE, RUN_FILE
+    from magcla_ros.core.training.warm_start import (init_checkpoint_path, read_init_source,
+                                                     SNAPSHOT_FILE)
 
     checkpoint = init_checkpoint_path(source)
     try:
@@ -161,7 +163,7 @@ def snapshot_run(source: str | pathlib.Path, destination: pathlib.Path) -> Any:
 
 def _train_overrides(args: argparse.Namespace, task: str, init: Any) -> dict[str, Any]:
     from magcla_ros.commands.train import set_overrides
-    from magcla_ros.core.trainer import INIT_STRUCTURE
+    from magcla_ros.core.training.warm_start import INIT_STRUCTURE
 
     overrides: dict[str, Any] = {'task': task, 'seed': args.train_seed, 'algo': args.algo}
     if init is not None:
@@ -266,8 +268,10 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.core.config import ConfigError
     from magcla_ros.core.policy import PolicyError, read_manifest
     from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.core.trainer import (check_init_source, CHECKPOINT_FILE,
-                                         export_checkpoint_policy, read_init_source, train)
+    from magcla_ros.core.run_files import CHECKPOINT_FILE
+    from magcla_ros.core.training.loop import train
+    from magcla_ros.core.training.warm_start import (check_init_source, export_checkpoint_policy,
+                                                     read_init_source)
 
     if args.rounds < 1:  # before anything is written: a loop of no round is no loop
         print(f'magcla loop: --rounds must be at least 1, got {args.rounds}', file=sys.stderr)

@@ -1,8 +1,9 @@
 """``magcla train``: train one configuration into a run folder, optionally export the policy.
 
-Under ``torchrun`` (``WORLD_SIZE`` set) every process runs this same command as one worker::
+Under ``torchrun`` (``WORLD_SIZE`` set) every process runs this same command as one worker;
+this module is the entry ``torchrun`` runs (:func:`main`)::
 
-    torchrun --nproc_per_node 4 -m magcla_ros.core.trainer --task block --run-dir runs/b4
+    torchrun --nproc_per_node 4 -m magcla_ros.commands.train --task block --run-dir runs/b4
 
 From recorded bags (``docs/bags.md``): ``--bags 'bags/*.mcap'`` fills the replay buffer with the
 bags' whole episodes and trains on them alone (``--offline``, the default with ``--bags``: no env
@@ -28,7 +29,7 @@ import pathlib
 import signal
 import sys
 import threading
-from typing import Any, Iterator
+from typing import Any, Iterator, Sequence
 
 from magcla_ros.core.run_files import RUN_FILE
 
@@ -118,7 +119,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
 def checkpoint_epoch(run_dir: pathlib.Path) -> int | None:
     """Return the epoch of the run's checkpoint (from its header), None without one."""
     from magcla_ros.core.checkpoint import CheckpointError, load_metadata
-    from magcla_ros.core.trainer import CHECKPOINT_FILE
+    from magcla_ros.core.run_files import CHECKPOINT_FILE
 
     try:
         return int(load_metadata(run_dir / CHECKPOINT_FILE)['epoch'])
@@ -223,10 +224,10 @@ def recorded_bags(patterns: list[str], run_dir: str, resume: bool
 
 
 def load_recorded(paths: list[pathlib.Path], task: str) -> Any:
-    """Read the bags into :class:`~magcla_ros.core.trainer.RecordedEpisodes`, print the report."""
+    """Read the bags into :class:`~.training.recorded.RecordedEpisodes`, print the report."""
     from magcla_ros.bag.episodes import file_fingerprint, read_episodes
     from magcla_ros.core.config import ConfigError
-    from magcla_ros.core.trainer import RecordedEpisodes
+    from magcla_ros.core.training.recorded import RecordedEpisodes
 
     if not paths:
         raise ConfigError('--bags matched no file')
@@ -247,8 +248,10 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.core.checkpoint import CheckpointError
     from magcla_ros.core.config import ConfigError
     from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.core.trainer import CHECKPOINT_FILE, format_profile, train
+    from magcla_ros.core.run_files import CHECKPOINT_FILE
+    from magcla_ros.core.training.epoch_log import format_profile
     from magcla_ros.core.training.lifeboat import lifeboat_epoch
+    from magcla_ros.core.training.loop import train
 
     if args.env_threads is not None and args.env_threads < 1:
         print(f'magcla train: --env-threads must be at least 1, got {args.env_threads}',
@@ -319,3 +322,15 @@ def run(args: argparse.Namespace) -> int:
           + f'; validation success {validation}'
           + (f'; exported {result.export_dir}' if result.export_dir else ''))
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``magcla train ARGS``: what ``torchrun ... -m magcla_ros.commands.train ARGS`` runs."""
+    # Through the CLI's main, so a worker reports errors (a full disk, Ctrl-C) as the command does.
+    from magcla_ros.cli import main as magcla
+
+    return magcla(['train', *(sys.argv[1:] if argv is None else argv)])
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -3,7 +3,7 @@
 Against epochs (the paper's axis) or against environment steps, which tells runs of different
 schedules apart by the data they used (a four-worker epoch collects four times the episodes).
 
-A run folder (written by :mod:`magcla_ros.core.trainer`) holds ``run.json`` (task, algorithm,
+A run folder (written by :mod:`magcla_ros.core.training`) holds ``run.json`` (task, algorithm,
 replay, seed) and ``progress.csv`` (one row per epoch). Runs with the same task, algorithm and
 replay are one configuration; its curve is the mean over seeds with a min-max band, one color
 per configuration (the paper's colors for its four), one panel per task. Runs of one

@@ -8,5 +8,5 @@
 - :mod:`~.epoch_log`: progress.csv rows, TensorBoard, the progress bar, the profile timer;
 - :mod:`~.workers`: torch.distributed workers and CPU thread pinning.
 
-:mod:`magcla_ros.core.trainer` gathers the public names and is what ``torchrun`` runs.
+Callers import each name from its module; ``torchrun`` runs :mod:`magcla_ros.commands.train`.
 """

@@ -1,6 +1,6 @@
 """The training workers (torch.distributed) and the pinning of CPU threads.
 
-Several workers (``torchrun --nproc_per_node N -m magcla_ros.core.trainer ...``, or
+Several workers (``torchrun --nproc_per_node N -m magcla_ros.commands.train ...``, or
 ``magcla train`` under torchrun) each collect their own episodes with their own seeds and keep
 their own replay buffer, as baselines' MPI workers; gradients are averaged and normalizer sums
 added with ``torch.distributed.all_reduce`` (gloo on CPU, nccl on CUDA), so every worker holds
