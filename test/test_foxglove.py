@@ -168,6 +168,43 @@ def test_clients_publish_only_cdr_strings_on_fault(
         assert received == [('/fault', fault)]
 
 
+def test_a_latched_topic_reaches_each_late_subscriber(
+        relay: tuple[FoxgloveRelay, list[tuple[str, bytes]]]) -> None:
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import String
+
+    server, _ = relay
+    server.add_topic('/faults/active', 'std_msgs/msg/String', full_text('std_msgs/msg/String'),
+                     latched=True)
+    server.add_topic('/hand/joint_states', 'std_msgs/msg/String',
+                     full_text('std_msgs/msg/String'))
+    state = serialize_message(String(data='thumb'))
+    server.relay('/faults/active', state, time.time_ns())  # before any client connected
+    server.relay('/hand/joint_states', serialize_message(String(data='gone')), time.time_ns())
+    for _ in range(2):  # each new client gets it
+        with foxglove_client(server.port) as client:
+            client.subscribe('/faults/active', '/hand/joint_states')
+            client.wait_for(lambda: '/faults/active' in client.messages, 'the latched state')
+            assert client.messages['/faults/active'] == [state]
+            assert '/hand/joint_states' not in client.messages  # not latched: not kept
+
+
+def test_magcla_launch_foxglove_adds_the_node_on_the_port_asked() -> None:
+    from magcla_ros.cli import build_parser
+    from magcla_ros.commands.launch import graph_specs, GraphOptions
+
+    args = build_parser().parse_args(['launch', '--foxglove-port', '9000'])
+    assert args.foxglove_port == 9000 and not args.foxglove  # the port alone starts it too
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(['launch', '--foxglove-port', '70000'])
+    specs, about = graph_specs(GraphOptions(foxglove=True, foxglove_overrides={'port': 9000}))
+    (node,) = [s for s in specs if s.name == 'foxglove']
+    assert node.argv[1:3] == ['-m', 'magcla_ros.nodes.foxglove_node']
+    assert 'port:=9000' in node.argv and f"agents:='{','.join(about['agents'])}'" in node.argv
+    assert node.fifo_priority == 0  # not on a step's path
+    assert 'foxglove' not in [s.name for s in graph_specs(GraphOptions())[0]]
+
+
 def test_the_app_fetches_the_hand_meshes_and_nothing_else(
         relay: tuple[FoxgloveRelay, list[tuple[str, bytes]]]) -> None:
     from magcla_ros.core.hand_meshes import mesh_directory

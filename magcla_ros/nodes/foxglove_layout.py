@@ -49,8 +49,8 @@ type Quaternion = {{ x: number; y: number; z: number; w: number }};
 export const inputs = ["{topics.OBJECT_ODOM}", "{topics.GOAL_POSE}", "{topics.EPISODE_STATUS}"];
 export const output = "{ROTATION_TOPIC}";
 
-let object: Quaternion | undefined;
-let goal: Quaternion | undefined;
+let objectRotation: Quaternion | undefined;
+let goalRotation: Quaternion | undefined;
 
 type Event =
   | Input<"{topics.OBJECT_ODOM}">
@@ -59,19 +59,21 @@ type Event =
 
 export default function script(event: Event): Output | undefined {{
   if (event.topic === "{topics.OBJECT_ODOM}") {{
-    object = event.message.pose.pose.orientation;
+    objectRotation = event.message.pose.pose.orientation;
     return undefined;
   }}
   if (event.topic === "{topics.GOAL_POSE}") {{
-    goal = event.message.pose.orientation;
+    goalRotation = event.message.pose.orientation;
     return undefined;
   }}
   const values = event.message.status[0]?.values ?? [];
   const value = (key: string) => values.find((entry) => entry.key === key)?.value;
-  if (object === undefined || goal === undefined) {{
+  const q = objectRotation;
+  const g = goalRotation;
+  if (q === undefined || g === undefined) {{
     return undefined;
   }}
-  const w = object.w * goal.w + object.x * goal.x + object.y * goal.y + object.z * goal.z;
+  const w = q.w * g.w + q.x * g.x + q.y * g.y + q.z * g.z;
   return {{
     rotation_error: 2 * Math.acos(Math.min(1, Math.max(-1, w))),
     success: value("success") === "true" ? 1 : 0,
