@@ -48,8 +48,8 @@ def export_untrained_model(directory: pathlib.Path) -> pathlib.Path:
     from magcla_ros.core.layout import ObservationLayout
     from magcla_ros.core.learner import MultiAgentDDPG
     from magcla_ros.core.policy import export_policy
+    from magcla_ros.core.tasks import load_hand_model
     from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.nodes.conversions import load_hand_model
 
     layout = ObservationLayout(partition_from_model(load_hand_model('block')), 'magcla', 61, 7)
     learner = MultiAgentDDPG(layout, load_train_config('paper', {'seed': 0}), device='cpu')

@@ -29,10 +29,11 @@ from sensor_msgs.msg import JointState
 
 from magcla_ros.core import fault_schedule
 from magcla_ros.core.hand import AGENT_NAMES, partition_from_model
+from magcla_ros.core.tasks import load_hand_model
 from magcla_ros.nodes import conversions as conv
 from magcla_ros.nodes.conversions import MessageError
 
-MODEL = conv.load_hand_model('block')
+MODEL = load_hand_model('block')
 NAMES = conv.HandNames.from_model(MODEL)
 PARTITION = partition_from_model(MODEL)
 THUMB = PARTITION.actuator_names_of('thumb')

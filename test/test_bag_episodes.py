@@ -79,8 +79,8 @@ def write_bag(path: pathlib.Path, rollouts: list[Rollout], joint_names, first_ep
     from magcla_ros.core.fault_schedule import format_faults
     from magcla_ros.core.hand import partition_from_model
     from magcla_ros.core.hand_env import is_success
+    from magcla_ros.core.tasks import load_hand_model
     from magcla_ros.nodes import conversions, topics
-    from magcla_ros.nodes.conversions import load_hand_model
     from std_msgs.msg import String
 
     partition = partition_from_model(load_hand_model('block'))
@@ -169,7 +169,7 @@ def test_bag_gives_back_exactly_the_envs_episodes(tmp_path, hand, rollouts) -> N
     assert second.faults[29] == 'none' and second.faults[30] == 'thumb'
     # The executed thumb actions from step 30 on are the open pose, not the policy's.
     from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.nodes.conversions import load_hand_model
+    from magcla_ros.core.tasks import load_hand_model
     partition = partition_from_model(load_hand_model('block'))
     thumb = partition.actuators_of('thumb')
     assert np.array_equal(batch.actions[1, 30:, thumb].T,

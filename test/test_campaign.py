@@ -101,9 +101,9 @@ def agent_status(listener: TimedListener, finger: str, after: float, stale: bool
 def hand_partition() -> Any:
     """The block hand's partition (loaded once: the checks below run in polling loops)."""
     from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.nodes import conversions
+    from magcla_ros.core.tasks import load_hand_model
 
-    return partition_from_model(conversions.load_hand_model('block'))
+    return partition_from_model(load_hand_model('block'))
 
 
 def executed(listener: TimedListener, finger: str) -> dict[int, np.ndarray]:

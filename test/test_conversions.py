@@ -10,10 +10,11 @@ from hypothesis.extra.numpy import arrays
 from magcla_ros.core import fault_schedule
 from magcla_ros.core.hand import partition_from_model
 from magcla_ros.core.hand_env import HandEnv
+from magcla_ros.core.tasks import load_hand_model
 from magcla_ros.nodes import conversions as conv, markers
 from magcla_ros.nodes.conversions import MessageError
 
-MODEL = conv.load_hand_model('block')
+MODEL = load_hand_model('block')
 NAMES = conv.HandNames.from_model(MODEL)
 PARTITION = partition_from_model(MODEL)
 finite = st.floats(allow_nan=False, allow_infinity=False, min_value=-1e5, max_value=1e5)

@@ -230,8 +230,8 @@ def test_the_shipped_layout_is_what_the_code_builds() -> None:
 
 def test_the_layout_shows_the_hand_the_picture_and_the_graphs_topics() -> None:
     from magcla_ros.core.hand import partition_from_model
+    from magcla_ros.core.tasks import load_hand_model
     from magcla_ros.nodes import topics
-    from magcla_ros.nodes.conversions import load_hand_model
     from magcla_ros.nodes.foxglove_layout import LAYOUT_PATH, ROTATION_TOPIC
 
     layout = json.loads(LAYOUT_PATH.read_text())

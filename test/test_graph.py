@@ -38,8 +38,8 @@ def export_untrained_model(directory: pathlib.Path, algo: str = 'magcla') -> pat
     from magcla_ros.core.layout import ObservationLayout
     from magcla_ros.core.learner import MultiAgentDDPG
     from magcla_ros.core.policy import export_policy
+    from magcla_ros.core.tasks import load_hand_model
     from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.nodes.conversions import load_hand_model
 
     partition = partition_from_model(load_hand_model('block'))
     layout = ObservationLayout(partition, algo, 61, 7)
@@ -329,6 +329,7 @@ def test_dead_or_hung_agent_is_held_open_reported_stale_and_rejoins(
     from sensor_msgs.msg import JointState
 
     from magcla_ros.core.hand import partition_from_model
+    from magcla_ros.core.tasks import load_hand_model
     from magcla_ros.nodes import conversions, topics
 
     running = graph(GraphOptions(model=str(model), episodes=0, record=False,
@@ -349,7 +350,7 @@ def test_dead_or_hung_agent_is_held_open_reported_stale_and_rejoins(
                  if s.name == 'magcla/agent/index' and s.level == s.STALE]
         assert stale and 'stale' in stale[-1].message
         # While it is dead its finger is commanded open.
-        partition = partition_from_model(conversions.load_hand_model('block'))
+        partition = partition_from_model(load_hand_model('block'))
         open_index = partition.open_action[[2, 3, 4]].astype(np.float32)
         last = listener.got(topics.effective_topic('index'))[-1]
         assert np.array(last.position, dtype=np.float32).tolist() == open_index.tolist()

@@ -329,6 +329,7 @@ def test_the_designs_commands_started_by_hand_come_together(hand_graph: HandGrap
     from magcla_ros.core.evaluate import TEST_SEED_BASE
     from magcla_ros.core.hand import partition_from_model
     from magcla_ros.core.shipped import default_model
+    from magcla_ros.core.tasks import load_hand_model
     from magcla_ros.nodes import conversions, topics
 
     # Later than the launcher's bounded start-up wait (graph.yaml): a sim with that bound
@@ -430,7 +431,7 @@ def test_the_designs_commands_started_by_hand_come_together(hand_graph: HandGrap
     for episode, actions in zip(whole, expected):
         got = np.stack([executed[conversions.tick_of(episode, s)] for s in range(100)])
         assert np.array_equal(got, actions), f'episode {episode}'
-    partition = partition_from_model(conversions.load_hand_model('block'))
+    partition = partition_from_model(load_hand_model('block'))
     thumb = partition.actuators_of('thumb')
     held = [executed[t][thumb] for t in executed if faulted <= t < cleared]
     assert len(held) >= 100 and all(np.array_equal(

@@ -406,7 +406,8 @@ def _commands(steps: dict[int, _Step]) -> dict[str, tuple[tuple[str, ...], np.nd
 def hand_names(task: str = 'block') -> tuple[HandPartition, tuple[str, ...]]:
     """Return the hand's partition and its 24 joint names in observation order."""
     from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.nodes.conversions import HandNames, load_hand_model
+    from magcla_ros.core.tasks import load_hand_model
+    from magcla_ros.nodes.conversions import HandNames
 
     model = load_hand_model(task)
     return partition_from_model(model), HandNames.from_model(model).joints

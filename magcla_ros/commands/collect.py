@@ -122,8 +122,9 @@ def export_untrained_model(directory: pathlib.Path, task: str, algo: str, seed: 
     from magcla_ros.core.layout import ObservationLayout
     from magcla_ros.core.learner import MultiAgentDDPG
     from magcla_ros.core.policy import export_policy
+    from magcla_ros.core.tasks import load_hand_model
     from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.nodes.conversions import GOAL_DIM, load_hand_model, OBS_DIM
+    from magcla_ros.nodes.conversions import GOAL_DIM, OBS_DIM
 
     config = load_train_config('paper', {'task': task, 'algo': algo, 'seed': seed,
                                          'device': 'cpu'})

@@ -38,8 +38,8 @@ def run(args: argparse.Namespace) -> int:
 
     from magcla_ros.core.fault_schedule import format_faults
     from magcla_ros.core.hand import partition_from_model
+    from magcla_ros.core.tasks import load_hand_model
     from magcla_ros.nodes import topics
-    from magcla_ros.nodes.conversions import load_hand_model
     from magcla_ros.nodes.fault_node import parse_request
 
     partition = partition_from_model(load_hand_model('block'))

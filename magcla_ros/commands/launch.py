@@ -238,7 +238,7 @@ def check_faults(task: str, fault: Mapping[str, Any]) -> None:
     from magcla_ros.core.config import ConfigError
     from magcla_ros.core.hand import partition_from_model
     from magcla_ros.core.fault_schedule import parse_fault_schedule
-    from magcla_ros.nodes.conversions import load_hand_model
+    from magcla_ros.core.tasks import load_hand_model
 
     partition = partition_from_model(load_hand_model(task))
     try:

@@ -239,18 +239,6 @@ def write_plot(out: pathlib.Path, runs: Sequence[Sequence[Any]], hand: Any,
     return 0
 
 
-def bag_episode_states(record: Any, title: str) -> Any:
-    """Return the states of one whole episode of a bag, as the recorder wrote them."""
-    from magcla_ros.core.hand import AGENT_NAMES, NO_FAULT
-    from magcla_ros.core.render import disabled_fingers, EpisodeStates
-
-    steps = range(len(record.obs))
-    faults = [disabled_fingers(record.faults.get(i, NO_FAULT), AGENT_NAMES) for i in steps]
-    successes = [bool(record.successes.get(i, False)) for i in steps]
-    return EpisodeStates.from_observations(record.obs, record.goal, faults, successes, title,
-                                           record.seed)
-
-
 class BagRenderError(ValueError):
     """A bag that holds nothing to draw (no such episode, only partial ones)."""
 
@@ -269,7 +257,7 @@ def render_bag(bag: str | os.PathLike[str], episodes: Sequence[int] | None,
     ``RenderUnavailable`` without OpenGL.
     """
     from magcla_ros.bag.episodes import read_bag
-    from magcla_ros.core.render import HandScene
+    from magcla_ros.core.render import EpisodeStates, HandScene
 
     bag = pathlib.Path(bag)
     report = read_bag(bag, task=task)
@@ -284,7 +272,7 @@ def render_bag(bag: str | os.PathLike[str], episodes: Sequence[int] | None,
     if not drawn:
         reasons = '; '.join(f'{r.label}: {r.skipped}' for r in skipped) or 'no episodes'
         raise BagRenderError(f'{bag}: no whole episode to draw ({reasons})')
-    states = [bag_episode_states(r, f'{bag.stem} {r.label}, seed {r.seed}') for r in drawn]
+    states = [EpisodeStates.from_record(r, f'{bag.stem} {r.label}, seed {r.seed}') for r in drawn]
     with HandScene(task, config=config) as scene:
         path, what = write_output(out, [states], scene, keyframes, config.caption, config.fps)
     notes = [f'left out {r.label} (not whole: {r.skipped})' for r in skipped]

@@ -109,6 +109,17 @@ def get_task(task: str | TaskSpec) -> TaskSpec:
             f'unknown task {task!r}; known tasks: {", ".join(TASKS)}') from None
 
 
+def load_hand_model(task: str | TaskSpec) -> Any:
+    """Load the task's ``mujoco.MjModel``: its names and partition, for a reader without an env.
+
+    Only MuJoCo and the MJCF file: the nodes, the commands and the bag readers call it without
+    loading gymnasium-robotics or torch.
+    """
+    import mujoco  # local: importing the table must stay light
+
+    return mujoco.MjModel.from_xml_path(str(get_task(task).model_path))
+
+
 def make_reference_env(task: str | TaskSpec) -> Any:
     """Create the gymnasium-robotics env of ``task``, with its 100-step TimeLimit.
 

@@ -44,7 +44,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from magcla_ros.core.hand import partition_from_model
-from magcla_ros.core.tasks import EPISODE_STEPS
+from magcla_ros.core.tasks import EPISODE_STEPS, load_hand_model
 from magcla_ros.nodes import conversions, spinning, topics
 from magcla_ros.nodes.parameter_checks import check_agent_parameters
 
@@ -98,7 +98,7 @@ class AgentNode(Node):
         self.noise = noise
         self.rng = np.random.default_rng(seed)
         task = self.policy.manifest['task']
-        hand_model = conversions.load_hand_model(task)
+        hand_model = load_hand_model(task)
         self.partition = partition_from_model(hand_model)
         self.joint_names = conversions.HandNames.from_model(hand_model).joints
         observed = set(self.policy.observed_actuators.tolist())

@@ -476,14 +476,3 @@ def agent_diagnostics(stamp: Time, agents: Mapping[str, tuple[bool, str]]) -> Di
             level=DiagnosticStatus.OK if alive else DiagnosticStatus.STALE,
             name=f'magcla/agent/{agent}', hardware_id=agent, message=text))
     return message
-
-
-# ---------------------------------------------------------------- the model
-
-def load_hand_model(task: str) -> Any:
-    """Load the task's ``mujoco.MjModel`` (names, partition) for a node without an env."""
-    import mujoco
-
-    from magcla_ros.core.tasks import get_task
-
-    return mujoco.MjModel.from_xml_path(str(get_task(task).model_path))

@@ -29,6 +29,7 @@ from std_msgs.msg import String
 from magcla_ros.core.fault_schedule import (
     format_fault_schedule, format_faults, parse_fault_schedule, scheduled_faults)
 from magcla_ros.core.hand import HandPartition, partition_from_model
+from magcla_ros.core.tasks import load_hand_model
 from magcla_ros.nodes import conversions, spinning, topics
 
 MAX_REQUEST_CHARS = 256
@@ -65,7 +66,7 @@ class FaultNode(Node):
         task = self.declare_parameter('task', 'block').value
         initial = self.declare_parameter('faults', 'none').value
         schedule_text = self.declare_parameter('schedule', '').value
-        self.partition = partition_from_model(conversions.load_hand_model(task))
+        self.partition = partition_from_model(load_hand_model(task))
         # Bad parameters are a start-up error: better than running a test without its fault.
         self.requested = self.partition.parse_faults(initial)
         self.schedule = parse_fault_schedule(schedule_text, self.partition)

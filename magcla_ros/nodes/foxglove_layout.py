@@ -28,8 +28,8 @@ import foxglove.layouts as fl
 
 from magcla_ros.core.config import config_dir, load_yaml
 from magcla_ros.core.hand import AGENT_NAMES, partition_from_model
+from magcla_ros.core.tasks import load_hand_model
 from magcla_ros.nodes import topics
-from magcla_ros.nodes.conversions import load_hand_model
 
 LAYOUT_FILE = 'foxglove_layout.json'
 LAYOUT_PATH = config_dir() / LAYOUT_FILE

@@ -12,7 +12,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from magcla_ros.core.hand import NO_FAULT
+from magcla_ros.core.hand import AGENT_NAMES, NO_FAULT
 from magcla_ros.core.hand_env import GOAL_DIM, goal_distance
 from magcla_ros.core.render.scene import HandScene, JOINT_POSITIONS, OBJECT_POSE
 
@@ -76,6 +76,19 @@ class EpisodeStates:
         return cls(observations[:, JOINT_POSITIONS].copy(), observations[:, OBJECT_POSE].copy(),
                    goals.copy(), [tuple(f) for f in faults], [bool(s) for s in successes],
                    title, seed)
+
+    @classmethod
+    def from_record(cls, record: Any, title: str) -> EpisodeStates:
+        """States of one whole episode of a bag, as the recorder wrote them.
+
+        ``record`` is a :class:`~magcla_ros.bag.records.EpisodeRecord`: per step, the
+        observation, the fault set in ``/episode/status`` and the success flag.
+        """
+        steps = range(len(record.obs))
+        faults = [disabled_fingers(record.faults.get(i, NO_FAULT), AGENT_NAMES) for i in steps]
+        successes = [bool(record.successes.get(i, False)) for i in steps]
+        return cls.from_observations(record.obs, record.goal, faults, successes, title,
+                                     record.seed)
 
     def info(self, index: int) -> StepInfo:
         """Return the caption of state ``index``."""

@@ -47,13 +47,13 @@ def draw_preview(bag: pathlib.Path, out: pathlib.Path, step: int, task: str = 'b
     import matplotlib.pyplot as plt
 
     from magcla_ros.bag.episodes import read_bag
-    from magcla_ros.commands.render import bag_episode_states
+    from magcla_ros.core.render.episodes import EpisodeStates
 
     report = read_bag(bag, with_commands=True, task=task)
     record = next((r for r in report.episodes if r.used), None)
     if record is None:
         raise ValueError(f'{bag}: no whole episode to draw')
-    states = bag_episode_states(record, f'{bag.stem} {record.label}')
+    states = EpisodeStates.from_record(record, f'{bag.stem} {record.label}')
     if not 0 <= step < len(states):
         raise ValueError(f'--step must be 0 to {len(states) - 1}, got {step}')
     with HandScene(task, 720, 620) as view, HandScene(task, 320, 320) as camera:
