@@ -81,6 +81,15 @@ few lines.
 
 def domain_is_free(domain_id: int) -> bool:
     """Tell whether no DDS participant here uses ``domain_id`` (none of its ports is bound)."""
+    return local_participant_count(domain_id) == 0
+
+
+def local_participant_count(domain_id: int) -> int:
+    """Count the DDS participants on this machine that use ``domain_id``: their ports bound.
+
+    Each participant binds the discovery port of its participant index, the first one free.
+    """
+    count = 0
     for participant in range(PROBED_PARTICIPANTS):
         port = (DDS_PORT_BASE + DDS_DOMAIN_GAIN * domain_id + DDS_UNICAST_OFFSET
                 + 2 * participant)
@@ -88,8 +97,8 @@ def domain_is_free(domain_id: int) -> bool:
             try:
                 probe.bind(('127.0.0.1', port))
             except OSError:
-                return False
-    return True
+                count += 1
+    return count
 
 
 def parse_domain_id(text: str) -> int:

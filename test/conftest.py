@@ -1,14 +1,29 @@
 """Fixtures shared by several test files."""
 
 import importlib.util
+import os
 import pathlib
 import sys
+import uuid
 from types import ModuleType
 from typing import Callable, Iterator
 
+import domains
 import pytest
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Name the session for domains.py (before pytest-xdist starts its workers)."""
+    if not hasattr(config, 'workerinput'):  # the main process, not an xdist worker
+        os.environ[domains.RUN_VARIABLE] = uuid.uuid4().hex
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """Remove the session's domain claims once every worker is done."""
+    if not hasattr(config, 'workerinput'):
+        domains.claims_file().unlink(missing_ok=True)
 
 
 @pytest.fixture
@@ -22,6 +37,19 @@ def load_tool() -> Callable[[str], ModuleType]:
         spec.loader.exec_module(tool)
         return tool
     return load
+
+
+@pytest.fixture(scope='session')
+def model(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
+    """An untrained block model (random actors), exported once for the whole session.
+
+    What the graph tests run (the hand moves, so executed actions are a sharp check). Read
+    only: a test that changes a model copies it first. test_policy and test_partition have
+    a ``model`` fixture of their own.
+    """
+    from test_graph import export_untrained_model
+
+    return export_untrained_model(tmp_path_factory.mktemp('models') / 'untrained')
 
 
 @pytest.fixture(scope='session', autouse=True)

@@ -19,6 +19,7 @@ import sys
 from typing import Any
 
 import numpy as np
+from domains import new_domain
 import pytest
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -27,7 +28,6 @@ from hypothesis import given, HealthCheck, settings, strategies as st
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import JointState
 
-from magcla_ros.core import fault_schedule
 from magcla_ros.core.hand import AGENT_NAMES, partition_from_model
 from magcla_ros.core.tasks import load_hand_model
 from magcla_ros.nodes import conversions as conv
@@ -268,51 +268,101 @@ fault_words = st.one_of(st.sampled_from([*AGENT_NAMES, 'none', 'NONE', ' Thumb '
                                          ' ']), st.text(max_size=8))
 
 
+@st.composite
+def fault_texts(draw: Any) -> tuple[str, frozenset[str] | None]:
+    """A fault set's text and the set it names (None: it names something that is no finger).
+
+    The set is drawn first and then written as a user may write it (any case, blanks around
+    names, duplicates, any order); the expected value is the drawn set, not a parse of the text.
+    """
+    kind = draw(st.sampled_from(['fingers', 'none', 'unknown']))
+    if kind == 'none':
+        return draw(st.sampled_from(['none', 'NONE', ' None ', '', ' ', ',', ' , '])), frozenset()
+    names = draw(st.lists(st.sampled_from(AGENT_NAMES), min_size=1, max_size=4))
+    words = [draw(st.sampled_from([name, name.upper(), f' {name.title()} '])) for name in names]
+    if kind == 'unknown':  # 'none' among fingers is no finger either
+        words.insert(draw(st.integers(0, len(words))),
+                     draw(st.sampled_from(['pinky', 'none', 'thumbs', 'x', 'Thumb.'])))
+        return ','.join(words), None
+    return ','.join(words), frozenset(names)
+
+
+@st.composite
+def schedule_texts(draw: Any) -> tuple[str, tuple | None]:
+    """A fault schedule's text and the schedule it names (None: a bad step or fault set).
+
+    Steps 0..EPISODE_STEPS are steps of an episode; a step given twice keeps its last set.
+    """
+    from magcla_ros.core.hand_env import EPISODE_STEPS
+
+    entries = draw(st.lists(st.tuples(st.integers(-5, 120), fault_texts()), max_size=3))
+    text = ';'.join(f'{step}:{faults}' for step, (faults, _) in entries)
+    if any(not 0 <= step <= EPISODE_STEPS or names is None for step, (_, names) in entries):
+        return text, None
+    return text, tuple(sorted({step: names for step, (_, names) in entries}.items()))
+
+
+ANY_OUTCOME = 'any'
+"""For text drawn at random: it parses or is refused, never anything else."""
+
+
 @SETTINGS
-@given(st.lists(st.tuples(st.sampled_from(['requested', 'schedule', 'active', 'other']),
-                          st.one_of(st.lists(fault_words, max_size=4).map(','.join),
-                                    st.text(max_size=30),
-                                    st.lists(st.tuples(st.integers(-5, 120), fault_words),
-                                             max_size=3).map(lambda entries: ';'.join(
-                                                 f'{s}:{f}' for s, f in entries)))),
-                max_size=4))
-def test_fault_states_parse_or_raise_message_error(items: list[tuple[str, str]]) -> None:
+@given(st.one_of(st.none(), fault_texts(), st.text(max_size=30).map(lambda t: (t, ANY_OUTCOME))),
+       st.one_of(st.none(), schedule_texts(),
+                 st.text(max_size=30).map(lambda t: (t, ANY_OUTCOME))),
+       st.text(max_size=30))
+def test_fault_states_parse_or_raise_message_error(
+        requested: tuple[str, Any] | None, schedule: tuple[str, Any] | None, other: str) -> None:
+    items = [('other', other)]
+    items += [('requested', requested[0])] if requested is not None else []
+    items += [('schedule', schedule[0])] if schedule is not None else []
     message = DiagnosticStatus(name='faults', values=[KeyValue(key=k, value=v)
                                                       for k, v in items])
-    values = dict(items)
-    try:
-        requested = PARTITION.parse_faults(values['requested'])
-        schedule = fault_schedule.parse_fault_schedule(values.get('schedule', ''), PARTITION)
-    except (KeyError, ValueError):
+    if ANY_OUTCOME in [drawn[1] for drawn in (requested, schedule) if drawn is not None]:
+        try:
+            got_requested, got_schedule = conv.faults_from_state_message(message, PARTITION)
+        except MessageError:
+            return
+        assert got_requested <= set(AGENT_NAMES)
+        assert all(faults <= set(AGENT_NAMES) for _, faults in got_schedule)
+        return
+    if requested is None or requested[1] is None or (schedule is not None
+                                                     and schedule[1] is None):
         with pytest.raises(MessageError):
             conv.faults_from_state_message(message, PARTITION)
         return
-    assert conv.faults_from_state_message(message, PARTITION) == (requested, schedule)
-    assert requested <= set(AGENT_NAMES)
+    assert conv.faults_from_state_message(message, PARTITION) == (
+        requested[1], schedule[1] if schedule is not None else ())
+
+
+# Values as the simulator writes them (JSON of a value; the expected value is that value) and
+# text that no JSON value starts with ('@'), kept as text.
+status_values = st.one_of(
+    st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=20),
+              st.lists(st.integers(), max_size=3)).map(lambda value: (json.dumps(value), value)),
+    st.text(max_size=30).map(lambda text: ('@' + text, '@' + text)))
 
 
 @SETTINGS
-@given(st.lists(st.tuples(st.text(max_size=10), st.text(max_size=40)), max_size=5),
+@given(st.dictionaries(st.text(max_size=10), status_values, max_size=5),
        st.sampled_from(['episode', 'other']), st.integers(0, 2))
 def test_episode_status_values_decode_or_raise_message_error(
-        items: list[tuple[str, str]], name: str, count: int) -> None:
-    status = DiagnosticStatus(name=name, values=[KeyValue(key=k, value=v) for k, v in items])
+        values: dict[str, tuple[str, Any]], name: str, count: int) -> None:
+    status = DiagnosticStatus(name=name, values=[KeyValue(key=k, value=text)
+                                                 for k, (text, _) in values.items()])
     message = DiagnosticArray(status=[status] * count)
     if count != 1 or name != 'episode':
         with pytest.raises(MessageError):
             conv.episode_status_values(message)
         return
     got = conv.episode_status_values(message)
-    for key, value in dict(items).items():
-        try:
-            expected = json.loads(value)
-        except ValueError:
-            assert got[key] == value  # not JSON: kept as text
-            continue
-        if expected != expected:  # 'NaN' decodes to a NaN, which equals nothing
-            assert got[key] != got[key]
+    expected = {key: value for key, (_, value) in values.items()}
+    assert got.keys() == expected.keys()
+    for key, value in expected.items():
+        if isinstance(value, float) and math.isnan(value):  # NaN equals nothing, itself included
+            assert isinstance(got[key], float) and math.isnan(got[key])
         else:
-            assert got[key] == expected
+            assert got[key] == value and type(got[key]) is type(value), key
 
 
 def test_deeply_nested_status_value_is_kept_as_text() -> None:
@@ -442,7 +492,6 @@ def test_channels_of_unknown_types_and_encodings_are_skipped_everywhere(
     from magcla_ros.bag.episodes import read_bag
     from magcla_ros.bag.replay import replay
     from magcla_ros.cli import main
-    from magcla_ros.launcher import free_domain_id
     from magcla_ros.nodes import topics
 
     path = tmp_path / 'foreign.mcap'
@@ -471,7 +520,7 @@ def test_channels_of_unknown_types_and_encodings_are_skipped_everywhere(
     shown = capsys.readouterr().out.splitlines()
     for topic, why in report.foreign_topics.items():
         assert any(line.split()[0] == topic and f'(skipped: {why})' in line for line in shown)
-    result = replay(path, domain_id=free_domain_id(start=60), discovery_wait_s=0.0,
+    result = replay(path, domain_id=new_domain(), discovery_wait_s=0.0,
                     linger_s=0.0, say=lambda line: None)
     assert result.published == {} and set(result.skipped_topics) == set(channels)
     assert not (tmp_path / 'pwned').exists() and not pathlib.Path('pwned').exists()
@@ -480,8 +529,9 @@ def test_channels_of_unknown_types_and_encodings_are_skipped_everywhere(
 # ---------------------------------------------------------------- parameters
 
 @pytest.fixture(scope='module')
-def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, pathlib.Path]:
-    """A MAGCLA and a DDPG model of the hand, and a model of the toy task (another layout)."""
+def models(model: pathlib.Path, tmp_path_factory: pytest.TempPathFactory
+           ) -> dict[str, pathlib.Path]:
+    """A MAGCLA (the session's) and a DDPG model of the hand, and one of the toy task."""
     from test_graph import export_untrained_model
 
     from magcla_ros.core.layout import ObservationLayout
@@ -493,7 +543,7 @@ def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, pathlib.Path]:
     root = tmp_path_factory.mktemp('models')
     toy = MultiAgentDDPG(ObservationLayout(make_toy_partition(), 'magcla', 4, 2),
                          load_train_config('smoke', {'task': 'toy'}), device='cpu')
-    return {'magcla': export_untrained_model(root / 'magcla'),
+    return {'magcla': model,
             'ddpg': export_untrained_model(root / 'ddpg', algo='ddpg'),
             'toy': export_policy(toy, root / 'toy', {'task': 'toy', 'replay': 'sher'})}
 
@@ -518,7 +568,7 @@ def run_all(commands: list[list[str]], env: dict[str, str]) -> list[subprocess.C
 @pytest.mark.slow
 def test_bad_parameters_exit_2_with_one_clear_line(models: dict[str, pathlib.Path],
                                                    tmp_path: pathlib.Path) -> None:
-    from magcla_ros.launcher import free_domain_id, graph_environment, node_command
+    from magcla_ros.launcher import graph_environment, node_command
 
     existing = tmp_path / 'existing.mcap'
     existing.write_bytes(b'somebody else\'s bag')
@@ -542,7 +592,7 @@ def test_bad_parameters_exit_2_with_one_clear_line(models: dict[str, pathlib.Pat
          "compression must be one of ['none', 'zstd']"),
         ('recorder_node', {'path': str(existing)}, 'File exists'),
     ]
-    env = graph_environment(free_domain_id(start=60))
+    env = graph_environment(new_domain())
     commands = [node_command(node, parameters) for node, parameters, _ in cases]
     commands += [
         [sys.executable, '-m', 'magcla_ros.cli', 'launch', '--model', magcla, '--task', 'egg'],
@@ -566,28 +616,29 @@ def test_bad_parameters_exit_2_with_one_clear_line(models: dict[str, pathlib.Pat
 
 @pytest.mark.slow
 def test_simulator_parameter_of_the_wrong_type_exits_2() -> None:
-    from magcla_ros.launcher import free_domain_id, graph_environment, node_command
+    from magcla_ros.launcher import graph_environment, node_command
 
     result = run_all([node_command('sim_node', {'episodes': 'many'})],
-                     graph_environment(free_domain_id(start=60)))[0]
+                     graph_environment(new_domain()))[0]
     assert result.returncode == 2 and "expecting type 'INTEGER'" in result.stderr
     assert 'Traceback' not in result.stderr
 
 
 @pytest.mark.slow
-def test_agent_refuses_a_model_of_another_task(tmp_path: pathlib.Path) -> None:
-    from test_graph import export_untrained_model
+def test_agent_refuses_a_model_of_another_task(model: pathlib.Path,
+                                               tmp_path: pathlib.Path) -> None:
+    import shutil
 
     from magcla_ros.core.policy import MANIFEST_FILE
-    from magcla_ros.launcher import free_domain_id, graph_environment, node_command
+    from magcla_ros.launcher import graph_environment, node_command
 
-    egg = export_untrained_model(tmp_path / 'egg')
+    egg = pathlib.Path(shutil.copytree(model, tmp_path / 'egg'))  # the session's, copied
     manifest = json.loads((egg / MANIFEST_FILE).read_text())
     manifest['task'] = 'egg'
     (egg / MANIFEST_FILE).write_text(json.dumps(manifest))
     command = node_command('agent_node', {'finger': 'thumb', 'model': str(egg),
                                           'task': 'block'})
-    process = subprocess.Popen(command, env=graph_environment(free_domain_id(start=60)),
+    process = subprocess.Popen(command, env=graph_environment(new_domain()),
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines = []
     try:

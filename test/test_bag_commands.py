@@ -10,12 +10,11 @@ import json
 import pathlib
 
 import numpy as np
+from domains import new_domain
 import pytest
 
 from magcla_ros.cli import main
 from test_bag_episodes import rollout, write_bag
-
-USED_DOMAINS: list[int] = []
 
 
 @pytest.fixture(scope='module')
@@ -158,10 +157,8 @@ def test_train_from_bags_exports_a_loadable_policy(fault_bag, tmp_path, capsys) 
 
 
 def _domain() -> int:
-    from magcla_ros.launcher import free_domain_id
 
-    domain = free_domain_id(start=80, avoid=USED_DOMAINS)
-    USED_DOMAINS.append(domain)
+    domain = new_domain()
     return domain
 
 

@@ -13,6 +13,7 @@ import pathlib
 import subprocess
 
 import numpy as np
+from domains import new_domain
 import pytest
 
 from magcla_ros.commands.launch import GraphOptions
@@ -20,13 +21,6 @@ from test_graph import Graph, Listener
 
 pytestmark = pytest.mark.slow
 SIZE = 64
-
-
-@pytest.fixture(scope='module')
-def model(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
-    from test_graph import export_untrained_model
-
-    return export_untrained_model(tmp_path_factory.mktemp('models') / 'untrained')
 
 
 def test_camera_node_publishes_decodable_pictures_that_the_bag_keeps(
@@ -90,11 +84,9 @@ def test_camera_node_publishes_decodable_pictures_that_the_bag_keeps(
 def test_camera_node_refuses_bad_parameters_with_one_line() -> None:
     import sys
 
-    from magcla_ros.launcher import free_domain_id, graph_environment, node_command
-    from test_graph import USED_DOMAINS
+    from magcla_ros.launcher import graph_environment, node_command
 
-    domain = free_domain_id(start=60, avoid=USED_DOMAINS)
-    USED_DOMAINS.append(domain)
+    domain = new_domain()
     for parameters, message in (({'format': 'bmp'}, 'format must be one of jpeg, png'),
                                 ({'rate': 0.0}, 'rate must lie in (0, 100]'),
                                 ({'width': 63}, 'width: must be an even number')):

@@ -12,7 +12,7 @@
   ``--resume`` completes with exactly the uninterrupted run's parameters; the half-written
   checkpoint is never loaded.
 
-Every graph runs on its own ROS_DOMAIN_ID (``USED_DOMAINS`` of test_graph.py: never reused).
+Every graph runs on its own ROS_DOMAIN_ID (``domains.new_domain``: never reused).
 """
 from __future__ import annotations
 
@@ -29,11 +29,12 @@ import time
 from typing import Any, Callable, Iterator
 
 import numpy as np
+from domains import new_domain
 import pytest
-from test_graph import export_untrained_model, FINGERS, Graph, Listener, USED_DOMAINS
+from test_graph import FINGERS, Graph, Listener
 
 from magcla_ros.commands.launch import GraphOptions
-from magcla_ros.launcher import free_domain_id, graph_environment
+from magcla_ros.launcher import graph_environment
 
 AGENT_TIMEOUT = 0.5
 """The shipped agent_timeout (config/graph.yaml): the bound is measured with the default."""
@@ -49,11 +50,6 @@ commands, 2026-12-15.)
 """
 BOUNDS: dict[str, list[float]] = {}
 """Measured kill -> STALE times per mode, printed at the end of each graph test."""
-
-
-@pytest.fixture(scope='module')
-def model(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
-    return export_untrained_model(tmp_path_factory.mktemp('models') / 'untrained')
 
 
 class TimedListener(Listener):
@@ -190,8 +186,7 @@ STARTED = re.compile(r'^\[launch\]\s+started (\w+) \(pid (\d+)\)')
 @pytest.mark.slow
 def test_realtime_magcla_launch_respawns_each_killed_agent_which_rejoins(
         model: pathlib.Path, tmp_path: pathlib.Path) -> None:
-    domain = free_domain_id(start=20, avoid=USED_DOMAINS)
-    USED_DOMAINS.append(domain)
+    domain = new_domain()
     command = [sys.executable, '-m', 'magcla_ros.cli', 'launch', '--model', str(model),
                '--mode', 'realtime', '--no-record', '--respawn-agents', '--episodes', '0',
                '--agent-timeout', str(AGENT_TIMEOUT), '--domain-id', str(domain),
@@ -287,8 +282,7 @@ def test_recorder_with_a_full_disk_says_so_and_keeps_every_flushed_message(
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of death
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
-    domain = free_domain_id(start=20, avoid=USED_DOMAINS)
-    USED_DOMAINS.append(domain)
+    domain = new_domain()
     env = graph_environment(domain)
     path = tmp_path / 'full.mcap'
     recorder = subprocess.Popen(
@@ -428,10 +422,14 @@ def test_killed_training_resumes_to_the_same_parameters(
 
 def test_a_stopped_recorder_holds_the_lockstep_graph_and_its_bag_loses_no_step(
         tmp_path: pathlib.Path, model: pathlib.Path) -> None:
-    """SIGSTOP the recorder mid-run: the simulator waits for it, then every episode is whole."""
+    """SIGSTOP the recorder mid-run: the simulator waits for it, then every episode is whole.
+
+    Timed against the same graph unheld (its second episode), not against a fixed rate: on a
+    loaded machine it stepped 16 steps/s instead of 100-190 (2026-12-25).
+    """
     from magcla_ros.bag.episodes import read_bag
 
-    episodes, lag = 5, 50
+    episodes, lag = 6, 50
     running = Graph(GraphOptions(model=str(model), episodes=episodes, record=True,
                                  bag_dir=str(tmp_path / 'bags'), agent_timeout=5.0,
                                  sim_overrides={'recorder_lag_steps': lag,
@@ -439,23 +437,26 @@ def test_a_stopped_recorder_holds_the_lockstep_graph_and_its_bag_loses_no_step(
     running.launcher.start()
     try:
         running.wait_until(lambda: len(running.episodes()) >= 1, 120, 'the first episode')
+        first_done = time.monotonic()
+        running.wait_until(lambda: len(running.episodes()) >= 2, 120, 'the second episode')
+        unheld = time.monotonic() - first_done
         recorder = running.launcher.children['recorder'].process.pid
         os.kill(recorder, signal.SIGSTOP)
         try:
             before = len(running.episodes())
-            time.sleep(4.0)  # unheld, the graph steps ~100-190 steps/s: 4-7 episodes
+            time.sleep(3 * unheld)  # unheld, three episodes' time
             during = len(running.episodes())
         finally:
             os.kill(recorder, signal.SIGCONT)
         released = time.monotonic()
         # Held within lag steps (plus the step in progress) of where the recorder stopped.
-        assert during - before <= 1, running.text()
+        assert during - before <= 1, (unheld, running.text())
         running.wait_until(lambda: len(running.episodes()) >= episodes, 180, 'every episode')
-        # The baseline that makes the hold a hold: released, the same graph ran at least two
-        # episodes per 4 s (measured 4-7 unheld), not the one at most while the recorder slept.
+        # The baseline that makes the hold a hold: released, the same graph ran faster than
+        # the one episode at most in three episodes' time while the recorder slept.
         assert during < episodes, running.text()  # the hold began in the first episodes
         seconds_per_episode = (time.monotonic() - released) / (episodes - during)
-        assert seconds_per_episode < 2.0, (seconds_per_episode, running.text())
+        assert seconds_per_episode < 3 * unheld, (seconds_per_episode, unheld, running.text())
         running.wait_until(lambda: running.launcher.exit_codes.get('sim') is not None, 180,
                            'the run to end')
         assert running.launcher.exit_codes['sim'] == 0, running.text()

@@ -19,6 +19,9 @@ from magcla_ros.nodes.command_gate import AgentLink, CommandGate  # noqa: E402
 
 TIMEOUT = 0.05
 PERIOD = 0.01
+NO_WAIT_TIMEOUT = 30.0
+"""A timeout for checks that the gate did not wait: a wait for it shows however loaded the
+machine (a check against 50 ms failed whenever the test thread was descheduled that long)."""
 
 
 class Log:
@@ -38,10 +41,11 @@ class Log:
 
 
 def make_gate(mode: str, agents: tuple[str, ...] = ('thumb', 'index'),
-              startup_timeout: float = 0.0) -> tuple[CommandGate, Log]:
+              startup_timeout: float = 0.0, timeout: float = TIMEOUT
+              ) -> tuple[CommandGate, Log]:
     links = {a: AgentLink(a, np.array([i]), (f'J{i}',)) for i, a in enumerate(agents)}
     log = Log()
-    return CommandGate(links, mode, TIMEOUT, PERIOD, startup_timeout, threading.Event(),
+    return CommandGate(links, mode, timeout, PERIOD, startup_timeout, threading.Event(),
                        log), log
 
 
@@ -56,14 +60,14 @@ def join_all(gate: CommandGate, tick: int) -> None:
 
 
 def test_lockstep_step_passes_as_soon_as_every_agent_answered() -> None:
-    gate, _ = make_gate('lockstep')
+    gate, _ = make_gate('lockstep', timeout=NO_WAIT_TIMEOUT)
     gate.open_step(7, done=False)
     assert gate.take('thumb', action(0.1), 7, time.monotonic())  # joined: True once
     assert not gate.take('thumb', action(0.2), 7, time.monotonic())
     gate.take('index', action(0.3), 7, time.monotonic())
     started = time.monotonic()
     commands, changed = gate.gather_lockstep(7)
-    assert time.monotonic() - started < TIMEOUT and not changed
+    assert time.monotonic() - started < NO_WAIT_TIMEOUT and not changed
     assert commands['thumb'][0] == np.float32(0.2) and commands['index'][0] == np.float32(0.3)
     assert gate.waiting_tick is None
 
@@ -81,12 +85,14 @@ def test_lockstep_missing_agent_is_marked_stale_once_then_rejoins() -> None:
     assert not thumb.alive and thumb.timeouts == 1
     assert thumb.reason == f'stale: no command for episode 0 step 2 within {TIMEOUT} s'
     assert log.said('agent thumb stale')
-    # Not waited for any more: the next step passes with the live agent alone.
+    # Not waited for any more: the next step passes with the live agent alone (a wait for it
+    # would now take NO_WAIT_TIMEOUT).
+    gate.agent_timeout = NO_WAIT_TIMEOUT
     gate.open_step(3, done=False)
     gate.take('index', action(0.5), 3, time.monotonic())
     started = time.monotonic()
     commands, changed = gate.gather_lockstep(3)
-    assert time.monotonic() - started < TIMEOUT and not changed and thumb.timeouts == 1
+    assert time.monotonic() - started < NO_WAIT_TIMEOUT and not changed and thumb.timeouts == 1
     # A command again (even one answering an old step) brings it back, not rejected.
     assert gate.take('thumb', action(0.1), 2, time.monotonic())
     assert thumb.alive and thumb.rejected == 0 and log.said('agent thumb is back')

@@ -64,7 +64,9 @@ def test_an_agent_node_runs_its_policy_without_torch_or_gymnasium() -> None:
     # each of them seconds of CPU and 200 MB for nothing, and gymnasium-robotics (which
     # registers all its envs on import) 0.4 s; the agent reads only the hand's MJCF file. A
     # fresh interpreter builds a real agent node and runs its policy once.
-    from magcla_ros.launcher import free_domain_id, graph_environment
+    from domains import new_domain
+
+    from magcla_ros.launcher import graph_environment
 
     code = (
         'import sys\n'
@@ -82,6 +84,6 @@ def test_an_agent_node_runs_its_policy_without_torch_or_gymnasium() -> None:
         "print(sorted(m for m in ('torch', 'gymnasium', 'gymnasium_robotics')\n"
         '             if m in sys.modules))\n')
     result = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
-                            timeout=120, env=graph_environment(free_domain_id(start=60)))
+                            timeout=120, env=graph_environment(new_domain()))
     assert result.returncode == 0, result.stdout + result.stderr
     assert result.stdout.splitlines()[-1:] == ['[]'], f'the agent imported {result.stdout}'

@@ -6,12 +6,10 @@ import sys
 
 import pytest
 
-from test_graph import export_untrained_model
-
 
 @pytest.mark.slow
 def test_demo_runs_healthy_then_thumb_disabled_through_fault_topic(
-        tmp_path: pathlib.Path) -> None:
+        model: pathlib.Path, tmp_path: pathlib.Path) -> None:
     from diagnostic_msgs.msg import DiagnosticStatus
     from rclpy.serialization import deserialize_message
 
@@ -21,7 +19,6 @@ def test_demo_runs_healthy_then_thumb_disabled_through_fault_topic(
         return {deserialize_message(m.data, DiagnosticStatus).message
                 for m in read_messages(bag) if m.topic == '/faults/active'}
 
-    model = export_untrained_model(tmp_path / 'model')
     bags = tmp_path / 'bags'
     env = {k: v for k, v in os.environ.items() if k != 'ROS_DOMAIN_ID'}
     magcla = pathlib.Path(sys.executable).with_name('magcla')

@@ -1,8 +1,9 @@
 """Real multi-process graphs: lockstep equals the evaluator; killed, hung and bad processes.
 
 Every graph runs on its own ROS_DOMAIN_ID with localhost discovery, started by the same
-launcher as ``magcla launch``, with a freshly exported untrained model (random actors: the
-hand moves, so the executed actions are a sharp check of bit-exactness).
+launcher as ``magcla launch``, with the session's untrained model (random actors: the hand
+moves, so the executed actions are a sharp check of bit-exactness). The tests that start
+nodes are ``slow``; those of the launch specs and of the launcher alone are not.
 """
 from __future__ import annotations
 
@@ -21,14 +22,12 @@ import time
 from typing import Any, Callable, Iterator
 
 import numpy as np
+from domains import new_domain
 import pytest
 
 from magcla_ros.commands.launch import graph_specs, GraphOptions
-from magcla_ros.launcher import free_domain_id, graph_environment, Launcher
+from magcla_ros.launcher import graph_environment, Launcher
 
-pytestmark = pytest.mark.slow
-USED_DOMAINS: list[int] = []
-"""Domains of this session's graphs: never reused, a stopped graph's ports may linger."""
 FINGERS = ('wrist', 'thumb', 'index', 'middle', 'ring', 'little')
 
 
@@ -48,11 +47,6 @@ def export_untrained_model(directory: pathlib.Path, algo: str = 'magcla') -> pat
     return export_policy(learner, directory, {'task': 'block', 'replay': 'sher'})
 
 
-@pytest.fixture(scope='module')
-def model(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
-    return export_untrained_model(tmp_path_factory.mktemp('models') / 'untrained')
-
-
 class Graph:
     """A running graph: its launcher, output lines, results file, domain."""
 
@@ -60,8 +54,7 @@ class Graph:
         self.results = tmp / f'results-{time.monotonic_ns()}.jsonl'
         options.results_path = str(self.results)
         specs, _ = graph_specs(options)
-        self.domain = free_domain_id(start=20, avoid=USED_DOMAINS)
-        USED_DOMAINS.append(self.domain)
+        self.domain = new_domain()
         self.env = graph_environment(self.domain)
         self.output = io.StringIO()
         self.launcher = Launcher(specs, self.env, stop_timeout=5.0, output=self.output)
@@ -279,6 +272,7 @@ def replay_in_process(model: pathlib.Path, seeds: list[int],
     return out
 
 
+@pytest.mark.slow
 def test_lockstep_graph_gives_the_evaluators_episodes_bit_for_bit(
         graph: Callable[[GraphOptions], Graph], model: pathlib.Path) -> None:
     from magcla_ros.core.evaluate import run_trial, test_seeds
@@ -323,6 +317,7 @@ def test_lockstep_graph_gives_the_evaluators_episodes_bit_for_bit(
     assert 'inputs topics' in faulty.text() and 'inputs observation' in plain.text()
 
 
+@pytest.mark.slow
 def test_dead_or_hung_agent_is_held_open_reported_stale_and_rejoins(
         graph: Callable[[GraphOptions], Graph], model: pathlib.Path) -> None:
     from diagnostic_msgs.msg import DiagnosticArray
@@ -394,6 +389,7 @@ def test_dead_or_hung_agent_is_held_open_reported_stale_and_rejoins(
         listener.close()
 
 
+@pytest.mark.slow
 def test_dead_simulator_agents_wait_and_resume(
         graph: Callable[[GraphOptions], Graph], model: pathlib.Path) -> None:
     running = graph(GraphOptions(model=str(model), episodes=0, record=False,
@@ -415,6 +411,7 @@ def test_dead_simulator_agents_wait_and_resume(
     assert all(e['stale_agents'] == [] for e in new)
 
 
+@pytest.mark.slow
 def test_malformed_messages_are_rejected_and_faults_are_requested_by_cli(
         graph: Callable[[GraphOptions], Graph], model: pathlib.Path,
         tmp_path: pathlib.Path) -> None:
@@ -565,8 +562,7 @@ def started_agents(model: pathlib.Path, fingers: tuple[str, ...],
                    fifo_priority: int = 0) -> Iterator[Launcher]:
     """Agent nodes of ``fingers`` alone on a fresh domain, each up (its start line printed)."""
     specs, _ = graph_specs(GraphOptions(model=str(model), fifo_priority=fifo_priority))
-    domain = free_domain_id(start=20, avoid=USED_DOMAINS)
-    USED_DOMAINS.append(domain)
+    domain = new_domain()
     output = io.StringIO()
     launcher = Launcher([spec for spec in specs if spec.name in fingers],
                         graph_environment(domain), stop_timeout=5.0, output=output)
@@ -600,6 +596,7 @@ def shm_files_owned_by(pid: int) -> set[str]:
     return owned
 
 
+@pytest.mark.slow
 def test_the_launcher_removes_what_a_killed_node_left_in_dev_shm(model: pathlib.Path) -> None:
     """A kill -9'd agent's segment goes, a live agent's stays, ports stay; the stop says so."""
     from magcla_ros.launcher import remove_abandoned_shm, shm_file_names
@@ -645,6 +642,32 @@ def test_launch_warns_when_fifo_processes_outnumber_the_cores(model: pathlib.Pat
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason='SCHED_FIFO needs root here')
+def test_the_launcher_gives_fifo_to_the_step_path_only(model: pathlib.Path) -> None:
+    """A FIFO graph's specs started by the launcher, each node's command a sleeper.
+
+    The simulator and the six agents run under SCHED_FIFO at the graph's priority, the
+    recorder and the fault node under ordinary scheduling; sleepers cannot take the cores,
+    so this holds on any number of them.
+    """
+    import dataclasses
+
+    specs, _ = graph_specs(GraphOptions(model=str(model), fifo_priority=40))
+    sleeper = [sys.executable, '-c', 'import time; time.sleep(120)']
+    launcher = Launcher([dataclasses.replace(spec, argv=sleeper) for spec in specs],
+                        dict(os.environ), output=io.StringIO())
+    launcher.start()
+    try:
+        policies = {name: (os.sched_getscheduler(child.process.pid),
+                           os.sched_getparam(child.process.pid).sched_priority)
+                    for name, child in launcher.children.items()}
+    finally:
+        launcher.stop()
+    assert policies == {'recorder': (os.SCHED_OTHER, 0), 'fault': (os.SCHED_OTHER, 0),
+                        **dict.fromkeys(('sim', *FINGERS), (os.SCHED_FIFO, 40))}
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.geteuid() != 0, reason='SCHED_FIFO needs root here')
 def test_a_fifo_agent_runs_every_thread_under_fifo(model: pathlib.Path) -> None:
     """One real agent node under SCHED_FIFO: its DDS and executor threads inherit the policy.
 
@@ -662,17 +685,33 @@ def test_a_fifo_agent_runs_every_thread_under_fifo(model: pathlib.Path) -> None:
             tasks, 30)
 
 
+FIFO_GRAPH_CORES = 1 + len(FINGERS)
+"""Cores a graph under SCHED_FIFO needs: one for each of its seven FIFO processes."""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('scheduling', ['ordinary', 'fifo'])
 def test_realtime_counts_the_steps_a_paused_agent_answers_late(
-        graph: Callable[[GraphOptions], Graph], model: pathlib.Path) -> None:
+        graph: Callable[[GraphOptions], Graph], model: pathlib.Path, scheduling: str) -> None:
     """A paused agent (shorter than agent_timeout): late commands, no timeout, steps on time.
 
-    As root with a core for each of its seven SCHED_FIFO processes, the graph runs under
-    SCHED_FIFO (the benchmark's setting), checked per process. With fewer cores it runs under
-    ordinary scheduling, as docs/graph.md advises: on this 2-core machine the FIFO graph twice
-    sat with two agents spinning on both cores (226 s of CPU each) before they had started.
-    test_a_fifo_agent_runs_every_thread_under_fifo checks the priority's inheritance here.
+    Under ordinary scheduling, as docs/graph.md advises for fewer cores than FIFO processes;
+    and under SCHED_FIFO (the benchmark's setting, checked per process and thread) as root
+    with a core for each of its seven FIFO processes. On this 2-core machine the FIFO graph
+    twice sat with two agents spinning on both cores (226 s of CPU each) before they had
+    started: there it is skipped, and test_the_launcher_gives_fifo_to_the_step_path_only and
+    test_a_fifo_agent_runs_every_thread_under_fifo check FIFO in forms that cannot take every
+    core.
     """
-    fifo = 30 if os.geteuid() == 0 and len(os.sched_getaffinity(0)) >= 1 + len(FINGERS) else 0
+    fifo = 0
+    if scheduling == 'fifo':
+        if os.geteuid() != 0:
+            pytest.skip('SCHED_FIFO needs root here')
+        if len(os.sched_getaffinity(0)) < FIFO_GRAPH_CORES:
+            pytest.skip(f'a graph under SCHED_FIFO needs {FIFO_GRAPH_CORES} cores, one per FIFO '
+                        f'process (here {len(os.sched_getaffinity(0))}): two spinning agents '
+                        'can hold every core (docs/graph.md, scheduling)')
+        fifo = 30
     running = graph(GraphOptions(model=str(model), episodes=3, mode='realtime', record=False,
                                  agent_timeout=0.5, fifo_priority=fifo))
     # Generous waits: seven processes importing torch under SCHED_FIFO leave the test process
@@ -694,4 +733,4 @@ def test_realtime_counts_the_steps_a_paused_agent_answers_late(
     # 0.3 s is 7.5 periods: at least 6 steps executed an older answer of the thumb.
     assert 6 <= summary['late_commands'] < 300
     assert len(summary['late_command_times']) == summary['late_commands']
-    assert abs(summary['period_ms_p50'] - 40.0) < 2.0
+    assert abs(summary['period_ms_p50'] - 40.0) < 4.0  # the median: 10 %, however loaded

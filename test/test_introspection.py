@@ -20,17 +20,17 @@ import time
 import types
 from typing import Any, Iterator
 
+from domains import new_domain
 import pytest
 import yaml
 
 from magcla_ros.bag.msgdefs import MessageDefinitionError, interface_class
 from magcla_ros.cli import main as magcla
-from magcla_ros.launcher import free_domain_id, graph_environment
+from magcla_ros.launcher import graph_environment
 from magcla_ros.nodes.introspection import (
     MessageValueError, RateMeter, fill_message, format_message, format_rate, message_to_data,
     parameter_text, parse_values, subscription_qos, topic_lines)
 
-from test_graph import USED_DOMAINS
 
 BIN = pathlib.Path(sys.executable).parent
 
@@ -423,7 +423,7 @@ def test_bad_numbers_are_usage_errors(argv: list[str]) -> None:
 
 def test_a_reader_that_goes_away_ends_the_command_quietly() -> None:
     """``magcla topic echo ... | head``: exit code 141 (SIGPIPE's), no message, no traceback."""
-    env = graph_environment(free_domain_id(start=20, avoid=USED_DOMAINS))
+    env = graph_environment(new_domain())
     process = subprocess.Popen([str(BIN / 'magcla'), 'topic', 'list', '--wait', '0.2'],
                                env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                text=True)
@@ -441,8 +441,7 @@ class Peer:
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
 
-        self.domain = free_domain_id(start=20, avoid=USED_DOMAINS)
-        USED_DOMAINS.append(self.domain)
+        self.domain = new_domain()
         self.env = graph_environment(self.domain)
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = self.env['ROS_AUTOMATIC_DISCOVERY_RANGE']
         self.context = Context()
@@ -563,18 +562,8 @@ def test_topic_info_type_find_and_node_info_describe_a_running_node(peer: Peer) 
         ['std_msgs/msg/String']
     assert '/faults/latched' in peer.listing('topic', 'find', 'std_msgs/String',
                                              expected='/faults/latched')
-    # A topic that appears after --wait: the command waits on for it (up to --timeout).
-    late = subprocess.Popen([str(BIN / 'magcla'), 'topic', 'type', '/late', '--wait', '1',
-                             '--timeout', '60'], env=peer.env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 60
-    while ('magcla_topic_type', '/') not in peer.node.get_node_names_and_namespaces():
-        assert time.monotonic() < deadline and late.poll() is None, late.communicate()
-        time.sleep(0.1)
-    time.sleep(1.5)  # past its --wait
-    peer.node.create_publisher(String, '/late', 10)
-    out, errors = late.communicate(timeout=60)
-    assert (late.returncode, out) == (0, 'std_msgs/msg/String\n'), errors
+    # A topic that appears once discovery has settled is waited for (up to --timeout):
+    # test_discovery_waits_on_for_the_topic_asked_about_once_all_else_has_settled.
     assert peer.listing('service', 'type', '/sim/step', expected='std_srvs/srv/Trigger') == \
         ['std_srvs/srv/Trigger']
     assert peer.listing('service', 'find', 'std_srvs/Trigger', expected='/sim/step') == \
@@ -599,6 +588,43 @@ def test_topic_info_type_find_and_node_info_describe_a_running_node(peer: Peer) 
     assert lines[-4:] == ['  Action Servers:', '', '  Action Clients:', '']
     result = peer.magcla('node', 'info', '/agent_nobody', '--wait', '1', '--timeout', '2')
     assert result.returncode == 1 and 'unknown node /agent_nobody' in result.stderr
+
+
+def test_discovery_waits_on_for_the_topic_asked_about_once_all_else_has_settled(
+        peer: Peer) -> None:
+    """``magcla topic type /late``: a topic that appears after discovery settled is waited for.
+
+    ``known`` (is the topic there?) is asked last, once ``--wait`` has passed and discovery has
+    settled: from then on only the missing topic holds the answer back. It is published then,
+    and the answer is its type, not ``unknown topic`` (``--timeout`` is far off).
+    """
+    import argparse
+
+    from std_msgs.msg import String
+
+    from magcla_ros.commands.graph_client import discovered, types_of
+
+    settled_without_it = threading.Event()
+
+    def look(node: Any) -> list[str] | None:
+        return types_of(node.get_topic_names_and_types(), '/late')
+
+    def known(answer: list[str] | None) -> bool:
+        if answer is None:
+            settled_without_it.set()
+        return answer is not None
+
+    def publish_once_settled() -> None:
+        if settled_without_it.wait(timeout=60):
+            peer.node.create_publisher(String, '/late', 10)
+
+    publisher = threading.Thread(target=publish_once_settled, daemon=True)
+    publisher.start()
+    args = argparse.Namespace(wait=0.2, timeout=60.0, domain_id=peer.domain)
+    started = time.monotonic()
+    assert discovered(args, 'topic_type', look, known) == ['std_msgs/msg/String']
+    publisher.join(timeout=60)
+    assert settled_without_it.is_set() and time.monotonic() - started < 60.0
 
 
 @pytest.mark.slow

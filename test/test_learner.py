@@ -518,13 +518,20 @@ def test_cpu_model_names_the_generation(monkeypatch: pytest.MonkeyPatch, cpuinfo
     assert torch_settings.cpu_model() == expected
 
 
-def test_cpu_model_without_cpuinfo_falls_back_to_platform(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize('processor, machine, expected', [
+    ('Intel64 Family 6', 'x86_64', 'Intel64 Family 6'),  # what platform says of the CPU
+    ('', 'aarch64', 'aarch64'),                          # Linux often says nothing: the machine
+])
+def test_cpu_model_without_cpuinfo_falls_back_to_platform(
+        monkeypatch: pytest.MonkeyPatch, processor: str, machine: str, expected: str) -> None:
     import platform
 
     from magcla_ros.core import torch_settings
 
     monkeypatch.setattr(torch_settings, '_cpuinfo', lambda: '')
-    assert torch_settings.cpu_model() == (platform.processor() or platform.machine())
+    monkeypatch.setattr(platform, 'processor', lambda: processor)
+    monkeypatch.setattr(platform, 'machine', lambda: machine)
+    assert torch_settings.cpu_model() == expected
 
 
 @pytest.mark.parametrize('groups', [1, 6])

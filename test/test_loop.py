@@ -15,14 +15,13 @@ import sys
 import time
 
 import numpy as np
+from domains import new_domain
 import pytest
 
 from magcla_ros.core.checkpoint import CheckpointError
 from magcla_ros.core.train_config import load_train_config
 from magcla_ros.core.run_files import CHECKPOINT_FILE
 from magcla_ros.core.training.loop import train
-
-USED_DOMAINS: list[int] = []
 
 
 def smoke(**overrides: object):
@@ -93,10 +92,8 @@ def test_loop_from_an_init_run_continues_round_after_round_and_tests_each_policy
         block_source: pathlib.Path, tmp_path: pathlib.Path, capsys) -> None:
     from magcla_ros.cli import main
     from magcla_ros.core.policy import load_policy
-    from magcla_ros.launcher import free_domain_id
 
-    domain = free_domain_id(start=60, avoid=USED_DOMAINS)
-    USED_DOMAINS.append(domain)
+    domain = new_domain()
     work = tmp_path / 'loop'
     source_sha = sha256(block_source / CHECKPOINT_FILE)
     assert main(['loop', '--init-run', str(block_source), '--rounds', '2', '--episodes', '1',
@@ -141,10 +138,8 @@ def test_loop_from_an_init_run_continues_round_after_round_and_tests_each_policy
 def test_a_killed_loop_resumes_without_collecting_its_round_again(
         block_source: pathlib.Path, tmp_path: pathlib.Path, capsys) -> None:
     from magcla_ros.cli import main
-    from magcla_ros.launcher import free_domain_id
 
-    domain = free_domain_id(start=60, avoid=USED_DOMAINS)
-    USED_DOMAINS.append(domain)
+    domain = new_domain()
     work = tmp_path / 'loop'
     anew = ['--work-dir', str(work), '--domain-id', str(domain), '--quiet']
     assert main(['loop', '--init-run', str(block_source), '--rounds', '1', '--episodes', '1',

@@ -24,13 +24,6 @@ def hand() -> PosedHand:
     return PosedHand('block')
 
 
-@pytest.fixture(scope='module')
-def model(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
-    from test_graph import export_untrained_model
-
-    return export_untrained_model(tmp_path_factory.mktemp('models') / 'untrained')
-
-
 @dataclasses.dataclass
 class Episode:
     """The fields of ``EpisodeStates`` that the measures read."""

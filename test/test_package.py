@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 
+from domains import new_domain
 import pytest
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -60,9 +61,8 @@ def test_colcon_build_installs_node_executables_and_ament_index(tmp_path: pathli
     # its finger (the design's command) loads it from there.
     shipped = prefix / 'share' / 'magcla_ros' / 'models' / 'block-magcla-sher-paper-4w'
     assert (shipped / 'manifest.json').is_file() and (shipped / 'thumb.safetensors').is_file()
-    from magcla_ros.launcher import free_domain_id
 
-    env.update(ROS_DOMAIN_ID=str(free_domain_id(start=60)), PYTHONUNBUFFERED='1',
+    env.update(ROS_DOMAIN_ID=str(new_domain()), PYTHONUNBUFFERED='1',
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     agent = subprocess.Popen(
         ['bash', '-c', f'. {tmp_path}/install/setup.sh && exec '

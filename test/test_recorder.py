@@ -10,6 +10,7 @@ import subprocess
 import time
 
 import numpy as np
+from domains import new_domain
 import pytest
 import yaml
 from mcap.reader import make_reader
@@ -19,7 +20,7 @@ from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 from magcla_ros.bag import msgdefs, reader
 from magcla_ros.bag.writer import BagWriter, qos_dict
 from magcla_ros.core.hand import AGENT_NAMES
-from magcla_ros.launcher import free_domain_id, graph_environment, node_command
+from magcla_ros.launcher import graph_environment, node_command
 from magcla_ros.nodes import topics
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -142,7 +143,7 @@ def test_recorder_node_records_the_graph_topics_and_finalizes_on_sigint(
     from sensor_msgs.msg import JointState
     from std_msgs.msg import String
 
-    domain = free_domain_id(start=60)
+    domain = new_domain()
     env = graph_environment(domain)
     for key in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE'):
         monkeypatch.setenv(key, env[key])

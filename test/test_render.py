@@ -26,13 +26,6 @@ def scene():
         yield opened
 
 
-@pytest.fixture(scope='module')
-def model(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
-    from test_graph import export_untrained_model
-
-    return export_untrained_model(tmp_path_factory.mktemp('models') / 'untrained')
-
-
 def segmentation(scene) -> np.ndarray:
     """Geom id per pixel (-1: background) of the scene's current state."""
     renderer = scene.renderer

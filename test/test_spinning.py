@@ -14,13 +14,12 @@ import sys
 import time
 from typing import Iterator
 
+from domains import new_domain
 import pytest
 import rclpy
 from rclpy.context import Context
 from rclpy.node import Node
-from test_graph import USED_DOMAINS
 
-from magcla_ros.launcher import free_domain_id
 from magcla_ros.nodes import spinning
 
 PYBIND_ERROR = "Unable to convert call argument '0' to Python object"
@@ -41,8 +40,7 @@ class RaisingExecutor:
 @pytest.fixture
 def node() -> Iterator[Node]:
     """A node on a context of its own, on a domain no other test graph uses."""
-    domain = free_domain_id(start=20, avoid=USED_DOMAINS)
-    USED_DOMAINS.append(domain)
+    domain = new_domain()
     context = Context()
     rclpy.init(context=context, domain_id=domain)
     made = rclpy.create_node('spin_slice_test', context=context)
@@ -128,8 +126,7 @@ else:
 @pytest.mark.parametrize('entry', ['run_node', 'sim', 'recorder'])
 def test_a_stop_signal_while_the_node_is_built_is_a_stop_not_a_crash(
         entry: str, case: str, tmp_path: pathlib.Path) -> None:
-    domain = free_domain_id(start=20, avoid=USED_DOMAINS)
-    USED_DOMAINS.append(domain)
+    domain = new_domain()
     env = {**os.environ, 'ROS_DOMAIN_ID': str(domain),
            'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
     bag = tmp_path / 'started.mcap'
@@ -204,8 +201,7 @@ def test_sigints_while_a_node_spins_stop_it_without_a_keyboard_interrupt(
     wherever the main thread was, after rclpy's handler had run: in a callback, or while the
     events executor was built or shut down, where an agent aborted (SIGABRT) or exited 130.
     """
-    domain = free_domain_id(start=20, avoid=USED_DOMAINS)
-    USED_DOMAINS.append(domain)
+    domain = new_domain()
     env = {**os.environ, 'ROS_DOMAIN_ID': str(domain), 'PYTHONUNBUFFERED': '1',
            'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
     bag = tmp_path / 'interrupted.mcap'
@@ -249,3 +245,56 @@ def test_a_node_refuses_a_ros_domain_id_that_is_no_id_in_one_line(
     assert done.returncode == 2, done.stderr
     assert done.stderr == f"{node}: ROS_DOMAIN_ID='abc': 'abc' is not a whole number\n"
     assert not (tmp_path / 'never.mcap').exists()
+
+
+def test_the_discovery_wait_ends_once_every_participant_here_is_seen(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Localhost discovery: the look for a second node ends when all there is has been seen.
+
+    Three participants of this process (three contexts) on a fresh domain: the look of the
+    third ends well within its 30 s bound once it has seen the other two, finds the one that
+    publishes the topic, and is no shorter than ``DISCOVERY_SETTLE_S``. Where discovery may
+    reach other machines, it cannot know it has seen everything: it looks the whole wait.
+    """
+    from std_msgs.msg import String
+
+    from magcla_ros.launcher import local_participant_count
+
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    monkeypatch.delenv('ROS_STATIC_PEERS', raising=False)
+    domain = new_domain()
+    contexts = []
+
+    def joined(name: str) -> Node:
+        context = Context()
+        rclpy.init(context=context, domain_id=domain)
+        contexts.append(context)
+        return rclpy.create_node(name, context=context)
+
+    try:
+        started = time.monotonic()
+        alone = joined('alone')
+        spinning.refuse_if_taken(alone, 'a test node', '/taken', started, 30.0)
+        looked = time.monotonic() - started
+        assert spinning.DISCOVERY_SETTLE_S <= looked < 30.0, looked
+        holder = joined('holder')
+        holder.create_publisher(String, '/taken', 10)
+        started = time.monotonic()
+        third = joined('third')
+        with pytest.raises(spinning.DomainTaken, match='/holder publishes /taken'):
+            spinning.refuse_if_taken(third, 'a test node', '/taken', started, 30.0)
+        assert local_participant_count(domain) == 3
+        deadline = time.monotonic() + 30.0
+        while not spinning.seen_whole(third):
+            assert time.monotonic() < deadline, 'three participants, never all seen'
+            time.sleep(0.05)
+        spinning.refuse_if_taken(third, 'a test node', '/free', time.monotonic(), 30.0)
+
+        monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'SUBNET')
+        assert not spinning.every_local_participant_seen(third)
+        started = time.monotonic()
+        spinning.refuse_if_taken(third, 'a test node', '/free', started, 1.0)
+        assert time.monotonic() - started >= 1.0
+    finally:
+        for context in contexts:
+            rclpy.try_shutdown(context=context)

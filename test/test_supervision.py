@@ -32,10 +32,11 @@ import time
 from typing import Any, Callable, Collection, Iterator, Sequence
 
 import numpy as np
+from domains import new_domain
 import pytest
-from test_graph import export_untrained_model, FINGERS, Listener, USED_DOMAINS
+from test_graph import FINGERS, Listener
 
-from magcla_ros.launcher import free_domain_id, graph_environment
+from magcla_ros.launcher import graph_environment
 
 pytestmark = pytest.mark.slow
 BIN = pathlib.Path(sys.executable).parent
@@ -127,17 +128,6 @@ def episodes_in(path: pathlib.Path) -> list[dict[str, Any]]:
         return []
     return [r for r in (json.loads(line) for line in path.read_text().splitlines() if line)
             if 'summary' not in r]
-
-
-def new_domain() -> int:
-    domain = free_domain_id(start=20, avoid=USED_DOMAINS)
-    USED_DOMAINS.append(domain)
-    return domain
-
-
-@pytest.fixture(scope='module')
-def model(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
-    return export_untrained_model(tmp_path_factory.mktemp('models') / 'untrained')
 
 
 class HandGraph:

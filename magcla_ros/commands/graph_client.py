@@ -24,7 +24,11 @@ DISCOVERY_S = 2.0
 DISCOVERY_TIMEOUT_S = 10.0
 """How long discovery may go on while what it finds still changes (:func:`discovered`)."""
 SETTLED_S = 2.0
-"""What discovery finds is taken as complete when it has not changed for this long."""
+"""What discovery finds is taken as complete when it has not changed for this long.
+
+Unless every participant has been seen (discovery on localhost,
+``spinning.every_local_participant_seen``): then ``DISCOVERY_SETTLE_S`` does.
+"""
 
 Run = Callable[[argparse.Namespace], int]
 Snapshot = TypeVar('Snapshot')
@@ -147,43 +151,37 @@ def spin_until(executor: Any, done: Callable[[], bool], timeout: float | None) -
     return True
 
 
-def endpoints_of_every_node_seen(node: Any) -> bool:
-    """Tell whether discovery has found the readers and writers of every node it knows of.
-
-    Nodes come with ROS's own discovery topic, their endpoints with DDS' endpoint discovery,
-    up to seconds later on a loaded machine, and a process's writers and its readers in two
-    separate exchanges. Every
-    rclpy node has a writer (``/parameter_events``) and readers (its parameter services'
-    requests), so a node with a publisher and a service seen has been seen whole, or nearly.
-    """
-    own = (node.get_name(), node.get_namespace())
-    return all(node.get_publisher_names_and_types_by_node(name, namespace)
-               and node.get_service_names_and_types_by_node(name, namespace)
-               for name, namespace in node.get_node_names_and_namespaces()
-               if (name, namespace) != own)
-
-
 def discovered(args: argparse.Namespace, command: str, look: Callable[[Any], Snapshot],
                known: Callable[[Snapshot], bool] = lambda _: True) -> Snapshot:
     """Return ``look(node)`` once discovery on the graph's domain has settled.
 
     That is after ``--wait`` seconds at least, once every node's endpoints have been seen
-    (:func:`endpoints_of_every_node_seen`), ``look``'s answer has not changed for
-    :data:`SETTLED_S` and ``known(answer)`` holds (the topic or node asked about is there);
-    or after ``--timeout`` seconds. On this machine, with a graph running, a fixed 2 s found
-    as few as 2 of the 6 agents' subscriptions of ``/agents/observation`` (docs/graph.md).
+    (``spinning.endpoints_of_every_node_seen``), ``look``'s answer has not changed for
+    :data:`SETTLED_S` (``DISCOVERY_SETTLE_S`` once every participant here has been seen:
+    ``spinning.every_local_participant_seen``) and ``known(answer)`` holds (the topic or node
+    asked about is there); or after ``--timeout`` seconds. On this machine, with a graph
+    running, a fixed 2 s found as few as 2 of the 6 agents' subscriptions of
+    ``/agents/observation`` (docs/graph.md).
     ``look`` is called often and must not raise; ``command`` names this command's node
     (``magcla_node_info``).
     """
     domain = graph_domain(args)
     with command_node(f'magcla_{command}', domain) as (node, executor):
+        from magcla_ros.nodes.spinning import (
+            DISCOVERY_SETTLE_S, endpoints_of_every_node_seen, every_local_participant_seen)
+
+        def settled(unchanged: float) -> bool:
+            return unchanged >= SETTLED_S or (
+                unchanged >= DISCOVERY_SETTLE_S and every_local_participant_seen(node))
+
         started = changed = time.monotonic()
         answer = look(node)
         deadline = started + max(args.wait, args.timeout)
         while True:
             now = time.monotonic()
-            if now >= deadline or (now - started >= args.wait and now - changed >= SETTLED_S
-                                   and known(answer) and endpoints_of_every_node_seen(node)):
+            # known() last: when it is asked, only what it waits for holds the answer back.
+            if now >= deadline or (now - started >= args.wait and settled(now - changed)
+                                   and endpoints_of_every_node_seen(node) and known(answer)):
                 return answer
             executor.spin_once(timeout_sec=0.05)
             latest = look(node)

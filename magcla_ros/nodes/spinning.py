@@ -21,19 +21,24 @@ from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 
-from magcla_ros.launcher import environment_domain_id
+from magcla_ros.launcher import environment_domain_id, local_participant_count
 
 SHUTDOWN_POLL_S = 0.1
 """How often the loop looks whether the context was shut down (by a signal)."""
 DISCOVERY_WAIT_S = 4.0
-"""How long a starting node looks for others on its domain (the ``discovery_wait`` parameter).
+"""How long at most a starting node looks for others on its domain (``discovery_wait``).
 
 Fast DDS does not always answer a new participant at once: then it is found at the others'
 next periodic announcement, every 3 s (measured here: 0.1 to 3.5 s). A killed process is no
-obstacle: a new participant only ever discovers live ones.
+obstacle: a new participant only ever discovers live ones. With discovery on localhost the
+look ends sooner, once every participant of the domain has been seen (:func:`seen_whole`).
 """
 DISCOVERY_POLL_S = 0.1
 DISCOVERY_SETTLE_S = 0.5
+"""How long what discovery found must stay as it is once every participant has been seen."""
+PARTICIPANT_TOPIC = '/parameter_events'
+"""A topic every rclpy node publishes: its writers name the participants (GUID prefixes)."""
+GUID_PREFIX_BYTES = 12
 UNKNOWN_NAME = '_NODE_NAME_UNKNOWN_'
 """What rmw reports for an endpoint whose node's name has not been discovered yet."""
 UNKNOWN_LABEL = 'a node of unknown name'
@@ -52,18 +57,66 @@ def qualified_name(name: str, namespace: str) -> str:
     return f'{namespace.rstrip("/")}/{name}'
 
 
-def wait_for_discovery(found: Callable[[], list[str]], started: float, wait: float
-                       ) -> list[str]:
+def endpoints_of_every_node_seen(node: Node) -> bool:
+    """Tell whether discovery has found the readers and writers of every node it knows of.
+
+    Nodes come with ROS's own discovery topic, their endpoints with DDS' endpoint discovery,
+    up to seconds later on a loaded machine, and a process's writers and its readers in two
+    separate exchanges. Every
+    rclpy node has a writer (``/parameter_events``) and readers (its parameter services'
+    requests), so a node with a publisher and a service seen has been seen whole, or nearly.
+    """
+    own = (node.get_name(), node.get_namespace())
+    return all(node.get_publisher_names_and_types_by_node(name, namespace)
+               and node.get_service_names_and_types_by_node(name, namespace)
+               for name, namespace in node.get_node_names_and_namespaces()
+               if (name, namespace) != own)
+
+
+def every_local_participant_seen(node: Node) -> bool:
+    """Tell whether ``node`` has discovered every DDS participant of its domain on this machine.
+
+    Only where discovery stays on this machine (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``,
+    no static peers): there, each participant binds a port of the domain
+    (:func:`~magcla_ros.launcher.local_participant_count`), and each writer of
+    :data:`PARTICIPANT_TOPIC` names its participant in its GUID's prefix. Elsewhere (a subnet,
+    where another machine's participants cannot be counted) it is never told: False.
+    """
+    if (os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE') != 'LOCALHOST'
+            or os.environ.get('ROS_STATIC_PEERS', '').strip()):
+        return False
+    seen = {bytes(info.endpoint_gid[:GUID_PREFIX_BYTES])
+            for info in node.get_publishers_info_by_topic(PARTICIPANT_TOPIC)}
+    # Equal, not at least: a killed participant lingers in the graph until its lease ends.
+    return len(seen) == local_participant_count(node.context.get_domain_id())
+
+
+def seen_whole(node: Node) -> bool:
+    """Tell whether every participant of the domain here, and every node's endpoints, are seen."""
+    return every_local_participant_seen(node) and endpoints_of_every_node_seen(node)
+
+
+def wait_for_discovery(found: Callable[[], list[str]], started: float, wait: float,
+                       complete: Callable[[], bool] = lambda: False) -> list[str]:
     """Poll ``found`` until it names something or ``wait`` s have passed since ``started``.
 
     Something found before its node's name is known is waited for (within ``wait``) until
-    it has one.
+    it has one. The wait ends sooner, with what ``found`` says then, once ``complete()`` (all
+    there is has been discovered: :func:`seen_whole`) has held for ``DISCOVERY_SETTLE_S``.
     """
+    complete_since = None
     while True:
         holders = found()
-        if time.monotonic() >= started + wait or (
+        now = time.monotonic()
+        if now >= started + wait or (
                 holders and not any(UNKNOWN_LABEL in h for h in holders)):
             return holders
+        if not complete():
+            complete_since = None
+        elif complete_since is None:
+            complete_since = now
+        elif now - complete_since >= DISCOVERY_SETTLE_S:
+            return found()
         time.sleep(DISCOVERY_POLL_S)
 
 
@@ -86,7 +139,7 @@ def refuse_if_taken(node: Node, part: str, topic: str, started: float, wait: flo
             found.append(f'another node is named {node.get_fully_qualified_name()}')
         return found
 
-    taken = wait_for_discovery(holders, started, wait)
+    taken = wait_for_discovery(holders, started, wait, lambda: seen_whole(node))
     if taken:
         raise DomainTaken(
             f'{part} is already running on ROS_DOMAIN_ID={node.context.get_domain_id()} '
@@ -115,7 +168,8 @@ def graph_nodes_on_domain(domain_id: int, wait: float = DISCOVERY_WAIT_S) -> lis
 
     For a supervisor (``magcla launch``) before it starts anything; a short-lived node of
     its own, in its own context. Once one is found, the others get ``DISCOVERY_SETTLE_S``
-    to show up too (they usually come together), for a complete message.
+    to show up too (they usually come together), for a complete message. The look ends
+    sooner when every participant of the domain here has been seen (:func:`seen_whole`).
     """
     from magcla_ros.nodes import topics
 
@@ -128,7 +182,7 @@ def graph_nodes_on_domain(domain_id: int, wait: float = DISCOVERY_WAIT_S) -> lis
         def found() -> list[str]:
             return graph_nodes(node, (topics.OBSERVATION,))
 
-        if not wait_for_discovery(found, started, wait):
+        if not wait_for_discovery(found, started, wait, lambda: seen_whole(node)):
             return []
         time.sleep(DISCOVERY_SETTLE_S)
         return found()
