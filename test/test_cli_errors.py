@@ -50,8 +50,6 @@ def test_eval_refuses_an_unwritable_output_before_running_trials(
     captured = capsys.readouterr()
     assert f'magcla eval: --json: {tmp_path} is a folder' in captured.err
     assert captured.out == ''  # no table: no trial ran
-    assert magcla(['eval', str(model), '--trials', '1', '--workers', '0']) == 2
-    assert '--workers must be at least 1' in capsys.readouterr().err
 
 
 def test_eval_refuses_every_bad_model_and_argument_before_the_first_trial(
@@ -279,8 +277,10 @@ def test_success_floor_refuses_bad_input_before_the_first_trial(
 def test_loop_of_no_round_is_refused_before_its_work_dir_is_written(
         tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
     work = tmp_path / 'loop'
-    assert magcla(['loop', '--rounds', '0', '--work-dir', str(work)]) == 2
-    assert '--rounds must be at least 1, got 0' in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:
+        magcla(['loop', '--rounds', '0', '--work-dir', str(work)])
+    assert stop.value.code == 2
+    assert 'argument --rounds: must be at least 1, got 0' in capsys.readouterr().err
     assert not work.exists()  # was: a loop.json of a loop that did nothing, exit 0
 
 
@@ -346,6 +346,23 @@ def test_a_domain_id_outside_ros_range_is_a_usage_error(
         magcla([*command, '--domain-id', bad])
     assert stop.value.code == 2
     assert 'argument --domain-id: ' in capsys.readouterr().err
+
+
+@pytest.mark.parametrize('command, option, least', [
+    (['demo'], '--episodes', 1), (['launch'], '--episodes', 0), (['collect'], '--episodes', 1),
+    (['loop', '--work-dir', 'loop'], '--rounds', 1),
+    (['loop', '--work-dir', 'loop'], '--test-trials', 0), (['eval', 'model'], '--workers', 1)])
+def test_a_count_below_its_least_is_a_usage_error_before_anything_starts(
+        command: list[str], option: str, least: int, tmp_path: pathlib.Path,
+        capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)  # where bags, loop folders or results would go
+    for bad, why in ((str(least - 1), f'must be at least {least}, got {least - 1}'),
+                     ('2.5', "'2.5' is not a whole number")):
+        with pytest.raises(SystemExit) as stop:
+            magcla([*command, option, bad])
+        assert stop.value.code == 2
+        assert f'argument {option}: {why}' in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # no graph started, nothing written
 
 
 def test_ros_domain_id_that_is_no_id_stops_every_graph_command_before_dds(

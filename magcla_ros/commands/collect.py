@@ -30,7 +30,8 @@ import tempfile
 import time
 from typing import Any, IO
 
-from magcla_ros.launcher import domain_id_argument
+from magcla_ros.commands.common_args import (add_fault_arguments, add_start_domain_argument,
+                                             count_argument)
 from magcla_ros.nodes.parameter_checks import MODES
 
 DEFAULT_AGENT_TIMEOUT = 2.0
@@ -47,8 +48,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     add_collect_arguments(parser)
     # Not shared with `magcla loop`, whose bags always go to <work-dir>/bags.
     parser.add_argument('--bag-dir', default='bags', help='where the bag goes')
-    parser.add_argument('--domain-id', type=domain_id_argument,
-                        help='ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else a free one)')
+    add_start_domain_argument(parser)
     parser.set_defaults(run=run)
     return parser
 
@@ -60,14 +60,13 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--task', default=None, help="task (default: the model's, else block)")
     parser.add_argument('--algo', default='magcla', choices=('magcla', 'maddpg', 'ddpg'),
                         help='algorithm of the untrained learner when there is no --model')
-    parser.add_argument('--episodes', type=int, default=10, help='episodes to record')
+    parser.add_argument('--episodes', type=count_argument(1), default=10,
+                        help='episodes to record')
     parser.add_argument('--noise', type=float, default=0.2,
                         help='std of the Gaussian exploration noise of every agent')
     parser.add_argument('--seed', type=int,
                         help='env seed of the first episode, in [0, 2**30) (default: random)')
-    parser.add_argument('--faults', help='fingers disabled from the start, e.g. thumb')
-    parser.add_argument('--fault-schedule', metavar='STEP:FAULTS[;...]',
-                        help="disable fingers from a step of every episode, e.g. '30:thumb'")
+    add_fault_arguments(parser)
     parser.add_argument('--mode', choices=MODES, default='lockstep')
     parser.add_argument('--agent-timeout', type=float, default=DEFAULT_AGENT_TIMEOUT,
                         help='seconds the simulator waits for an agent per step')
@@ -154,7 +153,7 @@ def collect(options: CollectOptions, output: IO[str] | None = None) -> CollectRe
     """
     from magcla_ros.bag.episodes import read_bag
     from magcla_ros.commands.launch import (
-        check_domain, choose_domain, graph_specs, GraphOptions, read_results)
+        free_graph_domain, graph_specs, GraphOptions, read_results)
     from magcla_ros.core.config import ConfigError, load_yaml
     from magcla_ros.core.evaluate import TRAINING_SEED_SPACE
     from magcla_ros.core.policy import read_manifest
@@ -187,10 +186,7 @@ def collect(options: CollectOptions, output: IO[str] | None = None) -> CollectRe
             record=True, bag_dir=options.bag_dir, faults=options.faults,
             fault_schedule=options.fault_schedule, noise=options.noise,
             agent_timeout=options.agent_timeout, results_path=str(results)), config)
-        domain = choose_domain(options.domain_id)
-        busy = check_domain(domain)
-        if busy:
-            raise ConfigError(busy)
+        domain = free_graph_domain(options.domain_id)
         launcher = Launcher(specs, graph_environment(domain),
                             stop_timeout=float(about['stop_timeout']),
                             output=output if output is not None else io.StringIO())

@@ -24,6 +24,8 @@ import tempfile
 import time
 from typing import Any, Sequence
 
+from magcla_ros.commands.common_args import count_argument
+
 DEFAULT_EPISODES = 5
 DEMO_FAULT = 'thumb'
 
@@ -36,7 +38,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
                     'healthy, then with the thumb disabled through /fault; record bags and '
                     'print the success rates.')
     parser.add_argument('--model', help='exported model (default: graph.yaml launch.model)')
-    parser.add_argument('--episodes', type=int, default=DEFAULT_EPISODES,
+    parser.add_argument('--episodes', type=count_argument(1), default=DEFAULT_EPISODES,
                         help=f'episodes per phase (default: {DEFAULT_EPISODES})')
     parser.add_argument('--fault', default=DEMO_FAULT,
                         help=f'finger(s) to disable in the second phase (default: {DEMO_FAULT})')
@@ -105,13 +107,10 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.core.config import ConfigError, load_yaml
     from magcla_ros.core.policy import PolicyError
     from magcla_ros.core.render import RenderUnavailable
-    from magcla_ros.commands.launch import check_domain, choose_domain
+    from magcla_ros.commands.launch import free_graph_domain
     from magcla_ros.core.shipped import find_model
     from magcla_ros.launcher import graph_environment, stop_signals
 
-    if args.episodes < 1:
-        print('magcla demo: --episodes must be at least 1', file=sys.stderr)
-        return 2
     config = load_yaml('graph.yaml')
     model = args.model or node_parameters(config, 'launch').get('model')
     try:
@@ -130,13 +129,9 @@ def run(args: argparse.Namespace) -> int:
         'bag_dir', 'bags'))
     bag_dir.mkdir(parents=True, exist_ok=True)
     try:
-        domain = choose_domain(None)
+        domain = free_graph_domain(None)
     except ConfigError as error:
         print(f'magcla demo: {error}', file=sys.stderr)
-        return 2
-    busy = check_domain(domain)
-    if busy:
-        print(f'magcla demo: {busy}', file=sys.stderr)
         return 2
     env = graph_environment(domain)
     # SIGINT, SIGTERM and SIGHUP raise KeyboardInterrupt, whatever this process inherited.

@@ -6,6 +6,8 @@ import json
 import sys
 from typing import Any
 
+from magcla_ros.commands.common_args import count_argument
+
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     """Register ``magcla eval``."""
@@ -21,7 +23,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     parser.add_argument('--malfunction-at', type=int, default=0, metavar='STEP',
                         help='each malfunction starts at this step, the finger breaking while '
                              'the object moves (default 0: the whole episode, as the paper)')
-    parser.add_argument('--workers', type=int, default=1,
+    parser.add_argument('--workers', type=count_argument(1), default=1,
                         help='processes running trials in parallel (results do not depend on it)')
     parser.add_argument('--json', metavar='FILE', help='write the results as JSON')
     parser.add_argument('--markdown', metavar='FILE', help='write Table I as markdown')
@@ -39,9 +41,6 @@ def run(args: argparse.Namespace) -> int:
     problem = output_options_problem({'--json': args.json, '--markdown': args.markdown})
     if problem:  # before the trials, not after them
         print(f'magcla eval: {problem}', file=sys.stderr)
-        return 2
-    if args.workers < 1:
-        print(f'magcla eval: --workers must be at least 1, got {args.workers}', file=sys.stderr)
         return 2
     try:  # every model, before the first one's trials
         for model in args.models:

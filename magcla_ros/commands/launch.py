@@ -27,9 +27,11 @@ from typing import Any, Mapping
 
 import magcla_ros
 
+from magcla_ros.commands.common_args import (add_fault_arguments, add_start_domain_argument,
+                                             count_argument)
 from magcla_ros.launcher import (
-    describe_exit, domain_id_argument, domain_is_free, environment_domain_id, fifo_core_warning,
-    free_domain_id, graph_environment, keep_discovery_local, Launcher, node_command, ProcessSpec,
+    describe_exit, domain_is_free, environment_domain_id, fifo_core_warning, free_domain_id,
+    graph_environment, keep_discovery_local, Launcher, node_command, ProcessSpec,
     SchedulingError, stop_signals, StopRequested)
 from magcla_ros.core.foxglove_relay import DEFAULT_PORT
 from magcla_ros.nodes.parameter_checks import check_agent_parameters, check_sim_parameters, MODES
@@ -44,7 +46,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
                     'config/graph.yaml; print every episode and a summary.')
     parser.add_argument('--model', help='exported model folder (default: graph.yaml launch.model)')
     parser.add_argument('--task', help="task (default: the model's)")
-    parser.add_argument('--episodes', type=int, default=None,
+    parser.add_argument('--episodes', type=count_argument(0), default=None,
                         help='episodes to run, then stop (default: graph.yaml, 0 = forever)')
     parser.add_argument('--mode', choices=MODES, help='stepping mode')
     parser.add_argument('--seed', type=int, help='seed of the first episode (default: the '
@@ -52,9 +54,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     parser.add_argument('--record', action=argparse.BooleanOptionalAction, default=True,
                         help='record every topic to an MCAP bag under --bag-dir')
     parser.add_argument('--bag-dir', help='where bags go (default: bags)')
-    parser.add_argument('--faults', help='fingers disabled from the start, e.g. thumb')
-    parser.add_argument('--fault-schedule', metavar='STEP:FAULTS[;...]',
-                        help="disable fingers from a step of every episode, e.g. '30:thumb'")
+    add_fault_arguments(parser)
     parser.add_argument('--noise', type=float, help='exploration noise std of the agents')
     parser.add_argument('--agent-timeout', type=float,
                         help='seconds the simulator waits for an agent before holding its '
@@ -65,8 +65,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
                         help='run the simulator and the agents under SCHED_FIFO at this '
                         'priority (needs root or CAP_SYS_NICE; default: graph.yaml '
                         'launch.fifo_priority, 0 = off)')
-    parser.add_argument('--domain-id', type=domain_id_argument,
-                        help='ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else a free one)')
+    add_start_domain_argument(parser)
     parser.add_argument('--results', help='also keep the per-episode JSON lines here')
     parser.add_argument('--camera', action='store_true',
                         help='also run camera_node: pictures of the hand on /hand/image '
@@ -288,6 +287,21 @@ def check_domain(domain: int) -> str | None:
             '--domain-id and $ROS_DOMAIN_ID a free one is picked)')
 
 
+def free_graph_domain(requested: int | None) -> int:
+    """Return the domain a new graph starts on (:func:`choose_domain`), no other graph on it.
+
+    Raises ConfigError for a ROS_DOMAIN_ID that is no id, and for a busy domain, saying which
+    graph holds it (:func:`check_domain`).
+    """
+    from magcla_ros.core.config import ConfigError
+
+    domain = choose_domain(requested)
+    busy = check_domain(domain)
+    if busy:
+        raise ConfigError(busy)
+    return domain
+
+
 def read_results(path: pathlib.Path) -> tuple[list[dict[str, Any]], dict[str, Any] | None]:
     """Read the episodes and the summary from the simulator's JSON lines."""
     episodes, summary = [], None
@@ -353,13 +367,9 @@ def run(args: argparse.Namespace) -> int:
                 print(f'magcla launch: --camera: {error}', file=sys.stderr)
                 return 2
         try:
-            domain = choose_domain(args.domain_id)
+            domain = free_graph_domain(args.domain_id)
         except ConfigError as error:
             print(f'magcla launch: {error}', file=sys.stderr)
-            return 2
-        busy = check_domain(domain)
-        if busy:
-            print(f'magcla launch: {busy}', file=sys.stderr)
             return 2
         print(f'magcla launch: model {about["model"]} ({about["algo"]}, task {about["task"]}), '
               f'ROS_DOMAIN_ID={domain}, processes: {", ".join(s.name for s in specs)}')

@@ -55,7 +55,7 @@ from typing import Any
 
 import numpy as np
 
-from magcla_ros.launcher import domain_id_argument
+from magcla_ros.commands.common_args import add_start_domain_argument, count_argument
 
 LOOP_FIELDS = ('round', 'bag_episodes', 'collect_success', 'collect_rotation_error_deg',
                'validation_success', 'test_success', 'test_mean_final_rotation_error_deg',
@@ -81,13 +81,11 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
                     'through the ROS 2 graph, train on every bag so far (continuing from the '
                     'previous round with --continue), export the policy, evaluate it on the '
                     'fixed test set.')
-    parser.add_argument('--rounds', type=int, default=3)
+    parser.add_argument('--rounds', type=count_argument(1), default=3)
     parser.add_argument('--work-dir', required=True,
                         help='folder for bags/, runs/, models/ and loop.csv')
     add_collect_arguments(parser)
-    parser.add_argument('--domain-id', type=domain_id_argument,
-                        help='ROS_DOMAIN_ID of the graph (default: $ROS_DOMAIN_ID, else a free '
-                             'one)')
+    add_start_domain_argument(parser)
     parser.add_argument('--init-run', metavar='RUN_DIR',
                         help='start from this training run: round 0 collects with its policy '
                              'and trains from its checkpoint (its task, algorithm and network '
@@ -99,7 +97,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     start.add_argument('--fresh', dest='continue_rounds', action='store_false',
                        help='every round trains from the same start: --init-run\'s checkpoint, '
                             'else from scratch (default without --init-run)')
-    parser.add_argument('--test-trials', type=int, default=DEFAULT_TEST_TRIALS,
+    parser.add_argument('--test-trials', type=count_argument(0), default=DEFAULT_TEST_TRIALS,
                         help='evaluate every exported policy on this many trials of the fixed '
                              'test set, healthy hand (0: no test)')
     parser.add_argument('--preset', default='smoke', help='train preset (config/train.yaml)')
@@ -273,9 +271,6 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.core.training.warm_start import (check_init_source, export_checkpoint_policy,
                                                      read_init_source)
 
-    if args.rounds < 1:  # before anything is written: a loop of no round is no loop
-        print(f'magcla loop: --rounds must be at least 1, got {args.rounds}', file=sys.stderr)
-        return 2
     work = pathlib.Path(args.work_dir)
     bags, runs, models = work / 'bags', work / 'runs', work / 'models'
     table, state_path = work / 'loop.csv', work / LOOP_STATE
@@ -301,10 +296,6 @@ def run(args: argparse.Namespace) -> int:
     if args.init_run and args.model:
         print('magcla loop: --init-run and --model exclude each other (round 0 collects with '
               "the init run's policy)", file=sys.stderr)
-        return 2
-    if args.test_trials < 0:
-        print(f'magcla loop: --test-trials must not be negative, got {args.test_trials}',
-              file=sys.stderr)
         return 2
     continue_rounds = (args.continue_rounds if args.continue_rounds is not None
                        else args.init_run is not None)
