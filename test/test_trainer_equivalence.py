@@ -18,8 +18,10 @@ stacks the project runs on (the campaign moved to AMD AVX2 machines on 2026-12-2
 on 2026-12-24) have their digests in ``test/fixtures/trainer_equivalence_elsewhere.json``,
 recorded there with the trainer of that day (``python test/test_trainer_equivalence.py
 --record-here``): they guard every later change on those machines, from the same committed
-resume folders. On a stack with no digests the comparisons are skipped (the test says so); the
-resume checks of the folders still run.
+resume folders. On a stack with no digests the comparisons with them are skipped (the test
+says so). Resuming is checked bit for bit on every stack against a run on the same machine: a
+folder written here the way the committed one was, killed and resumed the same way, must end
+as the same run never stopped.
 """
 from __future__ import annotations
 
@@ -243,12 +245,14 @@ def toy_warm_start(tmp: pathlib.Path) -> dict[str, Any]:
                               recorded=toy_recorded(300, 2, 'c'))
 
 
-def hand_first_epoch(tmp: pathlib.Path) -> dict[str, Any]:
+def write_hand_smoke_folder(run_dir: pathlib.Path) -> Any:
     """The hand (smoke preset) killed after epoch 1: the fixture folder ``hand-smoke``."""
+    return train(hand_config(), run_dir, progress_bar=False, stop_after_epoch=1, env_threads=1)
+
+
+def hand_first_epoch(tmp: pathlib.Path) -> dict[str, Any]:
     run_dir = tmp / 'run'
-    result = train(hand_config(), run_dir, progress_bar=False, stop_after_epoch=1,
-                   env_threads=1)
-    return {'killed': run_digest(run_dir, result=result)}
+    return {'killed': run_digest(run_dir, result=write_hand_smoke_folder(run_dir))}
 
 
 SCENARIOS: dict[str, Callable[[pathlib.Path], dict[str, Any]]] = {
@@ -294,15 +298,22 @@ def recorded_elsewhere() -> list[dict[str, Any]]:
     return json.loads(ELSEWHERE.read_text()) if ELSEWHERE.exists() else []
 
 
+def digests_recorded_here() -> dict[str, Any] | None:
+    """The recording made on this machine's numerical stack, None if there is none."""
+    here = numerical_platform()
+    return next((fixture for fixture in [recorded(), *recorded_elsewhere()]
+                 if fixture['platform'] == here), None)
+
+
 def digests_here_or_skip() -> dict[str, Any]:
     """The recording made on this machine's numerical stack; skip the test if there is none."""
-    here, fixtures = numerical_platform(), [recorded(), *recorded_elsewhere()]
-    for fixture in fixtures:
-        if fixture['platform'] == here:
-            return fixture
-    platforms = [fixture['platform'] for fixture in fixtures]
-    pytest.skip(f'digests were recorded on {platforms}, this is {here}: bit-exact floats are '
-                'only defined on the same numerical stack (--record-here adds this one)')
+    fixture = digests_recorded_here()
+    if fixture is None:
+        platforms = [fixture['platform'] for fixture in [recorded(), *recorded_elsewhere()]]
+        pytest.skip(f'digests were recorded on {platforms}, this is {numerical_platform()}: '
+                    'bit-exact floats are only defined on the same numerical stack '
+                    '(--record-here adds this one)')
+    return fixture
 
 
 def differences(expected: Any, actual: Any, where: str = '') -> list[str]:
@@ -341,7 +352,76 @@ def test_a_run_folder_written_before_resumes_as_it_did_then(
     assert digest['epochs_in_csv'] == expected['epochs_in_csv']
     assert {k for k in digest if k.startswith('replay/')} == \
         {k for k in expected if k.startswith('replay/')}
-    assert differences(digests_here_or_skip()['resumed'][name], digest) == []
+    # Bit for bit as recorded where this stack was recorded; on every stack, resuming is checked
+    # against a run on this machine (test_a_run_killed_here_resumes_as_if_never_stopped).
+    here = digests_recorded_here()
+    if here is not None:
+        assert differences(here['resumed'][name], digest) == []
+
+
+def write_toy_legacy_folder(run_dir: pathlib.Path) -> None:
+    """A toy run killed after epoch 2 whose run.json predates ``random_scope`` (per agent)."""
+    train(toy_config(random_scope='agent'), run_dir, progress_bar=False, stop_after_epoch=2)
+    run = json.loads((run_dir / 'run.json').read_text())
+    del run['config']['random_scope']
+    (run_dir / 'run.json').write_text(json.dumps(run, indent=2, sort_keys=True) + '\n')
+
+
+def write_hand_smoke_folder_here(run_dir: pathlib.Path) -> None:
+    """``hand-smoke`` as ``magcla train --preset smoke`` writes it (the resume names it too)."""
+    train(hand_config(), run_dir, progress_bar=False, stop_after_epoch=1, env_threads=1,
+          preset='smoke')
+
+
+def hand_never_stopped(run_dir: pathlib.Path, model: pathlib.Path) -> dict[str, Any]:
+    # As the resume (resume_hand_folder) digests: without the TrainResult.
+    train(hand_config(), run_dir, export_dir=model, progress_bar=False, env_threads=1,
+          preset='smoke')
+    return run_digest(run_dir, model)
+
+
+def toy_legacy_never_stopped(run_dir: pathlib.Path, model: pathlib.Path) -> dict[str, Any]:
+    return run_digest(run_dir, model, train(toy_config(random_scope='agent'), run_dir,
+                                            export_dir=model, progress_bar=False))
+
+
+KILLED_HERE: dict[str, tuple[Callable[[pathlib.Path], Any],
+                             Callable[[pathlib.Path, pathlib.Path], dict[str, Any]]]] = {
+    'hand-smoke': (write_hand_smoke_folder_here, hand_never_stopped),
+    'toy-legacy': (write_toy_legacy_folder, toy_legacy_never_stopped),
+}
+"""Each committed folder's recipe, on this machine: (write it, the same run never stopped)."""
+
+
+def without_the_stop(digest: dict[str, Any]) -> dict[str, Any]:
+    """``digest`` less what a resume writes of itself.
+
+    Its restart in the TensorBoard log, and the steps and updates of the resuming process alone.
+    """
+    digest = json.loads(json.dumps(digest))
+    digest['tensorboard'].pop('session_log', None)
+    for key in ('steps_collected', 'updates_done'):
+        digest.get('result', {}).pop(key, None)
+    return digest
+
+
+@pytest.mark.parametrize('name', sorted(RESUMES))
+def test_a_run_killed_here_resumes_as_if_never_stopped(name: str,
+                                                       tmp_path: pathlib.Path) -> None:
+    """A folder made on this machine as the committed one was, resumed as that one is.
+
+    Whatever the numerical stack: the resumed run is bit for bit the run never stopped
+    (checkpoint, replay chunks, progress.csv, TensorBoard scalars, export, run.json).
+    """
+    write, never_stopped = KILLED_HERE[name]
+    killed = tmp_path / 'run'
+    write(killed)
+    resumed = RESUMES[name](killed, tmp_path / 'model')
+    straight = never_stopped(tmp_path / 'straight', tmp_path / 'straight-model')
+    # The resumed folder's run.json is the killed one's: the legacy folder lacks random_scope,
+    # taken at its value of then (LEGACY_DEFAULTS).
+    assert differences(without_the_stop(resumed), without_the_stop(straight)) == []
+    assert resumed['epochs_in_csv'] == straight['epochs_in_csv'] != []
 
 
 # ------------------------------------------------------------------------------- record
@@ -380,11 +460,7 @@ def record(scratch: pathlib.Path) -> None:
     shutil.rmtree(RESUME_FOLDERS, ignore_errors=True)
     RESUME_FOLDERS.mkdir(parents=True)
     shutil.copytree(scratch / 'hand-smoke' / 'run', RESUME_FOLDERS / 'hand-smoke')
-    legacy = RESUME_FOLDERS / 'toy-legacy'
-    train(toy_config(random_scope='agent'), legacy, progress_bar=False, stop_after_epoch=2)
-    run = json.loads((legacy / 'run.json').read_text())
-    del run['config']['random_scope']
-    (legacy / 'run.json').write_text(json.dumps(run, indent=2, sort_keys=True) + '\n')
+    write_toy_legacy_folder(RESUME_FOLDERS / 'toy-legacy')
     for name in RESUMES:
         out['folders'][name] = run_digest(RESUME_FOLDERS / name)
     out['resumed'] = resume_folders(scratch)
