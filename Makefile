@@ -23,12 +23,16 @@ demo: $(STAMP)
 
 # The whole suite, slow end-to-end tests included (CI runs exactly this).
 # --durations: the slowest tests at the end of the log, to keep the suite's time in view.
+# TEST_WORKERS pytest-xdist processes, each module on one of them and the tests that time a
+# graph one after the other (test/conftest.py); TEST_WORKERS=0 runs it in this process.
+TEST_WORKERS ?= 2
+XDIST = $(if $(filter 0,$(TEST_WORKERS)),-p no:xdist,-n $(TEST_WORKERS) --dist loadgroup)
 test: $(STAMP)
-	$(BIN)/python -m pytest -q --durations=15 $(PYTEST_ARGS) test
+	$(BIN)/python -m pytest -q $(XDIST) --durations=15 $(PYTEST_ARGS) test
 
 # Everything but the tests marked slow, for a quick loop while editing.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m 'not slow' $(PYTEST_ARGS) test
+	$(BIN)/python -m pytest -q $(XDIST) -m 'not slow' $(PYTEST_ARGS) test
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_env.py

@@ -20,6 +20,24 @@ def pytest_configure(config: pytest.Config) -> None:
         os.environ[domains.RUN_VARIABLE] = uuid.uuid4().hex
 
 
+TIMING_GROUP = 'timing'
+"""The xdist group of the tests that measure wall-clock time of graphs (real time, stops).
+
+``make test`` runs the suite on pytest-xdist workers with ``--dist loadgroup``: these tests
+run one after the other on one worker, never two such graphs at once.
+"""
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Keep each module's tests on one xdist worker (its module fixtures: one graph, one run).
+
+    A test with an ``xdist_group`` of its own (``TIMING_GROUP``) goes with its group instead.
+    """
+    for item in items:
+        if item.get_closest_marker('xdist_group') is None:
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+
+
 def pytest_unconfigure(config: pytest.Config) -> None:
     """Remove the session's domain claims once every worker is done."""
     if not hasattr(config, 'workerinput'):

@@ -184,6 +184,7 @@ STARTED = re.compile(r'^\[launch\]\s+started (\w+) \(pid (\d+)\)')
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group('timing')  # conftest.TIMING_GROUP: real time, measured
 def test_realtime_magcla_launch_respawns_each_killed_agent_which_rejoins(
         model: pathlib.Path, tmp_path: pathlib.Path) -> None:
     domain = new_domain()

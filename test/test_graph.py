@@ -690,6 +690,7 @@ FIFO_GRAPH_CORES = 1 + len(FINGERS)
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group('timing')  # conftest.TIMING_GROUP: real time, measured
 @pytest.mark.parametrize('scheduling', ['ordinary', 'fifo'])
 def test_realtime_counts_the_steps_a_paused_agent_answers_late(
         graph: Callable[[GraphOptions], Graph], model: pathlib.Path, scheduling: str) -> None:

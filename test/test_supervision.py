@@ -172,6 +172,7 @@ def test_an_agent_without_its_finger_says_how_to_name_it() -> None:
         'thumb, index, middle, ring or little; all for a single-policy model)')
 
 
+@pytest.mark.xdist_group('timing')  # conftest.TIMING_GROUP: how fast a graph goes, measured
 @pytest.mark.parametrize('mode', ['lockstep', 'realtime'])
 def test_killed_launcher_leaves_no_node_of_its_graph(
         model: pathlib.Path, tmp_path: pathlib.Path, mode: str) -> None:
@@ -241,6 +242,7 @@ def replay(model: pathlib.Path, seeds: Sequence[int],
     return out
 
 
+@pytest.mark.xdist_group('timing')  # conftest.TIMING_GROUP: the SIGINT's stop, measured
 def test_a_second_launch_on_a_domain_is_refused_and_sigint_stops_the_first(
         model: pathlib.Path, tmp_path: pathlib.Path) -> None:
     from magcla_ros.bag import reader
