@@ -229,3 +229,32 @@ def names_of_type(args: argparse.Namespace, command: str, kind: str,
         raise CommandFailed(error) from None
     return discovered(args, command, lambda node: sorted(
         name for name, types in names_and_types(node) if wanted in types))
+
+
+def add_type_and_find_parsers(actions: Any, noun: str, kind: str, example: str,
+                              names_and_types: Callable[[Any], list[tuple[str, list[str]]]]
+                              ) -> None:
+    """Register ``type NAME`` and ``find TYPE`` of ``noun`` (topic, service), as ros2cli has them.
+
+    ``kind`` is the interface kind of its types (``msg``, ``srv``), ``example`` one for the
+    help, ``names_and_types(node)`` what the graph offers (``node.get_topic_names_and_types``,
+    ``node.get_service_names_and_types``).
+    """
+    @reports_failure(f'{noun} type')
+    def run_type(args: argparse.Namespace) -> int:
+        return print_types(args, f'{noun}_type', noun, getattr(args, noun), names_and_types)
+
+    @reports_failure(f'{noun} find')
+    def run_find(args: argparse.Namespace) -> int:
+        for name in names_of_type(args, f'{noun}_find', kind, names_and_types):
+            print(name)
+        return 0
+
+    type_ = actions.add_parser('type', help=f"a {noun}'s type")
+    type_.add_argument(noun)
+    add_discovery_arguments(type_)
+    type_.set_defaults(run=run_type)
+    find = actions.add_parser('find', help=f'the {noun}s of a type')
+    find.add_argument('type', help=f'e.g. {example}')
+    add_discovery_arguments(find)
+    find.set_defaults(run=run_find)

@@ -16,9 +16,8 @@ import time
 from typing import Any, Callable
 
 from magcla_ros.commands.graph_client import (
-    CommandFailed, add_discovery_arguments, add_domain_argument, add_list_parser, command_node,
-    discovered, graph_domain, names_of_type, positive_float, print_types, reports_failure,
-    spin_until)
+    CommandFailed, add_domain_argument, add_list_parser, add_type_and_find_parsers, command_node,
+    discovered, graph_domain, positive_float, reports_failure, spin_until)
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -32,15 +31,8 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
 
     add_list_parser(actions, 'services', run_list)
 
-    type_ = actions.add_parser('type', help="a service's type")
-    type_.add_argument('service')
-    add_discovery_arguments(type_)
-    type_.set_defaults(run=run_type)
-
-    find = actions.add_parser('find', help='the services of a type')
-    find.add_argument('type', help='e.g. std_srvs/srv/Trigger')
-    add_discovery_arguments(find)
-    find.set_defaults(run=run_find)
+    add_type_and_find_parsers(actions, 'service', 'srv', 'std_srvs/srv/Trigger',
+                              lambda node: node.get_service_names_and_types())
 
     call = actions.add_parser('call', help='call a service with a YAML request')
     call.add_argument('service')
@@ -67,22 +59,6 @@ def run_list(args: argparse.Namespace) -> int:
 
     for line in topic_lines(discovered(args, 'service_list', services), args.show_types):
         print(line)
-    return 0
-
-
-@reports_failure('service type')
-def run_type(args: argparse.Namespace) -> int:
-    """Print the service's type (each, where it has several)."""
-    return print_types(args, 'service_type', 'service', args.service,
-                       lambda node: node.get_service_names_and_types())
-
-
-@reports_failure('service find')
-def run_find(args: argparse.Namespace) -> int:
-    """Print the services of the type, sorted."""
-    for name in names_of_type(args, 'service_find', 'srv',
-                              lambda node: node.get_service_names_and_types()):
-        print(name)
     return 0
 
 

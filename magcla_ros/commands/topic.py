@@ -20,8 +20,8 @@ from typing import Any, Callable
 
 from magcla_ros.commands.graph_client import (
     DISCOVERY_S, CommandFailed, add_discovery_arguments, add_domain_argument, add_list_parser,
-    command_node, discovered, graph_domain, names_of_type, positive_float, positive_int,
-    print_types, reports_failure, spin_until, types_of, unknown)
+    add_type_and_find_parsers, command_node, discovered, graph_domain, positive_float,
+    positive_int, reports_failure, spin_until, types_of, unknown)
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -42,15 +42,8 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     add_discovery_arguments(info)
     info.set_defaults(run=run_info)
 
-    type_ = actions.add_parser('type', help="a topic's type")
-    type_.add_argument('topic')
-    add_discovery_arguments(type_)
-    type_.set_defaults(run=run_type)
-
-    find = actions.add_parser('find', help='the topics of a type')
-    find.add_argument('type', help='e.g. sensor_msgs/msg/JointState')
-    add_discovery_arguments(find)
-    find.set_defaults(run=run_find)
+    add_type_and_find_parsers(actions, 'topic', 'msg', 'sensor_msgs/msg/JointState',
+                              lambda node: node.get_topic_names_and_types())
 
     echo = actions.add_parser('echo', help='print the messages of a topic as YAML')
     echo.add_argument('topic')
@@ -134,22 +127,6 @@ def run_info(args: argparse.Namespace) -> int:
         raise unknown('topic', args.topic, domain)
     for line in topic_info_lines(types, publishers, subscriptions, args.verbose):
         print(line)
-    return 0
-
-
-@reports_failure('topic type')
-def run_type(args: argparse.Namespace) -> int:
-    """Print the topic's type (each, where it has several)."""
-    return print_types(args, 'topic_type', 'topic', args.topic,
-                       lambda node: node.get_topic_names_and_types())
-
-
-@reports_failure('topic find')
-def run_find(args: argparse.Namespace) -> int:
-    """Print the topics published or subscribed with the type, sorted."""
-    for name in names_of_type(args, 'topic_find', 'msg',
-                              lambda node: node.get_topic_names_and_types()):
-        print(name)
     return 0
 
 
