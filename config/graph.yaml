@@ -56,5 +56,6 @@ launch:
   ros__parameters:
     stop_timeout: 5.0       # s between SIGTERM and SIGKILL when stopping
     fifo_priority: 0        # 1-99: sim and agents under SCHED_FIFO (needs root); 0: off
-    model: models/block-magcla-sher   # the shipped MAGCLA+SHER block policy, also agent_node's
-                                      # default (from here, else the checkout or share/)
+    # The shipped default, also agent_node's (found from here, else the checkout or share/):
+    # the best tested block policy, MAGCLA+SHER at the paper's budget (docs/results.md).
+    model: models/block-magcla-sher-paper-4w

@@ -1,8 +1,8 @@
 """Where the shipped models are, and which one is the default of a task.
 
 A model named by a relative path that is no folder below the current one
-(``models/block-magcla-sher``, as ``config/graph.yaml`` names the shipped policy) is looked
-up in the package, in order:
+(``models/block-magcla-sher-paper-4w``, as ``config/graph.yaml`` names the shipped default) is
+looked up in the package, in order:
 
 1. the source tree this module lives in (a checkout, the venv's editable install);
 2. ``share/magcla_ros`` of the package as the ament index finds it
