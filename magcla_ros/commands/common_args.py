@@ -2,8 +2,8 @@
 
 The commands that start a ROS 2 graph (``launch``, ``demo``, ``collect``, ``loop``) take the
 same domain and fault options, and every command that runs something a number of times
-(episodes, rounds, trials, workers) refuses a count below its least as a usage error, while
-the command line is read, rather than each command checking it again after parsing. The
+(episodes, rounds, trials, workers, messages) refuses a count below its least as a usage
+error while the command line is read, rather than each command checking it after parsing. The
 commands that join a running graph have their own ``--domain-id`` (:mod:`.graph_client`).
 """
 from __future__ import annotations

@@ -86,17 +86,6 @@ def positive_float(text: str) -> float:
     return value
 
 
-def positive_int(text: str) -> int:
-    """Read an integer of at least 1 (an argparse type)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'expected an integer, got {text!r}') from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f'must be at least 1, got {value}')
-    return value
-
-
 def add_discovery_arguments(parser: argparse.ArgumentParser) -> None:
     """``--wait S`` and ``--timeout S`` of discovery (:func:`discovered`) and ``--domain-id``."""
     parser.add_argument('--wait', type=positive_float, default=DISCOVERY_S,

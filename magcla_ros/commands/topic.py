@@ -18,10 +18,11 @@ import argparse
 import time
 from typing import Any, Callable
 
+from magcla_ros.commands.common_args import count_argument
 from magcla_ros.commands.graph_client import (
     DISCOVERY_S, CommandFailed, add_discovery_arguments, add_domain_argument, add_list_parser,
     add_type_and_find_parsers, command_node, discovered, graph_domain, positive_float,
-    positive_int, reports_failure, spin_until, types_of, unknown)
+    reports_failure, spin_until, types_of, unknown)
 
 
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
@@ -50,7 +51,8 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     echo.add_argument('type', nargs='?',
                       help='message type (default: the one its publishers offer)')
     echo.add_argument('--once', action='store_true', help='print one message and exit')
-    echo.add_argument('--count', type=positive_int, help='print this many messages and exit')
+    echo.add_argument('--count', type=count_argument(1),
+                      help='print this many messages and exit')
     echo.add_argument('--truncate-length', type=int, default=128,
                       help='elements of an array or characters of a string shown (default: '
                            '128; 0 shows all)')
@@ -78,7 +80,8 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
                      help='the fields as YAML, e.g. "{data: thumb}" (default: all defaults)')
     pub.add_argument('--once', '-1', action='store_true',
                      help='publish once (after a subscriber matched) and exit')
-    pub.add_argument('--times', '-t', type=positive_int, help='publish this many times and exit')
+    pub.add_argument('--times', '-t', type=count_argument(1),
+                     help='publish this many times and exit')
     pub.add_argument('--rate', '-r', type=positive_float, default=1.0,
                      help='messages per second (default: 1)')
     pub.add_argument('--wait', type=float, default=5.0,
