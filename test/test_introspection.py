@@ -9,6 +9,7 @@ running graph.
 """
 from __future__ import annotations
 
+import contextlib
 import io
 import math
 import os
@@ -458,14 +459,29 @@ class Peer:
         return subprocess.run([str(BIN / 'magcla'), *argv], env=self.env, capture_output=True,
                               text=True, timeout=timeout)
 
+    def here(self, *argv: str) -> subprocess.CompletedProcess[str]:
+        """Run ``magcla ARGV`` in this process: its node in a context of its own, on this domain.
+
+        For the commands that only look at the graph (list, info, type, find, param get): what a
+        process of its own adds (its start, the exit code) the tests of :meth:`magcla` check.
+        """
+        out, errors = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(errors):
+            try:
+                code = magcla([*argv, '--domain-id', str(self.domain)])
+            except SystemExit as stop:  # argparse
+                code = stop.code
+        return subprocess.CompletedProcess(list(argv), code, out.getvalue(), errors.getvalue())
+
     def listing(self, *argv: str, expected: str, tries: int = 5) -> list[str]:
         """Lines of ``magcla ARGV`` once they hold the line ``expected`` (at most ``tries`` runs).
 
         What a list (or an info) shows is what discovery found before it settled; on a loaded
         machine this process may answer discovery late, so a run that found less is repeated.
+        Run in this process (:meth:`here`).
         """
         for _ in range(tries):
-            result = self.magcla(*argv, '--wait', '1')
+            result = self.here(*argv, '--wait', '0.5')
             if result.returncode == 0 and expected in result.stdout.splitlines():
                 break
         assert result.returncode == 0, result.stderr
@@ -568,12 +584,12 @@ def test_topic_info_type_find_and_node_info_describe_a_running_node(peer: Peer) 
         ['std_srvs/srv/Trigger']
     assert peer.listing('service', 'find', 'std_srvs/Trigger', expected='/sim/step') == \
         ['/sim/step']
-    result = peer.magcla('topic', 'info', '/nobody', '--wait', '1', '--timeout', '2')
+    result = peer.here('topic', 'info', '/nobody', '--wait', '0.2', '--timeout', '0.5')
     assert result.returncode == 1
     assert f'magcla topic info: unknown topic /nobody (ROS_DOMAIN_ID={peer.domain})' \
         in result.stderr
     for noun in ('topic', 'service'):
-        result = peer.magcla(noun, 'type', '/nobody', '--wait', '1', '--timeout', '2')
+        result = peer.here(noun, 'type', '/nobody', '--wait', '0.2', '--timeout', '0.5')
         assert result.returncode == 1
         assert f'magcla {noun} type: unknown {noun} /nobody (ROS_DOMAIN_ID={peer.domain})' \
             in result.stderr
@@ -586,7 +602,7 @@ def test_topic_info_type_find_and_node_info_describe_a_running_node(peer: Peer) 
     assert '    /magcla/introspection_peer/get_parameters: rcl_interfaces/srv/GetParameters' \
         in lines
     assert lines[-4:] == ['  Action Servers:', '', '  Action Clients:', '']
-    result = peer.magcla('node', 'info', '/agent_nobody', '--wait', '1', '--timeout', '2')
+    result = peer.here('node', 'info', '/agent_nobody', '--wait', '0.2', '--timeout', '0.5')
     assert result.returncode == 1 and 'unknown node /agent_nobody' in result.stderr
 
 
@@ -683,10 +699,10 @@ def test_node_list_and_param_get_read_a_running_node(peer: Peer) -> None:
         '  start_type_description_service', '  use_sim_time']  # rclpy's own two
     result = peer.magcla('param', 'get', '/magcla/introspection_peer', 'episodes')
     assert (result.returncode, result.stdout) == (0, 'Integer value is: 20\n'), result.stderr
-    result = peer.magcla('param', 'get', 'magcla/introspection_peer', 'model')
+    result = peer.here('param', 'get', 'magcla/introspection_peer', 'model')
     assert (result.returncode, result.stdout) == (0, 'String value is: '
                                                   'models/block-magcla-sher\n'), result.stderr
-    result = peer.magcla('param', 'get', '/magcla/introspection_peer', 'nope')
+    result = peer.here('param', 'get', '/magcla/introspection_peer', 'nope')
     assert result.returncode == 1
     assert "/magcla/introspection_peer has no parameter 'nope'" in result.stderr
     peer.node.declare_parameter('gains.thumb', [0.5, 1.5])
@@ -695,7 +711,7 @@ def test_node_list_and_param_get_read_a_running_node(peer: Peer) -> None:
     assert yaml.safe_load(result.stdout) == {'/magcla/introspection_peer': {'ros__parameters': {
         'episodes': 20, 'model': 'models/block-magcla-sher', 'gains': {'thumb': [0.5, 1.5]},
         'start_type_description_service': True, 'use_sim_time': False}}}
-    result = peer.magcla('param', 'get', '/agent_nobody', 'model', '--timeout', '1')
+    result = peer.here('param', 'get', '/agent_nobody', 'model', '--timeout', '1')
     assert result.returncode == 1
     assert 'node /agent_nobody not found (no service /agent_nobody/get_parameters came in 1 s' \
         in result.stderr
