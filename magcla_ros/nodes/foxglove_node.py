@@ -92,7 +92,6 @@ class FoxgloveNode(Node):
             self.types[topic] = type_name
             if is_latched(profile):
                 self.latched.add(topic)
-        self.relayed = 0
         self.get_logger().info(
             f'Foxglove WebSocket server on ws://{host}:{self.relay.port} '
             f'({len(self.types)} topics; clients may publish on '
@@ -104,11 +103,11 @@ class FoxgloveNode(Node):
             self.relay.add_topic(topic, self.types[topic], full_text(self.types[topic]),
                                  latched=topic in self.latched)
         self.relay.relay(topic, data, time.time_ns())
-        self.relayed += 1
 
     def on_client_message(self, topic: str, data: bytes) -> None:
         """Publish a client's ``/fault`` message (CDR bytes) on the graph as it came."""
-        self.get_logger().info(f'a Foxglove client published on {topic}')
+        self.get_logger().info(f'a Foxglove client published on {topic}',
+                               throttle_duration_sec=1.0)
         self.fault_pub.publish(data)
 
     def destroy_node(self) -> None:
