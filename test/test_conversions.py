@@ -295,3 +295,19 @@ def test_markers_draw_the_hand_meshes_at_mujocos_geom_poses() -> None:
     mujoco_world = env.data.geom_xpos[geom] + env.model.mesh_vert[start:start + n] @ rotation.T
     np.testing.assert_allclose(world.min(0), mujoco_world.min(0), atol=1e-6)
     np.testing.assert_allclose(world.max(0), mujoco_world.max(0), atol=1e-6)
+
+
+def test_markers_draw_the_egg_as_an_ellipsoid_of_its_size() -> None:
+    from rclpy.serialization import deserialize_message
+    from visualization_msgs.msg import MarkerArray
+
+    env = HandEnv('egg')
+    obs = env.reset(2)
+    data = markers.MarkerBuilder(env.model).update(env.data, obs['achieved_goal'],
+                                                   obs['desired_goal'], 0)
+    *_, obj, goal = deserialize_message(data, MarkerArray).markers
+    for marker in (obj, goal):  # MuJoCo's half sizes 0.03, 0.03, 0.04
+        assert marker.type == marker.SPHERE
+        assert (marker.scale.x, marker.scale.y, marker.scale.z) == pytest.approx((0.06, 0.06,
+                                                                                  0.08))
+    assert goal.color.a < 1.0 == obj.color.a
