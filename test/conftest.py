@@ -63,11 +63,22 @@ def model(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
 
     What the graph tests run (the hand moves, so executed actions are a sharp check). Read
     only: a test that changes a model copies it first. test_policy and test_partition have
-    a ``model`` fixture of their own.
+    a ``model`` fixture of their own. With pytest-xdist the first worker to need it exports it
+    into the session's temporary folder, which the workers share; the others wait for it.
     """
+    import fcntl
+
     from test_graph import export_untrained_model
 
-    return export_untrained_model(tmp_path_factory.mktemp('models') / 'untrained')
+    session = tmp_path_factory.getbasetemp()
+    if os.environ.get('PYTEST_XDIST_WORKER'):  # an xdist worker: its folder is in the session's
+        session = session.parent
+    exported = session / 'untrained-model'
+    with open(session / 'untrained-model.lock', 'w') as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # until the file is closed
+        if not exported.is_dir():
+            export_untrained_model(exported)
+    return exported
 
 
 @pytest.fixture(scope='session', autouse=True)

@@ -436,6 +436,9 @@ def test_malformed_messages_are_rejected_and_faults_are_requested_by_cli(
         bad_state = node.create_publisher(Float64MultiArray, topics.OBSERVATION,
                                           topics.STEP_QOS)
         faults = node.create_publisher(String, topics.FAULT_INPUT, topics.FAULT_INPUT_QOS)
+        running.wait_until(lambda: all(publisher.get_subscription_count() > 0
+                                       for publisher in (bad_command, bad_state, faults)),
+                           60, 'the graph to match the test publishers')
         names = ['A_THJ4', 'A_THJ3', 'A_THJ2', 'A_THJ1', 'A_THJ0']
         tick = conversions.tick_of(10 ** 6, 0)
         for message in (
@@ -446,11 +449,11 @@ def test_malformed_messages_are_rejected_and_faults_are_requested_by_cli(
             bad_command.publish(message)
         bad_state.publish(Float64MultiArray(data=[0.0, math.inf]))
         faults.publish(String(data='pinky'))
-        time.sleep(2.0)
-        text = running.text()
-        assert 'rejected command of thumb: command: names do not match' in text
-        assert "ignored /fault 'pinky'" in text
-        assert 'dropped observation: observation: layout must be' in text  # agents refused it
+        refusals = ('rejected command of thumb: command: names do not match',
+                    "ignored /fault 'pinky'",
+                    'dropped observation: observation: layout must be')  # agents refused it
+        running.wait_until(lambda: all(said in running.text() for said in refusals), 60,
+                           'the bad messages refused')
 
         result = subprocess.run(
             [sys.executable, '-m', 'magcla_ros.cli', 'fault', 'thumb',

@@ -729,8 +729,14 @@ def test_bag_record_records_a_running_graph_until_ctrl_c(
 
     fault = peer.node.create_publisher(String, '/fault', 10)
     custom = peer.node.create_publisher(String, '/my/topic', 10)  # not a graph topic
-    peer.node.create_timer(0.05, lambda: (fault.publish(String(data='thumb')),
-                                          custom.publish(String(data='mine'))))
+    published: list[float] = []
+
+    def publish_both() -> None:
+        fault.publish(String(data='thumb'))
+        custom.publish(String(data='mine'))
+        published.append(time.monotonic())
+
+    peer.node.create_timer(0.05, publish_both)
     bag = tmp_path / 'graph.mcap'
     recorder = subprocess.Popen([str(BIN / 'magcla'), 'bag', 'record', '-o', str(bag)],
                                 env=peer.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -742,7 +748,11 @@ def test_bag_record_records_a_running_graph_until_ctrl_c(
         lines.append(line)
         if 'recording /my/topic' in line:
             break
-    time.sleep(2)
+    recording = time.monotonic()
+    deadline = recording + 60
+    while sum(at > recording for at in published) < 20:  # a second at 20 Hz, longer if loaded
+        assert time.monotonic() < deadline and recorder.poll() is None, ''.join(lines)
+        time.sleep(0.05)
     recorder.send_signal(signal.SIGINT)
     lines += recorder.stdout.readlines()
     assert recorder.wait(timeout=60) == 0, ''.join(lines)
@@ -754,7 +764,7 @@ def test_bag_record_records_a_running_graph_until_ctrl_c(
             deserialize_message(message.data, String).data)
     assert contents.finalized
     assert set(received['/fault']) == {'thumb'} and set(received['/my/topic']) == {'mine'}
-    assert len(received['/my/topic']) >= 10  # two seconds at 20 Hz, or less when loaded
+    assert len(received['/my/topic']) >= 10  # of the 20 or more sent while it recorded
 
 
 @pytest.mark.slow
