@@ -60,8 +60,13 @@ class FoxgloveClient:
         """Read frames until ``condition()`` holds (at most WAIT_S)."""
         deadline = time.monotonic() + WAIT_S
         while not condition():
-            assert time.monotonic() < deadline, f'no {what} within {WAIT_S} s'
-            self.receive()
+            received = {topic: len(data) for topic, data in self.messages.items()}
+            assert time.monotonic() < deadline, f'no {what} within {WAIT_S} s: got {received}'
+            try:
+                self.receive()
+            except TimeoutError:
+                raise AssertionError(f'no frame for {WAIT_S} s waiting for {what}: got '
+                                     f'{received}') from None
 
     def subscribe(self, *topics: str) -> None:
         self.wait_for(lambda: all(t in self.channels for t in topics),
@@ -278,7 +283,10 @@ def graph(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
     tmp = tmp_path_factory.mktemp('foxglove')
     model = export_untrained_model(tmp / 'untrained')
     running = Graph(GraphOptions(model=str(model), episodes=0, record=False, agent_timeout=5.0,
-                                 camera=True, camera_overrides={'width': 64, 'height': 64},
+                                 # Full priority: a low one leaves few pictures on a busy
+                                 # machine (bench_graph measures it at its own).
+                                 camera=True, camera_overrides={'width': 64, 'height': 64,
+                                                                'niceness': 0},
                                  foxglove=True, foxglove_overrides={'port': 0}), tmp)
     running.launcher.start()
     try:
@@ -328,6 +336,8 @@ def test_a_client_disables_a_finger_through_fault(graph: Any) -> None:
 
     with foxglove_client(int(SERVER_LINE.search(graph.text()).group(1))) as client:
         client.subscribe(topics.FAULT_STATE)
+        # Nobody published on /fault yet: its channel is there for the app to publish with.
+        assert client.channels[topics.FAULT_INPUT]['schemaName'] == 'std_msgs/msg/String'
         client.advertise(1, topics.FAULT_INPUT, 'std_msgs/msg/String')
         # The latched state of fault_node, then the one it publishes for the client's request.
         client.wait_for(lambda: topics.FAULT_STATE in client.messages, 'the fault state')

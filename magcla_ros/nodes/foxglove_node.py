@@ -5,7 +5,8 @@ Subscribes (raw: nothing is deserialized) to every topic of the graph
 ``camera_node`` runs) and relays the CDR bytes to Foxglove's own WebSocket server
 (:class:`magcla_ros.core.foxglove_relay.FoxgloveRelay`, the ``foxglove-sdk`` package), one
 channel per topic with its ``ros2msg`` schema, advertised when the topic's first message
-arrives. In the Foxglove app: *Open connection* > *Foxglove WebSocket* > ``ws://localhost:8765``;
+arrives (``/fault``, which clients may publish on, from the start). In the Foxglove app:
+*Open connection* > *Foxglove WebSocket* > ``ws://localhost:8765``;
 ``config/foxglove_layout.json`` is the layout (docs/graph.md). The app fetches the hand's
 meshes (``package://magcla_ros/meshes/hand/*.stl`` in ``/hand/markers``) from this server.
 
@@ -92,6 +93,10 @@ class FoxgloveNode(Node):
             self.types[topic] = type_name
             if is_latched(profile):
                 self.latched.add(topic)
+        # Advertised before any message: the app serializes what it publishes with the
+        # schema of the server's channel on that topic.
+        for topic in self.relay.client_topics:
+            self.relay.add_topic(topic, self.types[topic], full_text(self.types[topic]))
         self.get_logger().info(
             f'Foxglove WebSocket server on ws://{host}:{self.relay.port} '
             f'({len(self.types)} topics; clients may publish on '
