@@ -545,10 +545,11 @@ def test_echo_finds_the_type_and_prints_latched_and_streamed_messages(peer: Peer
     rates = [float(line.split(':')[1]) for line in result.stdout.splitlines()
              if line.startswith('average rate:')]
     # Against the rate this process published at meanwhile (a 20 Hz timer, slower when the
-    # machine is loaded): loose bounds, to catch a rate that is no rate (0, inf, an interval).
+    # machine is loaded): loose bounds, to catch a rate that is no rate (0, inf, an interval,
+    # 400 times off). 4x, not 2x: a starved subscriber takes a backlog at once (issue #39).
     sent = [t for t in published if t >= started]
     sent_rate = (len(sent) - 1) / (sent[-1] - sent[0])
-    assert rates and sent_rate / 2 < rates[-1] < sent_rate * 2, (sent_rate, result.stdout)
+    assert rates and sent_rate / 4 < rates[-1] < sent_rate * 4, (sent_rate, result.stdout)
 
 
 @pytest.mark.slow
