@@ -6,6 +6,7 @@ import socket
 import subprocess
 import sys
 
+import pytest
 import torch
 import torch.multiprocessing as mp
 
@@ -42,6 +43,7 @@ def worker(rank: int, world_size: int, port: int, out: str) -> None:
             dist.destroy_process_group()
 
 
+@pytest.mark.slow  # two training processes
 def test_two_workers_keep_identical_parameters(tmp_path: pathlib.Path) -> None:
     mp.spawn(worker, args=(2, free_port(), str(tmp_path)), nprocs=2, join=True)
     (a, meta_a), (b, meta_b) = (checkpoint.load_tensors(tmp_path / f'rank{r}.safetensors')
@@ -67,6 +69,7 @@ def test_two_workers_keep_identical_parameters(tmp_path: pathlib.Path) -> None:
     assert torch.equal(ckpt['learner.actor.0.weight'], a['actor.0.weight'])
 
 
+@pytest.mark.slow  # torchrun and two training processes
 def test_torchrun_runs_the_trainer_module(tmp_path: pathlib.Path) -> None:
     command = [sys.executable, '-m', 'torch.distributed.run', '--nproc_per_node', '2',
                '--master_port', str(free_port()), '-m', 'magcla_ros.commands.train',

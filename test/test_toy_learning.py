@@ -81,6 +81,7 @@ def test_one_agent_alone_moves_the_point_along_one_line() -> None:
     assert np.linalg.matrix_rank(directions, tol=1e-6) == 1   # cooperation needed for 2-D
 
 
+@pytest.mark.slow  # a learning run: trains until validation succeeds
 def test_magcla_sher_learns_the_toy_task(one_thread: None) -> None:
     config = TrainConfig(task='toy', algo='magcla', replay='sher', hidden_sizes=(64, 64),
                          batch_size=128, precision='fp32', seed=0)

@@ -484,6 +484,7 @@ def warm_worker(rank: int, port: int, out: str) -> None:
             dist.destroy_process_group()
 
 
+@pytest.mark.slow  # two training processes
 def test_two_workers_warm_start_alike_and_normalize_each_new_episode_once(
         tmp_path: pathlib.Path) -> None:
     import torch.multiprocessing as mp
