@@ -4,6 +4,7 @@ import pathlib
 import subprocess
 import sys
 
+from domains import new_domain
 import pytest
 
 
@@ -20,7 +21,9 @@ def test_demo_runs_healthy_then_thumb_disabled_through_fault_topic(
                 for m in read_messages(bag) if m.topic == '/faults/active'}
 
     bags = tmp_path / 'bags'
-    env = {k: v for k, v in os.environ.items() if k != 'ROS_DOMAIN_ID'}
+    # A domain claimed for it (domains.py): one it picked itself could be one another xdist
+    # worker has just claimed (choose_domain's own pick: test_bad_input).
+    env = {**os.environ, 'ROS_DOMAIN_ID': str(new_domain())}
     magcla = pathlib.Path(sys.executable).with_name('magcla')
     result = subprocess.run(
         [str(magcla), 'demo', '--model', str(model), '--episodes', '1', '--bag-dir', str(bags)],
