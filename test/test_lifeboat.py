@@ -1,5 +1,6 @@
 """Lifeboats: a run goes on from its compact state where its run folder is gone."""
 import csv
+import json
 import pathlib
 import shutil
 
@@ -194,3 +195,28 @@ def test_reproduce_keeps_the_partial_folder_of_the_attempt_its_lifeboat_continue
     # Without the lifeboat the same folder is an attempt that was lost.
     moved = tool.set_aside_lost_partial(gone, partial)
     assert moved is not None and moved.name == 'r-s0-lost-e2'
+
+
+@pytest.mark.slow
+def test_the_lifeboat_check_tool_trains_every_arm_once_and_tests_each(
+        load_tool, tmp_path: pathlib.Path) -> None:
+    tool = load_tool('lifeboat_check')
+    args = ['--task', 'toy', '--algo', 'magcla', '--replay', 'sher', '--preset', 'smoke',
+            '--seeds', '0', '--full-seeds', '0', '--epochs', '3', '--at', '2',
+            '--out', str(tmp_path)]
+    assert tool.main(args) == 0
+    summary = json.loads((tmp_path / 'summary.json').read_text())
+    runs = summary['runs']
+    assert sorted(runs) == [f'toy-magcla-sher-s0-{arm}' for arm in
+                            ('lifeboat', 'lifeboat-full', 'reference')]
+    for arm in ('lifeboat', 'lifeboat-full'):
+        run = runs[f'toy-magcla-sher-s0-{arm}']
+        assert run['test_trials'] == 100 and 0.0 <= run['p_vs_reference'] <= 1.0
+        assert [row['epoch'] for row in run['after_resume']] == ['3']
+        sessions = read_csv(tmp_path / f'toy-magcla-sher-s0-{arm}.sessions.csv')
+        assert sessions[-1]['restored_from'].startswith('lifeboat')
+    assert (tmp_path / 'lifeboat-check.png').stat().st_size > 0
+    # A second invocation keeps what the first measured and trains nothing again.
+    assert tool.main(args) == 0
+    again = json.loads((tmp_path / 'summary.json').read_text())
+    assert again['runs'] == runs and len(again['commands']) == 2

@@ -71,13 +71,24 @@ def main(argv: list[str] | None = None) -> int:
     from magcla_ros.core.training.lifeboat import write_lifeboat
 
     args.out.mkdir(parents=True, exist_ok=True)
-    summary: dict[str, object] = {'command': ' '.join(sys.argv), 'runs': {}}
+    # Runs of earlier invocations (other seeds, other sessions) stay; a seed whose arms are all
+    # there is not trained again.
+    summary_file = args.out / 'summary.json'
+    summary: dict[str, object] = (json.loads(summary_file.read_text()) if summary_file.exists()
+                                  else {'runs': {}})
+    command = ' '.join(['tools/lifeboat_check.py', *(sys.argv[1:] if argv is None else argv)])
+    summary.setdefault('commands', []).append(command)  # type: ignore[union-attr]
     runs: dict[str, dict[str, object]] = summary['runs']  # type: ignore[assignment]
     trials = evaluate.test_seeds(100)
     with tempfile.TemporaryDirectory() as scratch:
         work = pathlib.Path(scratch)
         for seed in args.seeds:
             name = f'{args.task}-{args.algo}-{args.replay}-s{seed}'
+            wanted = ['reference', 'lifeboat'] + (['lifeboat-full'] if seed in args.full_seeds
+                                                  else [])
+            if all(f'{name}-{arm}' in runs for arm in wanted):
+                print(f'{name}: done before, in {summary_file}', flush=True)
+                continue
             reference = work / f'{name}-reference'
             boats = {'lifeboat': work / f'{name}.lifeboat.safetensors',
                      'lifeboat-full': work / f'{name}.lifeboat-full.safetensors'}
@@ -109,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
                     runs[f'{name}-{arm}']['p_vs_reference'] = generalizability_p(
                         int(sum(outcomes)), len(outcomes), int(ref['test_successes']),
                         int(ref['test_trials']))
-                (args.out / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
+                summary_file.write_text(json.dumps(summary, indent=2) + '\n')
+    summary_file.write_text(json.dumps(summary, indent=2) + '\n')
     plot(args.out, args.at)
     return 0
 
