@@ -80,6 +80,26 @@ def test_fault_draw_rate_agents_and_from_step() -> None:
         faults.draw_episode_faults(rng, 5, 100, 1.2, FINGERS)
 
 
+def test_a_last_start_bounds_the_first_disabled_step_and_zero_is_the_papers_test() -> None:
+    drawn = faults.draw_episode_faults(np.random.default_rng(1), 20_000, 100, 1.0, FINGERS,
+                                       last_start=30)
+    assert drawn.from_steps.min() == 0 and drawn.from_steps.max() == 30
+    assert abs(drawn.from_steps.mean() - 15.0) < 0.5   # uniform on 0..30: std 0.06 here
+    from_zero = faults.draw_episode_faults(np.random.default_rng(1), 50, 100, 0.5, FINGERS,
+                                           last_start=0)
+    faulted = np.array([a is not None for a in from_zero.agents])
+    assert (from_zero.from_steps[faulted] == 0).all()
+    assert (from_zero.disabled(FINGERS)[faulted].any(axis=2)).all()  # disabled at every step
+    # The default draws exactly what it drew before the option existed.
+    old = faults.draw_episode_faults(np.random.default_rng(2), 64, 100, 0.5, FINGERS)
+    new = faults.draw_episode_faults(np.random.default_rng(2), 64, 100, 0.5, FINGERS, None)
+    assert old.agents == new.agents and np.array_equal(old.from_steps, new.from_steps)
+    with pytest.raises(ValueError, match='last fault start'):
+        faults.draw_episode_faults(np.random.default_rng(1), 5, 100, 0.5, FINGERS, 100)
+    with pytest.raises(ConfigError, match='train_fault_last_start'):
+        load_train_config('smoke', {'train_fault_last_start': -1})
+
+
 def test_fault_draw_is_seeded_per_cycle_on_its_own_stream() -> None:
     def draw(*key: int) -> faults.EpisodeFaults:
         return faults.training_faults(*key, n_episodes=8, horizon=100, rate=0.5,

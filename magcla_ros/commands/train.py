@@ -43,6 +43,7 @@ OVERRIDE_FLAGS: dict[str, str] = {
     'device': 'device', 'precision': 'precision', 'threads': 'threads',
     'random_scope': 'random_scope',
     'train_faults': 'train_faults', 'train_fault_agents': 'train_fault_agents',
+    'train_fault_last_start': 'train_fault_last_start',
 }
 
 
@@ -98,6 +99,10 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     group.add_argument('--train-fault-agents', metavar='AGENTS',
                        help="agents a training fault disables: 'fingers' (default, all but the "
                             "wrist), 'all', or a list such as thumb,index")
+    group.add_argument('--train-fault-last-start', type=int, metavar='STEP',
+                       help='fault-aware training: a fault starts at a step uniform in '
+                            '[0, STEP] (0: from the first step, as the malfunction tests; '
+                            'default: anywhere in the episode)')
     group.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                        help='any TrainConfig field (YAML value), repeatable')
     data = parser.add_argument_group('recorded data (ROS 2 bags)')

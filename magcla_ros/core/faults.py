@@ -136,30 +136,35 @@ class EpisodeFaults:
 
 
 def draw_episode_faults(rng: np.random.Generator, n_episodes: int, horizon: int, rate: float,
-                        candidates: Sequence[str]) -> EpisodeFaults:
+                        candidates: Sequence[str], last_start: int | None = None
+                        ) -> EpisodeFaults:
     """Draw the faults of ``n_episodes`` episodes of ``horizon`` steps.
 
     Each episode is faulted with probability ``rate``; its agent is uniform over
-    ``candidates`` and its first disabled step uniform in ``[0, horizon)``.
+    ``candidates`` and its first disabled step uniform in ``[0, horizon)``, or in
+    ``[0, last_start]`` if given (0: from the first step, as the paper's malfunction test).
     """
     if not 0.0 <= rate <= 1.0:
         raise ValueError(f'fault rate must lie in [0, 1], got {rate}')
+    if last_start is not None and not 0 <= last_start < horizon:
+        raise ValueError(f'last fault start must lie in [0, {horizon - 1}], got {last_start}')
     if not candidates:
         raise ValueError('no candidate agents to disable')
     faulted = rng.random(n_episodes) < rate
     which = rng.integers(0, len(candidates), n_episodes)
-    from_steps = rng.integers(0, horizon, n_episodes)
+    from_steps = rng.integers(0, horizon if last_start is None else last_start + 1, n_episodes)
     agents = tuple(candidates[k] if f else None for f, k in zip(faulted, which))
     return EpisodeFaults(agents, np.where(faulted, from_steps, horizon).astype(np.int64),
                          horizon)
 
 
 def training_faults(seed: int, rank: int, epoch: int, cycle: int, n_episodes: int,
-                    horizon: int, rate: float, candidates: Sequence[str]) -> EpisodeFaults:
+                    horizon: int, rate: float, candidates: Sequence[str],
+                    last_start: int | None = None) -> EpisodeFaults:
     """Return the faults of one cycle's training episodes on one worker (module docstring)."""
     rng = np.random.default_rng(np.random.SeedSequence((seed, rank, epoch, cycle,
                                                         FAULT_STREAM)))
-    return draw_episode_faults(rng, n_episodes, horizon, rate, candidates)
+    return draw_episode_faults(rng, n_episodes, horizon, rate, candidates, last_start)
 
 
 def disabled_from_fault_sets(fault_sets: Iterable[Iterable[str]], agents: Sequence[str]

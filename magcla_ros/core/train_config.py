@@ -114,6 +114,9 @@ class TrainConfig:
     train_fault_agents: str = FINGERS
     """Which agents a training fault disables: 'fingers' (every agent but the wrist), 'all',
     or a comma list such as 'thumb,index'."""
+    train_fault_last_start: int | None = None
+    """The latest step a training fault starts at: uniform in [0, this]. None (the default):
+    anywhere in the episode; 0: from the first step, as in the paper's malfunction test."""
 
     overlap_collection: bool = False
     """Collect the next cycle's episodes on a second thread while this cycle's updates run,
@@ -197,6 +200,9 @@ class TrainConfig:
             raise ConfigError(f'train_fault_agents: {error}') from None
         if self.gamma is not None and not 0.0 <= self.gamma < 1.0:
             raise ConfigError(f'gamma: must lie in [0, 1), got {self.gamma}')
+        if self.train_fault_last_start is not None and self.train_fault_last_start < 0:
+            raise ConfigError('train_fault_last_start: must be a step >= 0 or null, got '
+                              f'{self.train_fault_last_start!r}')
         if self.grad_clip is not None and self.grad_clip <= 0:
             raise ConfigError(f'grad_clip: must be positive or null, got {self.grad_clip}')
         if self.threads is not None and self.threads <= 0:

@@ -170,7 +170,7 @@ class TrainingEpisodes:
             return None
         return training_faults(self.config.seed, self.rank if rank is None else rank, epoch,
                                cycle, self.n_episodes, self.horizon, self.config.train_faults,
-                               self.fault_agents)
+                               self.fault_agents, self.config.train_fault_last_start)
 
     def fault_rows(self, epoch: int, world_size: int) -> list[dict[str, Any]]:
         """Return the ``faults.csv`` rows of every worker's faulted episodes of ``epoch``.
