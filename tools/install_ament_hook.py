@@ -3,11 +3,12 @@
 ament_index_python looks packages up through AMENT_PREFIX_PATH. The ROS wheels install their
 resource index under the venv root (``<venv>/share/ament_index``), and so does this package's
 marker (setup.py data_files) on a regular install. An editable install (``make venv``) does not
-install data_files, so this script links the marker, ``package.xml``, ``config/`` and
-``launch/`` of the source tree into ``<venv>/share`` the way colcon's ``--symlink-install``
-does. The .pth hook prepends the venv root to AMENT_PREFIX_PATH at
-interpreter start. Its name sorts before ``ros_wheels_bootstrapper.pth``, which re-executes
-Python with LD_LIBRARY_PATH set, so the variable is already there for the re-executed process.
+install data_files, so this script links the marker, ``package.xml``, ``config/``,
+``launch/`` and ``meshes/`` (the hand's, for ``package://magcla_ros/meshes/...``) of the
+source tree into ``<venv>/share`` the way colcon's ``--symlink-install`` does. The .pth hook
+prepends the venv root to AMENT_PREFIX_PATH at interpreter start. Its name sorts before
+``ros_wheels_bootstrapper.pth``, which re-executes Python with LD_LIBRARY_PATH set, so the
+variable is already there for the re-executed process.
 """
 import argparse
 import pathlib
@@ -42,7 +43,7 @@ def main() -> None:
     share = pathlib.Path(sys.prefix) / 'share'
     _link(SOURCE / 'resource' / PACKAGE,
           share / 'ament_index' / 'resource_index' / 'packages' / PACKAGE)
-    for name in ('package.xml', 'config', 'launch'):
+    for name in ('package.xml', 'config', 'launch', 'meshes'):
         if (SOURCE / name).exists():
             _link(SOURCE / name, share / PACKAGE / name)
     site_packages = pathlib.Path(sysconfig.get_paths()['purelib'])
