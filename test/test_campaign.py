@@ -421,6 +421,7 @@ def test_killed_training_resumes_to_the_same_parameters(
     assert rows == want_rows
 
 
+@pytest.mark.slow
 def test_a_stopped_recorder_holds_the_lockstep_graph_and_its_bag_loses_no_step(
         tmp_path: pathlib.Path, model: pathlib.Path) -> None:
     """SIGSTOP the recorder mid-run: the simulator waits for it, then every episode is whole.

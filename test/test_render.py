@@ -137,6 +137,7 @@ def test_bag_and_live_paths_draw_the_same_frames(scene, model, tmp_path) -> None
     assert recorded.info(40).faults == ('thumb',) and recorded.info(39).faults == ()
 
 
+@pytest.mark.slow  # end to end: three renders through the command, 404 frames
 def test_render_writes_videos_of_the_right_length_and_size(model, tmp_path, capsys) -> None:
     from magcla_ros.core.render import read_video
 
