@@ -581,15 +581,16 @@ def started_agents(model: pathlib.Path, fingers: tuple[str, ...],
         launcher.stop()
 
 
-def shm_files_owned_by(pid: int) -> set[str]:
+def shm_files_owned_by(pid: int | None = None) -> set[str]:
     """The /dev/shm Fast DDS files of process ``pid``: those whose ``_el`` lock it holds.
 
     (Not the files it maps: a participant maps the segments of the others it talks to.)
+    None: those of every live process.
     """
     inodes = set()
     for line in pathlib.Path('/proc/locks').read_text().splitlines():
         fields = line.split()
-        if 'FLOCK' in fields and fields[fields.index('FLOCK') + 3] == str(pid):
+        if 'FLOCK' in fields and pid in (None, int(fields[fields.index('FLOCK') + 3])):
             inodes.add(int(fields[fields.index('FLOCK') + 4].rsplit(':', 1)[1]))
     owned = set()
     for path in pathlib.Path('/dev/shm').glob('fastrtps_*_el'):
@@ -615,19 +616,26 @@ def test_the_launcher_removes_what_a_killed_node_left_in_dev_shm(model: pathlib.
         os.kill(launcher.children['index'].process.pid, signal.SIGKILL)
         launcher.wait_for('index', timeout=10)
         time.sleep(1.5)  # older than remove_abandoned_shm's min_age
+        # Only abandoned files go: index's, and any a node that another test (another xdist
+        # worker) killed meanwhile left; none that a live process holds.
         # (A live peer's Fast DDS sometimes removes a dead one's segment itself.)
-        assert not set(remove_abandoned_shm(before)) - segments(index)
+        held = shm_files_owned_by()
+        removed = set(remove_abandoned_shm(before))
+        assert not removed & held, removed & held
         assert not segments(index) & shm_file_names() and thumb <= shm_file_names()
         # Ports are opened by name again by a node that comes back: they stay.
         assert index - segments(index) <= shm_file_names()
-        # The last one of the domain killed: nobody is left to tidy up but the launcher.
+        # The last one of the domain killed: nobody is left to tidy up but the launcher,
+        # stopped at once (another test's launcher, stopping meanwhile, would tidy up too).
         os.kill(launcher.children['thumb'].process.pid, signal.SIGKILL)
         launcher.wait_for('thumb', timeout=10)
-        time.sleep(1.5)
         assert thumb <= shm_file_names()
     assert not segments(thumb) & shm_file_names()
-    assert '[launch] removed 1 shared-memory segment that killed nodes left' in (
-        launcher.output.getvalue())
+    # thumb's, and any that another test's killed node left meanwhile.
+    said = re.search(r'\[launch\] removed (\d+) shared-memory (segments?) that killed nodes left',
+                     launcher.output.getvalue())
+    assert said and int(said[1]) >= 1, launcher.output.getvalue()
+    assert said[2] == ('segment' if int(said[1]) == 1 else 'segments')
 
 
 def test_launch_warns_when_fifo_processes_outnumber_the_cores(model: pathlib.Path) -> None:
