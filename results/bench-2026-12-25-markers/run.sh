@@ -4,9 +4,10 @@
 # alternately, three rounds. Trees: git archive e4e6ed8 (before: spheres and lines) and
 # git archive 1083608 (after: mesh markers), each unpacked into a folder.
 #   flock /tmp/magcla-heavy.lock results/bench-2026-12-25-markers/run.sh /tmp/old /tmp/new
+# (ROUNDS="4 5 6" for more rounds.)
 BEFORE=${1:?the before tree} AFTER=${2:?the after tree}
 OUT=$(cd "$(dirname "$0")" && pwd)
-for round in 1 2 3; do
+for round in ${ROUNDS:-1 2 3}; do
   for every in 1 0; do
     for tree in old new; do
       if [ $tree = old ]; then dir=$BEFORE; else dir=$AFTER; fi
