@@ -338,6 +338,27 @@ def motion(results: Results, name: str) -> str:
     return markdown(results.json(f'{name}.json'))
 
 
+def lifeboat_check(results: Results) -> str:
+    """A run resumed from its lifeboat beside the same run uninterrupted (lifeboat_check.py)."""
+    runs = results.json('lifeboat-check/summary.json')['runs']
+    arms = {'reference': 'uninterrupted (its own checkpoint)',
+            'lifeboat': 'lifeboat: networks fp16, targets and Adam rebuilt, buffer refilled',
+            'lifeboat-full': 'lifeboat with targets and Adam (full), buffer refilled'}
+    lines = ['| run | resumed from | test sr (100 trials) | p vs uninterrupted | validation '
+             'after the lifeboat\'s epoch | critic loss, first epoch after / last |',
+             '|---|---|---|---|---|---|']
+    for name, run in runs.items():
+        after = run['after_resume']
+        validation = ' '.join(two_digits(float(r['validation_success'])) for r in after
+                              if r['validation_success'])
+        p = '' if 'p_vs_reference' not in run else format_p(run['p_vs_reference'])
+        losses = f'{float(after[0]["critic_loss"]):.3f} / {float(after[-1]["critic_loss"]):.3f}'
+        lines.append(f'| {name.removesuffix("-" + run["arm"])} | {arms[run["arm"]]} | '
+                     f'{two_digits(run["test_successes"] / run["test_trials"])} | {p} | '
+                     f'{validation} | {losses} |')
+    return '\n'.join(lines) + '\n'
+
+
 ONE_WORKER_MAGCLA_SHER = ('MAGCLA+SHER, one worker, 400 epochs', 'block-magcla-sher-s0/eval.json')
 FAULT_AWARE = 'block-magcla-sher-faultaware'
 PRECAMPAIGN = 'block-magcla-sher-agent-s0-precampaign'
@@ -380,6 +401,7 @@ TABLES: dict[str, Callable[[Results], str]] = {
          r.json('block-magcla-sher-s0/eval.json'))
         for label, name in (('fault-aware', 'faultaware'), ('control', 'control'))]),
     'critic-bias': critic_bias,
+    'lifeboat-check': lifeboat_check,
     'q-mean-block': lambda r: q_means(r, [f'block-{a}-{p}-s0' for a, p in CONFIGURATIONS]),
     'motion-egg': lambda r: motion(r, 'motion-egg'),
     'motion-egg-thumb': lambda r: motion(r, 'motion-egg-thumb'),
