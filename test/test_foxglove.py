@@ -357,7 +357,8 @@ def test_foxglove_node_refuses_a_port_in_use_with_one_line(tmp_path: pathlib.Pat
     import subprocess
     import sys
 
-    from magcla_ros.launcher import free_domain_id, graph_environment
+    from domains import new_domain
+    from magcla_ros.launcher import graph_environment
 
     with socket.socket() as taken:
         taken.bind(('127.0.0.1', 0))
@@ -366,7 +367,7 @@ def test_foxglove_node_refuses_a_port_in_use_with_one_line(tmp_path: pathlib.Pat
         result = subprocess.run(
             [sys.executable, '-m', 'magcla_ros.nodes.foxglove_node', '--ros-args', '-p',
              f'port:={port}'], capture_output=True, text=True, timeout=120,
-            env=graph_environment(free_domain_id(start=70)))
+            env=graph_environment(new_domain()))  # claimed: no other xdist worker takes it
     assert result.returncode == 2, result.stdout + result.stderr
     assert f'foxglove_node: cannot serve on 127.0.0.1:{port}' in result.stderr
     assert 'Traceback' not in result.stderr
