@@ -164,8 +164,10 @@ class Kill:
         open_pose = partition.open_action[partition.actuators_of(finger)].astype(np.float32)
         hand = executed(listener, finger)
         dead = [t for t in hand if self.stale_tick <= t < back_tick]
-        # The simulator stepped on while the agent was dead, with the finger held open.
-        assert len(dead) >= 3, (finger, self.stale_tick, back_tick)
+        # The simulator stepped on while the agent was dead, with the finger held open. On a
+        # quiet machine the respawned agent (discovery ends once all is seen) can be back one
+        # tick after it went stale: one held tick is the behaviour, more is only timing.
+        assert len(dead) >= 1, (finger, self.stale_tick, back_tick)
         assert all(np.array_equal(hand[t], open_pose) for t in dead), finger
 
 
