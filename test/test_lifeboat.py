@@ -15,6 +15,7 @@ from magcla_ros.core.training.lifeboat import (lifeboat_epoch, lifeboat_first_pr
                                                read_lifeboat, write_lifeboat)
 from magcla_ros.core.training.loop import train
 from magcla_ros.core.training.run_folder import SESSION_FIELDS
+from test_trainer import read_csv
 
 TOY = {'task': 'toy', 'epochs': 4, 'cycles_per_epoch': 3, 'batches_per_cycle': 3,
        'episodes_per_cycle': 2, 'validate_every': 2, 'validation_trials': 4,
@@ -24,11 +25,6 @@ TOY = {'task': 'toy', 'epochs': 4, 'cycles_per_epoch': 3, 'batches_per_cycle': 3
 
 def toy_config(**overrides: object):
     return load_train_config('smoke', {**TOY, **overrides})
-
-
-def read_csv(path: pathlib.Path) -> list[dict[str, str]]:
-    with open(path, newline='') as stream:
-        return list(csv.DictReader(stream))
 
 
 def checkpoint_learner(run_dir: pathlib.Path) -> dict[str, torch.Tensor]:
