@@ -59,11 +59,12 @@ def test_core_imports_nothing_from_the_layers_above_it() -> None:
     assert offenders == []
 
 
-def test_an_agent_node_runs_its_policy_without_torch_or_gymnasium() -> None:
+def test_an_agent_node_runs_its_policy_without_torch_gymnasium_or_mujoco() -> None:
     # Six agents start with every graph, and an agent's actor runs in numpy: torch would cost
-    # each of them seconds of CPU and 200 MB for nothing, and gymnasium-robotics (which
-    # registers all its envs on import) 0.4 s; the agent reads only the hand's MJCF file. A
-    # fresh interpreter builds a real agent node and runs its policy once.
+    # each of them seconds of CPU and 200 MB for nothing, gymnasium-robotics (which
+    # registers all its envs on import) 0.4 s, and MuJoCo with the hand's MJCF file 0.24 s
+    # (read only for inputs:=topics, the hand's joint names). A fresh interpreter builds a
+    # real agent node and runs its policy once.
     from domains import new_domain
 
     from magcla_ros.launcher import graph_environment
@@ -81,7 +82,7 @@ def test_an_agent_node_runs_its_policy_without_torch_or_gymnasium() -> None:
         'assert action.shape == (policy.action_size,) and np.isfinite(action).all(), action\n'
         'node.destroy_node()\n'
         'rclpy.shutdown()\n'
-        "print(sorted(m for m in ('torch', 'gymnasium', 'gymnasium_robotics')\n"
+        "print(sorted(m for m in ('torch', 'gymnasium', 'gymnasium_robotics', 'mujoco')\n"
         '             if m in sys.modules))\n')
     result = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                             timeout=120, env=graph_environment(new_domain()))

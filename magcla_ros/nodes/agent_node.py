@@ -97,15 +97,21 @@ class AgentNode(Node):
                                  topics.command_topic(self.finger), started, discovery_wait)
         self.noise = noise
         self.rng = np.random.default_rng(seed)
-        task = self.policy.manifest['task']
-        hand_model = load_hand_model(task)
-        self.partition = partition_from_model(hand_model)
-        self.joint_names = conversions.HandNames.from_model(hand_model).joints
+        self.n_actuators = self.policy.n_actuators
+        if inputs == 'topics':
+            # Only the human-readable topics need the hand's own names: its MJCF file, through
+            # MuJoCo (importing and loading it cost an agent 0.24 s of CPU, a third of its
+            # start-up, six times a graph).
+            hand_model = load_hand_model(self.policy.manifest['task'])
+            self.joint_names = conversions.HandNames.from_model(hand_model).joints
+            self.actuator_names = partition_from_model(hand_model).actuator_names
+        layout_agents = self.policy.manifest['layout']['agents']
         observed = set(self.policy.observed_actuators.tolist())
-        # Whose effective actions the actor reads: the fingers owning an observed actuator.
+        # Whose effective actions the actor reads: the fingers owning an observed actuator (in
+        # the model's layout: the hand's partition it was trained and exported with).
         self.observed_fingers = tuple(
-            f for f in self.partition.agents
-            if observed & set(self.partition.actuators_of(f).tolist()))
+            f for f in self.policy.manifest['agents']
+            if observed & set(layout_agents[f]['actuators']))
         self.states: collections.OrderedDict[int, dict[str, np.ndarray]] = \
             collections.OrderedDict()
         self.effective: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
@@ -139,7 +145,7 @@ class AgentNode(Node):
         """Take a step's inputs (state, goal, previous actions) and answer it."""
         try:
             obs, goal, previous, tick = conversions.observation_from_array_message(
-                message, self.partition.n_actuators)
+                message, self.n_actuators)
         except conversions.MessageError as error:
             self.get_logger().warning(f'dropped observation: {error}',
                                       throttle_duration_sec=1.0)
@@ -181,7 +187,7 @@ class AgentNode(Node):
         """Take the executed action of a step (all actuators: ours and our neighbours')."""
         try:
             actions, tick = conversions.actions_from_message(
-                message, self.partition.actuator_names)
+                message, self.actuator_names)
         except conversions.MessageError as error:
             self.get_logger().warning(f'dropped effective action: {error}',
                                       throttle_duration_sec=1.0)
@@ -208,7 +214,7 @@ class AgentNode(Node):
         if step >= EPISODE_STEPS:  # the terminal state of an episode: nothing to answer
             del self.states[tick]
             return
-        previous = np.zeros(self.partition.n_actuators, dtype=np.float32)
+        previous = np.zeros(self.n_actuators, dtype=np.float32)
         if step > 0 and self.observed_fingers:
             executed = self.effective.get(tick - 1)
             if executed is None:
