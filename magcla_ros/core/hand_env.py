@@ -19,11 +19,6 @@ from typing import Any
 
 import mujoco
 import numpy as np
-from gymnasium.utils import seeding
-# The reset path reuses the reference's own quaternion helpers, so the object's initial pose
-# and the goal are computed by the very same floating-point operations.
-from gymnasium_robotics.envs.shadow_dexterous_hand.manipulate import quat_from_angle_and_axis
-from gymnasium_robotics.utils import rotations
 
 from magcla_ros.core.hand import HandPartition, partition_from_model
 from magcla_ros.core.tasks import (
@@ -81,6 +76,37 @@ def is_success(achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
 def compute_reward(achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
     """Sparse reward ``(...)``: 0 where :func:`is_success`, else -1 (float32, as the reference)."""
     return np.asarray(is_success(achieved, desired) - 1.0)
+
+
+# gymnasium's and gymnasium-robotics' helpers that reset and goal sampling use, the same
+# operations in the same order (test_hand_env checks the results bit for bit), rather than
+# imported: gymnasium-robotics registers every env it has on import and loads GLFW, 0.1-0.2 s
+# of CPU in each process that steps a hand (a simulator node, an env worker).
+
+
+def seeded_rng(seed: int | None) -> np.random.Generator:
+    """Return the RNG of gymnasium's ``seeding.np_random(seed)``: PCG64 on its sequence."""
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed)))
+
+
+def quat_mul(q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+    """Return the quaternion product ``q0 q1`` (4, w first), as ``rotations.quat_mul``."""
+    w0, x0, y0, z0 = q0
+    w1, x1, y1, z1 = q1
+    return np.array([w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
+                     w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
+                     w0 * y1 + y0 * w1 + z0 * x1 - x0 * z1,
+                     w0 * z1 + z0 * w1 + x0 * y1 - y0 * x1])
+
+
+def quat_from_angle_and_axis(angle: float, axis: np.ndarray) -> np.ndarray:
+    """Return the unit quaternion of a rotation by ``angle`` about ``axis`` (3,).
+
+    As gymnasium-robotics' ``quat_from_angle_and_axis``, without changing ``axis``.
+    """
+    axis = axis / np.linalg.norm(axis)
+    quat = np.concatenate([[np.cos(angle / 2.0)], np.sin(angle / 2.0) * axis])
+    return quat / np.linalg.norm(quat)
 
 
 def _index_or_slice(indices: np.ndarray) -> slice | np.ndarray:
@@ -223,7 +249,7 @@ class HandEnv:
         self._initial_qpos = np.copy(data.qpos)
         self._initial_qvel = np.copy(data.qvel)
 
-        self.np_random, _ = seeding.np_random(check_seed(seed))
+        self.np_random = seeded_rng(check_seed(seed))
         self._goal = np.zeros(GOAL_DIM)
         self._step_count = 0
         self._has_reset = False
@@ -249,7 +275,7 @@ class HandEnv:
         """
         seed = check_seed(seed)
         if seed is not None:
-            self.np_random, _ = seeding.np_random(seed)
+            self.np_random = seeded_rng(seed)
         while not self._reset_sim():
             pass
         self._goal = self._sample_goal()
@@ -391,7 +417,7 @@ class HandEnv:
         initial_qpos = self._qpos[self._object_qpos].copy()
         initial_pos, initial_quat = initial_qpos[:3], initial_qpos[3:]
 
-        initial_quat = rotations.quat_mul(initial_quat, self._random_rotation())
+        initial_quat = quat_mul(initial_quat, self._random_rotation())
         initial_pos += rng.normal(size=3, scale=INITIAL_POSITION_NOISE)
         initial_quat /= np.linalg.norm(initial_quat)
         self._qpos[self._object_qpos] = np.concatenate([initial_pos, initial_quat])
