@@ -25,14 +25,19 @@ demo: $(STAMP)
 # --durations: the slowest tests at the end of the log, to keep the suite's time in view.
 # TEST_WORKERS pytest-xdist processes, each module on one of them and the tests that time a
 # graph one after the other (test/conftest.py); TEST_WORKERS=0 runs it in this process.
+# PYTEST: bytecode written even where the environment says not to (PYTHONDONTWRITEBYTECODE, as
+# on the development machine): the suite starts hundreds of Python processes (nodes, commands,
+# xdist workers); without it, each compiles the package again and each pytest process rewrites
+# every test module's asserts again (collecting the suite: 7.9 s of CPU, 3.7 s with bytecode).
 TEST_WORKERS ?= 2
 XDIST = $(if $(filter 0,$(TEST_WORKERS)),-p no:xdist,-n $(TEST_WORKERS) --dist loadgroup)
+PYTEST = PYTHONDONTWRITEBYTECODE= $(BIN)/python -m pytest
 test: $(STAMP)
-	$(BIN)/python -m pytest -q $(XDIST) --durations=15 $(PYTEST_ARGS) test
+	$(PYTEST) -q $(XDIST) --durations=15 $(PYTEST_ARGS) test
 
 # Everything but the tests marked slow, for a quick loop while editing.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q $(XDIST) -m 'not slow' $(PYTEST_ARGS) test
+	$(PYTEST) -q $(XDIST) -m 'not slow' $(PYTEST_ARGS) test
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_env.py
