@@ -19,6 +19,7 @@ defaults:
   lifeboat_every: 10    # epochs between lifeboats (with --lifeboat): a lost machine loses <= 10
   lifeboat_refill_epochs: 10  # on a lifeboat resume: epochs of exploring episodes refill replay
   lifeboat_adam_warmup: 100   # ... and updates at lr 0 refill Adam's moments
+  init_refill_epochs: 0 # warm start (--init-from): epochs of the source's episodes before updates
   batch_size: 256       # per worker
   buffer_transitions: 1000000  # per worker
   hidden_sizes: [256, 256, 256]

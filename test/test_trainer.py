@@ -443,6 +443,40 @@ def test_a_warm_started_run_killed_midway_resumes_exactly(tmp_path: pathlib.Path
     assert json.loads((resumed / 'run.json').read_text())['init'] == init_a
 
 
+def test_a_warm_start_refills_replay_before_its_first_update_and_resumes_exactly(
+        tmp_path: pathlib.Path) -> None:
+    source = tmp_path / 'source'
+    train(toy_config(epochs=2), source, progress_bar=False)
+    refill = {'init_refill_epochs': 2, 'buffer_transitions': 2000}  # 100 toy episodes: no wrap
+    straight, resumed, plain = tmp_path / 'straight', tmp_path / 'resumed', tmp_path / 'plain'
+    train(toy_config(seed=3, **refill), straight, init_from=source, progress_bar=False)
+    train(toy_config(seed=3, **refill), resumed, init_from=source, progress_bar=False,
+          stop_after_epoch=1)
+    train(toy_config(seed=3, buffer_transitions=2000), plain, init_from=source,
+          progress_bar=False, stop_after_epoch=1)
+
+    def first_chunk(run_dir: pathlib.Path) -> dict:
+        chunk = sorted((run_dir / 'replay' / 'rank0').glob('*.safetensors'))[0]
+        return checkpoint.load_tensors(chunk)[1]
+
+    per_epoch = TOY['cycles_per_epoch'] * TOY['episodes_per_cycle']
+    # The refill is in the first checkpoint's replay chunk, ahead of epoch 1's own episodes, so
+    # a resume restores it; the run's counters count training episodes only.
+    chunk = first_chunk(resumed)
+    assert (chunk['first_episode'], chunk['end_episode']) == (0, 3 * per_epoch)
+    assert (first_chunk(plain)['first_episode'], first_chunk(plain)['end_episode']) == (
+        0, per_epoch)
+    assert int(read_csv(resumed / 'progress.csv')[0]['episodes']) == per_epoch
+    plain_learner, refilled_learner = learner_tensors(plain), learner_tensors(resumed)
+    weight = 'learner.critic.0.weight'
+    assert not torch.equal(plain_learner[weight], refilled_learner[weight])
+    with pytest.raises(Exception, match='init_refill_epochs'):
+        load_train_config('smoke', {**TOY, 'init_refill_epochs': -1})
+
+    train(toy_config(seed=3, **refill), resumed, resume=True, progress_bar=False)
+    assert_same_run(straight, resumed, epochs=4)
+
+
 def test_magcla_train_init_from_warm_starts_and_refuses_a_mismatch(
         tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str]) -> None:
     import json

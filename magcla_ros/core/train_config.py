@@ -69,6 +69,11 @@ class TrainConfig:
     lifeboat_adam_warmup: int = 100
     """Resuming from a lifeboat without Adam states: updates at learning rate 0 that
     re-estimate Adam's moments before training goes on."""
+    init_refill_epochs: int = 0
+    """Warm start (``init_from``): epochs' worth of exploring episodes the source's policy
+    collects into the empty replay buffer before the first update (not counted as training).
+    0: the first updates see the first cycle's few episodes only, which overfits the critic
+    and costs a trained policy part of its success; a few epochs, as a lifeboat refills."""
 
     batch_size: int = 256
     """Minibatch size per worker and per update."""
@@ -182,7 +187,7 @@ class TrainConfig:
             if getattr(self, key) <= 0:
                 raise ConfigError(f'{key}: must be positive, got {getattr(self, key)!r}')
         non_negative = ('replay_k', 'validation_trials', 'action_l2', 'noise_eps',
-                        'lifeboat_refill_epochs', 'lifeboat_adam_warmup')
+                        'lifeboat_refill_epochs', 'lifeboat_adam_warmup', 'init_refill_epochs')
         for key in non_negative:
             if getattr(self, key) < 0:
                 raise ConfigError(f'{key}: must not be negative, got {getattr(self, key)!r}')

@@ -281,6 +281,9 @@ class TrainingRun:
             # training does); episodes they already saw through the source are not added twice.
             normalize_recorded(learner, recorded, seen_by_normalizers, workers)
             self.progress.chunk_start = self.buffer.episodes_stored
+        if init_path is not None and self.config.init_refill_epochs:
+            with self.timer('warm-start refill'):
+                self._refill_replay(self.config.init_refill_epochs, 0)
 
     def _board(self, boat: Lifeboat, init_path: pathlib.Path | None) -> None:
         """Go on from a lifeboat: text files, learner and RNGs, then refill replay and Adam."""
@@ -304,14 +307,8 @@ class TrainingRun:
                                  validation_success=meta.get('validation_success'))
         if self.my_recorded is not None:
             self.buffer.store(self.my_recorded)  # the normalizers saw them before
-        refill_cycles = config.lifeboat_refill_epochs * config.cycles_per_epoch \
-            if self.collect_online else 0
         with self.timer('lifeboat refill'):
-            for k in range(refill_cycles):
-                # Seeds of cycles past the epoch's last: episodes no training cycle collects.
-                episodes, _ = self.episodes.collect(self.learner, boat.epoch,
-                                                    config.cycles_per_epoch + k)
-                self.buffer.store(episodes)  # the normalizers keep the sums they had
+            self._refill_replay(config.lifeboat_refill_epochs, boat.epoch)
         refilled = self.buffer.episodes_stored
         warmup = 0
         if boat.contents != 'full' and self.buffer.n_episodes:
@@ -321,6 +318,16 @@ class TrainingRun:
         self.restored_from = (f'lifeboat {boat.path.name} (epoch {boat.epoch}, '
                               f'{boat.contents}; {refilled} episodes refilled, Adam warmed '
                               f'by {warmup} updates)')
+
+    def _refill_replay(self, epochs: int, epoch: int) -> None:
+        """Store ``epochs`` epochs' worth of exploring episodes of the learner as it stands."""
+        if not self.collect_online:
+            return
+        for k in range(epochs * self.config.cycles_per_epoch):
+            # Seeds of cycles past the epoch's last: episodes no training cycle collects.
+            episodes, _ = self.episodes.collect(self.learner, epoch,
+                                                self.config.cycles_per_epoch + k)
+            self.buffer.store(episodes)  # the normalizers keep the sums they had
 
     # ---------------------------------------------------------------------------- a cycle
 
