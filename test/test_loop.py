@@ -1,7 +1,7 @@
 """Warm starts on the hand, the evaluator's test-set records and ``magcla loop --init-run``.
 
 The source of every test is one tiny online run (smoke preset) on the block task. The loop test
-runs the real graph (``magcla collect`` twice) on its own ROS_DOMAIN_ID.
+runs the real graph (``magcla collect``, once a round) on its own ROS_DOMAIN_ID.
 """
 from __future__ import annotations
 
@@ -88,63 +88,26 @@ def read_rows(path: pathlib.Path) -> list[dict[str, str]]:
 
 
 @pytest.mark.slow
-def test_loop_from_an_init_run_continues_round_after_round_and_tests_each_policy(
+def test_a_loop_from_an_init_run_killed_and_resumed_goes_round_after_round_testing_each_policy(
         block_source: pathlib.Path, tmp_path: pathlib.Path, capsys) -> None:
+    """One round, then extended to two and killed once round 1's bag is on record, resumed.
+
+    The resumed loop does not collect round 1 again, leaves a stray bag out, and ends as a loop
+    run through: each round started from the last one's checkpoint and tested (one loop for
+    both, each round a graph started and a training run).
+    """
     from magcla_ros.cli import main
     from magcla_ros.core.policy import load_policy
 
     domain = new_domain()
     work = tmp_path / 'loop'
     source_sha = sha256(block_source / CHECKPOINT_FILE)
-    assert main(['loop', '--init-run', str(block_source), '--rounds', '2', '--episodes', '1',
-                 '--noise', '0.2', '--work-dir', str(work), '--test-trials', '2',
-                 '--validation-trials', '1', '--agent-timeout', '5', '--domain-id', str(domain),
-                 '--quiet']) == 0
-    out = capsys.readouterr().out
-    rows = read_rows(work / 'loop.csv')
-    assert [r['round'] for r in rows] == ['init', '0', '1']
-    for row in rows:
-        assert 0.0 <= float(row['test_success']) <= 1.0
-        assert 0.0 <= float(row['test_mean_final_rotation_error_deg']) <= 180.0
-    assert [r['bag_episodes'] for r in rows] == ['0', '1', '2']
-    snapshot = work / 'runs' / 'init' / CHECKPOINT_FILE
-    round0 = work / 'runs' / 'round0' / CHECKPOINT_FILE
-    assert [r['started_from'] for r in rows] == [
-        str((block_source / CHECKPOINT_FILE).resolve()), str(snapshot), str(round0)]
-    assert 'init: ' in out and 'round 1: test success' in out
-
-    # The init row is the source's own policy: models/init acts as its checkpoint.
-    init_policy = load_policy(work / 'models' / 'init')
-    source_policy = load_policy(_export(block_source, tmp_path / 'source-model'))
-    obs, goal, prev = np.ones(61, np.float32), np.zeros(7, np.float32), np.zeros(20, np.float32)
-    assert np.array_equal(init_policy(obs, goal, prev), source_policy(obs, goal, prev))
-
-    # Round 0 started from the (copied) source, round 1 from round 0's final checkpoint.
-    init0 = json.loads((work / 'runs' / 'round0' / 'run.json').read_text())['init']
-    assert init0['path'] == str(snapshot.resolve()) and init0['sha256'] == source_sha
-    assert init0['copied_from'] == str((block_source / CHECKPOINT_FILE).resolve())
-    assert init0['epoch'] == 1 and init0['updates'] == 4
-    run1 = json.loads((work / 'runs' / 'round1' / 'run.json').read_text())
-    assert run1['init']['path'] == str(round0.resolve())
-    assert run1['init']['sha256'] == sha256(round0) and run1['init']['epoch'] == 1
-    assert run1['init']['init'] == init0 and run1['seed'] == 1
-    # Round 0's bag entered the normalizers in round 0; round 1 added only its own.
-    assert len(run1['normalized_sources']) == 2 == len(run1['recorded']['sources'])
-    manifest1 = load_policy(work / 'models' / 'round1').manifest
-    assert manifest1['training']['init']['sha256'] == sha256(round0)
-
-
-@pytest.mark.slow
-def test_a_killed_loop_resumes_without_collecting_its_round_again(
-        block_source: pathlib.Path, tmp_path: pathlib.Path, capsys) -> None:
-    from magcla_ros.cli import main
-
-    domain = new_domain()
-    work = tmp_path / 'loop'
     anew = ['--work-dir', str(work), '--domain-id', str(domain), '--quiet']
+    # Four epochs a round: round 1 trains long enough to be killed before its export.
     assert main(['loop', '--init-run', str(block_source), '--rounds', '1', '--episodes', '1',
                  '--noise', '0.2', '--test-trials', '1', '--validation-trials', '1',
                  '--epochs', '4', '--agent-timeout', '5', *anew]) == 0
+    assert 'init: ' in capsys.readouterr().out
     # Extended to two rounds, then killed once round 1's collection is on record.
     extended = subprocess.Popen(
         [sys.executable, '-m', 'magcla_ros.cli', 'loop', '--resume', '--rounds', '2', *anew],
@@ -169,15 +132,42 @@ def test_a_killed_loop_resumes_without_collecting_its_round_again(
     assert main(['loop', '--resume', '--rounds', '2', *anew]) == 0
     out = capsys.readouterr().out
     assert 'magcla_block_killed.mcap' in out and 'round 1: collected before' in out
+    assert 'round 1: test success' in out
     rows = read_rows(work / 'loop.csv')
     assert [r['round'] for r in rows] == ['init', '0', '1']
+    for row in rows:
+        assert 0.0 <= float(row['test_success']) <= 1.0
+        # The task's distance, 2 acos(w) of the difference quaternion, as the reference's: up
+        # to 360 degrees (q and -q are not folded into one; a single trial reached 189.5).
+        assert 0.0 <= float(row['test_mean_final_rotation_error_deg']) <= 360.0
     assert [r['bag_episodes'] for r in rows] == ['0', '1', '2']  # the stray bag left out
     assert sorted((work / 'bags').glob('*.mcap')) == bags
     assert (work / 'bags' / 'incomplete' / 'magcla_block_killed.mcap').is_file()
-    run1 = json.loads((work / 'runs' / 'round1' / 'run.json').read_text())
-    assert run1['init']['path'] == str((work / 'runs' / 'round0' / CHECKPOINT_FILE).resolve())
-    assert run1['seed'] == 1 and len(run1['recorded']['sources']) == 2
+    snapshot = work / 'runs' / 'init' / CHECKPOINT_FILE
+    round0 = work / 'runs' / 'round0' / CHECKPOINT_FILE
+    assert [r['started_from'] for r in rows] == [
+        str((block_source / CHECKPOINT_FILE).resolve()), str(snapshot), str(round0)]
     assert rows[2]['model'] == str(work / 'models' / 'round1')
+
+    # The init row is the source's own policy: models/init acts as its checkpoint.
+    init_policy = load_policy(work / 'models' / 'init')
+    source_policy = load_policy(_export(block_source, tmp_path / 'source-model'))
+    obs, goal, prev = np.ones(61, np.float32), np.zeros(7, np.float32), np.zeros(20, np.float32)
+    assert np.array_equal(init_policy(obs, goal, prev), source_policy(obs, goal, prev))
+
+    # Round 0 started from the (copied) source, round 1 from round 0's final checkpoint.
+    init0 = json.loads((work / 'runs' / 'round0' / 'run.json').read_text())['init']
+    assert init0['path'] == str(snapshot.resolve()) and init0['sha256'] == source_sha
+    assert init0['copied_from'] == str((block_source / CHECKPOINT_FILE).resolve())
+    assert init0['epoch'] == 1 and init0['updates'] == 4
+    run1 = json.loads((work / 'runs' / 'round1' / 'run.json').read_text())
+    assert run1['init']['path'] == str(round0.resolve())
+    assert run1['init']['sha256'] == sha256(round0) and run1['init']['epoch'] == 4
+    assert run1['init']['init'] == init0 and run1['seed'] == 1
+    # Round 0's bag entered the normalizers in round 0; round 1 added only its own.
+    assert len(run1['normalized_sources']) == 2 == len(run1['recorded']['sources'])
+    manifest1 = load_policy(work / 'models' / 'round1').manifest
+    assert manifest1['training']['init']['sha256'] == sha256(round0)
 
 
 def _export(run_dir: pathlib.Path, model: pathlib.Path) -> pathlib.Path:
