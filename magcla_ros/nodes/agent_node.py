@@ -44,7 +44,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from magcla_ros.core.hand import partition_from_model
-from magcla_ros.core.tasks import EPISODE_STEPS, load_hand_model
+from magcla_ros.core.tasks import EPISODE_STEPS, get_task, load_hand_model
 from magcla_ros.nodes import conversions, spinning, topics
 from magcla_ros.nodes.parameter_checks import check_agent_parameters
 
@@ -98,11 +98,12 @@ class AgentNode(Node):
         self.noise = noise
         self.rng = np.random.default_rng(seed)
         self.n_actuators = self.policy.n_actuators
+        task = get_task(self.policy.manifest['task'])  # one of the hand's (not the toy task)
         if inputs == 'topics':
             # Only the human-readable topics need the hand's own names: its MJCF file, through
             # MuJoCo (importing and loading it cost an agent 0.24 s of CPU, a third of its
             # start-up, six times a graph).
-            hand_model = load_hand_model(self.policy.manifest['task'])
+            hand_model = load_hand_model(task)
             self.joint_names = conversions.HandNames.from_model(hand_model).joints
             self.actuator_names = partition_from_model(hand_model).actuator_names
         layout_agents = self.policy.manifest['layout']['agents']
