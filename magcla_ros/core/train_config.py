@@ -20,7 +20,7 @@ REPLAYS: tuple[str, ...] = ('sher', 'her')
 PRECISIONS: tuple[str, ...] = ('fp32', 'bf16', 'auto')
 RANDOM_SCOPES: tuple[str, ...] = ('joint', 'agent')
 LEGACY_DEFAULTS: dict[str, Any] = {'random_scope': 'agent', 'train_faults': 0.0,
-                                   'train_fault_agents': FINGERS}
+                                   'train_fault_agents': FINGERS, 'init_refill_epochs': 0}
 """Values of fields that run.json files written before the field existed were trained with."""
 DEFAULT_PRESET = 'paper'
 TRAIN_YAML = 'train.yaml'
