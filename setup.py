@@ -19,7 +19,7 @@ setup(
         # The hand's meshes (/hand/markers names them package://magcla_ros/meshes/hand/...).
         ('share/' + package_name + '/meshes/hand', glob('meshes/hand/*')),
         # The shipped policies (models/<name>/*): installed, agent_node and the launchers find
-        # them in share/magcla_ros/models (magcla_ros/core/shipped.py).
+        # them in share/magcla_ros/models (magcla_ros/core/files/shipped.py).
         *[('share/' + package_name + '/' + folder, glob(folder + '/*'))
           for folder in sorted(glob('models/*')) if os.path.isdir(folder)],
     ],

@@ -35,10 +35,10 @@ import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from magcla_ros.core.batched_env import (  # noqa: E402
+from magcla_ros.core.env.batched_env import (  # noqa: E402
     available_cpus, BACKENDS, BatchedHandEnv)
-from magcla_ros.core.hand_env import EPISODE_STEPS, HandEnv, N_SUBSTEPS  # noqa: E402
-from magcla_ros.core.tasks import make_reference_env, TASKS  # noqa: E402
+from magcla_ros.core.env.hand_env import EPISODE_STEPS, HandEnv, N_SUBSTEPS  # noqa: E402
+from magcla_ros.core.env.tasks import make_reference_env, TASKS  # noqa: E402
 
 Measurement = Callable[[], float]  # runs the schedule once, returns env steps per second
 

@@ -44,12 +44,12 @@ from magcla_ros.launcher import free_domain_id, graph_environment, Launcher
 
 def export_untrained_model(directory: pathlib.Path) -> pathlib.Path:
     """Export a randomly initialized MAGCLA learner to ``directory``."""
-    from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.core.layout import ObservationLayout
-    from magcla_ros.core.learner import MultiAgentDDPG
-    from magcla_ros.core.policy import export_policy
-    from magcla_ros.core.tasks import load_hand_model
-    from magcla_ros.core.train_config import load_train_config
+    from magcla_ros.core.env.hand import partition_from_model
+    from magcla_ros.core.env.tasks import load_hand_model
+    from magcla_ros.core.learning.layout import ObservationLayout
+    from magcla_ros.core.learning.learner import MultiAgentDDPG
+    from magcla_ros.core.learning.policy import export_policy
+    from magcla_ros.core.learning.train_config import load_train_config
 
     layout = ObservationLayout(partition_from_model(load_hand_model('block')), 'magcla', 61, 7)
     learner = MultiAgentDDPG(layout, load_train_config('paper', {'seed': 0}), device='cpu')

@@ -58,7 +58,7 @@ FULL_EPOCHS, VALIDATE_EVERY = 400, 5
 
 def run_one(preset: str, overrides: dict[str, object], epochs: int) -> dict[str, object]:
     """Train ``epochs`` epochs (one 50-trial validation at the end) and return the figures."""
-    from magcla_ros.core.train_config import load_train_config
+    from magcla_ros.core.learning.train_config import load_train_config
     from magcla_ros.core.training.epoch_log import peak_rss_mb
     from magcla_ros.core.training.loop import train
 

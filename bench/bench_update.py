@@ -23,12 +23,12 @@ from typing import Callable
 import numpy as np
 import torch
 
-from magcla_ros.core.hand import build_partition, load_yaml
-from magcla_ros.core.layout import ObservationLayout
-from magcla_ros.core.learner import MultiAgentDDPG
-from magcla_ros.core.replay import EpisodeBatch, EpisodeReplayBuffer, HindsightSampler
-from magcla_ros.core.torch_settings import cpu_has_amx
-from magcla_ros.core.train_config import TrainConfig
+from magcla_ros.core.env.hand import build_partition, load_yaml
+from magcla_ros.core.learning.layout import ObservationLayout
+from magcla_ros.core.learning.learner import MultiAgentDDPG
+from magcla_ros.core.learning.replay import EpisodeBatch, EpisodeReplayBuffer, HindsightSampler
+from magcla_ros.core.learning.torch_settings import cpu_has_amx
+from magcla_ros.core.learning.train_config import TrainConfig
 
 HAND_ACTUATORS = ('A_WRJ1', 'A_WRJ0', 'A_FFJ3', 'A_FFJ2', 'A_FFJ1', 'A_MFJ3', 'A_MFJ2',
                   'A_MFJ1', 'A_RFJ3', 'A_RFJ2', 'A_RFJ1', 'A_LFJ4', 'A_LFJ3', 'A_LFJ2', 'A_LFJ1',

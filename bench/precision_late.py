@@ -38,11 +38,11 @@ import torch
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from magcla_ros.core import evaluate  # noqa: E402
-from magcla_ros.core.learner import MultiAgentDDPG  # noqa: E402
-from magcla_ros.core.replay import (  # noqa: E402
+from magcla_ros.core.evaluation import evaluate  # noqa: E402
+from magcla_ros.core.evaluation.stats import generalizability_p  # noqa: E402
+from magcla_ros.core.learning.learner import MultiAgentDDPG  # noqa: E402
+from magcla_ros.core.learning.replay import (  # noqa: E402
     EpisodeReplayBuffer, HindsightSampler, TransitionBatch)
-from magcla_ros.core.stats import generalizability_p  # noqa: E402
 from magcla_ros.core.training.collection import collect_episodes  # noqa: E402
 from magcla_ros.core.training.warm_start import (  # noqa: E402
     learner_from_checkpoint, read_init_source)

@@ -17,11 +17,11 @@ from torch.profiler import profile, ProfilerActivity
 
 from bench_update import (filled_buffer, GOAL_DIM, HAND_ACTUATORS, N_ACT, OBS_DIM,
                           sparse_reward)
-from magcla_ros.core.hand import build_partition, load_yaml
-from magcla_ros.core.layout import ObservationLayout
-from magcla_ros.core.learner import MultiAgentDDPG
-from magcla_ros.core.replay import HindsightSampler
-from magcla_ros.core.train_config import TrainConfig
+from magcla_ros.core.env.hand import build_partition, load_yaml
+from magcla_ros.core.learning.layout import ObservationLayout
+from magcla_ros.core.learning.learner import MultiAgentDDPG
+from magcla_ros.core.learning.replay import HindsightSampler
+from magcla_ros.core.learning.train_config import TrainConfig
 
 SHAPE_OPS = ('aten::copy_', 'aten::baddbmm', 'aten::bmm', 'aten::clamp_min_',
              'aten::threshold_backward', 'aten::_fused_adam_')

@@ -1,6 +1,6 @@
 # The Shadow hand's partition into agents and the neighbour graph.
 # This file is the one source of truth: the trainer, the evaluator and every node read it
-# (magcla_ros.core.hand.load_partition).
+# (magcla_ros.core.env.hand.build_partition).
 #
 # agents: agent name -> the MuJoCo actuators it commands, by name without the 'robot0:' prefix.
 #   The order of agents here is the order of the stacked networks and of exported models.

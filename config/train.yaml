@@ -1,4 +1,5 @@
-# Training hyperparameters (magcla_ros.core.train_config.TrainConfig documents every field).
+# Training hyperparameters (magcla_ros.core.learning.train_config.TrainConfig documents
+# every field).
 # load_train_config(preset) merges `defaults`, then `presets.<preset>`, then command-line
 # overrides. Unknown keys and bad values are errors that name the key.
 #

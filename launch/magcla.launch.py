@@ -7,7 +7,7 @@ the launch arguments on top.
 The simulator's exit (after ``episodes``) shuts the whole launch down. Without ``model:=`` it
 runs the shipped policy (graph.yaml ``launch.model``), found as ``agent_node`` and ``magcla``
 find it: from the current folder, else in the package (the checkout or
-``share/magcla_ros/models``; ``magcla_ros.core.shipped``).
+``share/magcla_ros/models``; ``magcla_ros.core.files.shipped``).
 """
 import json
 import os
@@ -21,7 +21,7 @@ from launch.event_handlers import OnProcessExit
 from launch.events import Shutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
-from magcla_ros.core.shipped import default_model, find_model
+from magcla_ros.core.files.shipped import default_model, find_model
 from magcla_ros.launcher import fifo_core_warning
 
 PACKAGE = 'magcla_ros'

@@ -28,13 +28,14 @@ from hypothesis import given, HealthCheck, settings, strategies as st
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import JointState
 
-from magcla_ros.core.hand import AGENT_NAMES, partition_from_model
-from magcla_ros.core.tasks import load_hand_model
+from magcla_ros.core.env import observation
+from magcla_ros.core.env.hand import AGENT_NAMES, partition_from_model
+from magcla_ros.core.env.tasks import load_hand_model
 from magcla_ros.nodes import conversions as conv
 from magcla_ros.nodes.conversions import MessageError
 
 MODEL = load_hand_model('block')
-NAMES = conv.HandNames.from_model(MODEL)
+NAMES = observation.HandNames.from_model(MODEL)
 PARTITION = partition_from_model(MODEL)
 THUMB = PARTITION.actuator_names_of('thumb')
 LIMIT = conv.MAX_ABS_STATE
@@ -60,9 +61,9 @@ def tick_or_none(stamp: Time, expected: int | None) -> int | None:
     """The tick a stamp must give, or None if it must be refused (not a step, stale, future)."""
     total = total_ns(stamp)
     # A stamp whose nanosec is not below 1e9 is not normalized: refused, whatever it adds up to.
-    if stamp.nanosec >= 10 ** 9 or total < 0 or total % conv.STEP_NS:
+    if stamp.nanosec >= 10 ** 9 or total < 0 or total % observation.STEP_NS:
         return None
-    tick = total // conv.STEP_NS
+    tick = total // observation.STEP_NS
     return None if expected is not None and tick != expected else tick
 
 
@@ -261,7 +262,7 @@ def test_stamps_give_their_exact_step_or_raise_message_error(stamp: Time) -> Non
             conv.stamp_to_tick(stamp)
     else:
         assert conv.stamp_to_tick(stamp) == tick
-        assert tick * conv.STEP_NS == total_ns(stamp)
+        assert tick * observation.STEP_NS == total_ns(stamp)
 
 
 fault_words = st.one_of(st.sampled_from([*AGENT_NAMES, 'none', 'NONE', ' Thumb ', 'pinky', '',
@@ -293,7 +294,7 @@ def schedule_texts(draw: Any) -> tuple[str, tuple | None]:
 
     Steps 0..EPISODE_STEPS are steps of an episode; a step given twice keeps its last set.
     """
-    from magcla_ros.core.hand_env import EPISODE_STEPS
+    from magcla_ros.core.env.hand_env import EPISODE_STEPS
 
     entries = draw(st.lists(st.tuples(st.integers(-5, 120), fault_texts()), max_size=3))
     text = ';'.join(f'{step}:{faults}' for step, (faults, _) in entries)
@@ -534,11 +535,11 @@ def models(model: pathlib.Path, tmp_path_factory: pytest.TempPathFactory
     """A MAGCLA (the session's) and a DDPG model of the hand, and one of the toy task."""
     from test_graph import export_untrained_model
 
-    from magcla_ros.core.layout import ObservationLayout
-    from magcla_ros.core.learner import MultiAgentDDPG
-    from magcla_ros.core.policy import export_policy
-    from magcla_ros.core.toy_task import make_toy_partition
-    from magcla_ros.core.train_config import load_train_config
+    from magcla_ros.core.env.toy_task import make_toy_partition
+    from magcla_ros.core.learning.layout import ObservationLayout
+    from magcla_ros.core.learning.learner import MultiAgentDDPG
+    from magcla_ros.core.learning.policy import export_policy
+    from magcla_ros.core.learning.train_config import load_train_config
 
     root = tmp_path_factory.mktemp('models')
     toy = MultiAgentDDPG(ObservationLayout(make_toy_partition(), 'magcla', 4, 2),
@@ -629,7 +630,7 @@ def test_agent_refuses_a_model_of_another_task(model: pathlib.Path,
                                                tmp_path: pathlib.Path) -> None:
     import shutil
 
-    from magcla_ros.core.policy import MANIFEST_FILE
+    from magcla_ros.core.learning.policy import MANIFEST_FILE
     from magcla_ros.launcher import graph_environment, node_command
 
     egg = pathlib.Path(shutil.copytree(model, tmp_path / 'egg'))  # the session's, copied
@@ -660,7 +661,7 @@ def test_agent_refuses_a_model_of_another_task(model: pathlib.Path,
 def test_the_graph_domain_is_the_option_else_ros_domain_id_else_free(
         monkeypatch: pytest.MonkeyPatch) -> None:
     from magcla_ros.commands.launch import choose_domain
-    from magcla_ros.core.config import ConfigError
+    from magcla_ros.core.files.config import ConfigError
 
     monkeypatch.setenv('ROS_DOMAIN_ID', '12')
     assert choose_domain(7) == 7

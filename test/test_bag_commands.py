@@ -20,8 +20,8 @@ from test_bag_episodes import rollout, write_bag
 @pytest.fixture(scope='module')
 def fault_bag(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
     """A bag of two episodes; in the second the thumb is disabled from step 30."""
-    from magcla_ros.core.hand_env import HandEnv
-    from magcla_ros.nodes.conversions import HandNames
+    from magcla_ros.core.env.hand_env import HandEnv
+    from magcla_ros.core.env.observation import HandNames
 
     env = HandEnv('block')
     joints = HandNames.from_model(env.model).joints
@@ -106,7 +106,7 @@ def test_bag_report_shows_who_touches_the_object(fault_bag, tmp_path) -> None:
 
     from magcla_ros.bag.episodes import hand_names, read_bag
     from magcla_ros.bag.report import plot_episode
-    from magcla_ros.core.posed_hand import PosedHand
+    from magcla_ros.core.env.posed_hand import PosedHand
 
     partition, joints = hand_names('block')
     record = read_bag(fault_bag, partition, joints, with_commands=True).used[1]
@@ -121,7 +121,7 @@ def test_bag_report_shows_who_touches_the_object(fault_bag, tmp_path) -> None:
 
 
 def test_train_from_bags_exports_a_loadable_policy(fault_bag, tmp_path, capsys) -> None:
-    from magcla_ros.core.policy import load_policy
+    from magcla_ros.core.learning.policy import load_policy
 
     run_dir, model = tmp_path / 'run', tmp_path / 'model'
     args = ['train', '--bags', str(fault_bag.parent / '*.mcap'), '--preset', 'smoke',
@@ -172,9 +172,9 @@ def test_collected_bag_holds_the_evaluators_episode_and_the_disabled_finger(
 
     from magcla_ros.bag.episodes import read_episodes
     from magcla_ros.commands.collect import collect, CollectOptions, export_untrained_model
-    from magcla_ros.core.evaluate import run_trial
-    from magcla_ros.core.hand_env import HandEnv, is_success
-    from magcla_ros.core.policy import load_policy
+    from magcla_ros.core.env.hand_env import HandEnv, is_success
+    from magcla_ros.core.evaluation.evaluate import run_trial
+    from magcla_ros.core.learning.policy import load_policy
 
     model = export_untrained_model(tmp_path / 'model', 'block', 'magcla', 4)
     result = collect(CollectOptions(episodes=1, noise=0.0, model=str(model), seed=1234,

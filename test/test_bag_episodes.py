@@ -16,7 +16,7 @@ import pytest
 from magcla_ros.bag.episodes import (
     episode_batch, file_fingerprint, read_bag, read_episodes)
 from magcla_ros.bag.writer import BagWriter, qos_dict
-from magcla_ros.core.hand import AGENT_NAMES
+from magcla_ros.core.env.hand import AGENT_NAMES
 
 FINGERS = AGENT_NAMES
 
@@ -55,8 +55,8 @@ def rollout(env, seed: int, fault_from: int | None = None, fault: str = 'thumb')
 
 @pytest.fixture(scope='module')
 def hand():
-    from magcla_ros.core.hand_env import HandEnv
-    from magcla_ros.nodes.conversions import HandNames
+    from magcla_ros.core.env.hand_env import HandEnv
+    from magcla_ros.core.env.observation import HandNames
 
     env = HandEnv('block')
     return env, HandNames.from_model(env.model).joints
@@ -76,10 +76,11 @@ def write_bag(path: pathlib.Path, rollouts: list[Rollout], joint_names, first_ep
     """Write the rollouts as sim_node publishes them; ``drop``/``change`` damage messages."""
     from rclpy.serialization import serialize_message
 
-    from magcla_ros.core.fault_schedule import format_faults
-    from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.core.hand_env import is_success
-    from magcla_ros.core.tasks import load_hand_model
+    from magcla_ros.core.env import observation
+    from magcla_ros.core.env.fault_schedule import format_faults
+    from magcla_ros.core.env.hand import partition_from_model
+    from magcla_ros.core.env.hand_env import is_success
+    from magcla_ros.core.env.tasks import load_hand_model
     from magcla_ros.nodes import conversions, topics
     from std_msgs.msg import String
 
@@ -108,7 +109,7 @@ def write_bag(path: pathlib.Path, rollouts: list[Rollout], joint_names, first_ep
     for index, r in enumerate(rollouts):
         episode = first_episode + index
         for step in range(101):
-            tick = conversions.tick_of(episode, step)
+            tick = observation.tick_of(episode, step)
             if step > 0:
                 for finger in FINGERS:
                     put(topics.effective_topic(finger), conversions.action_message(
@@ -139,7 +140,7 @@ def write_bag(path: pathlib.Path, rollouts: list[Rollout], joint_names, first_ep
 
 
 def expected_batch(rollouts: list[Rollout]):
-    from magcla_ros.core.replay import EpisodeBatch
+    from magcla_ros.core.learning.replay import EpisodeBatch
 
     return EpisodeBatch(np.stack([r.obs for r in rollouts]),
                         np.stack([r.achieved for r in rollouts]),
@@ -168,8 +169,8 @@ def test_bag_gives_back_exactly_the_envs_episodes(tmp_path, hand, rollouts) -> N
     assert second.fault_intervals() == [(30, 100, 'thumb')]
     assert second.faults[29] == 'none' and second.faults[30] == 'thumb'
     # The executed thumb actions from step 30 on are the open pose, not the policy's.
-    from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.core.tasks import load_hand_model
+    from magcla_ros.core.env.hand import partition_from_model
+    from magcla_ros.core.env.tasks import load_hand_model
     partition = partition_from_model(load_hand_model('block'))
     thumb = partition.actuators_of('thumb')
     assert np.array_equal(batch.actions[1, 30:, thumb].T,
@@ -346,8 +347,8 @@ def test_fingerprint_names_size_and_hash(tmp_path) -> None:
 
 def toy_recorded(n: int, seed: int = 5):
     """Toy-task episodes recorded by running the env (as a bag would hold them)."""
-    from magcla_ros.core.replay import EpisodeBatch
-    from magcla_ros.core.toy_task import BatchedToyEnv
+    from magcla_ros.core.env.toy_task import BatchedToyEnv
+    from magcla_ros.core.learning.replay import EpisodeBatch
     from magcla_ros.core.training.recorded import RecordedEpisodes
 
     env = BatchedToyEnv(n)
@@ -373,10 +374,10 @@ def test_offline_training_uses_only_recorded_episodes_and_resumes_exactly(tmp_pa
 
     import torch
 
-    from magcla_ros.core import checkpoint
-    from magcla_ros.core.checkpoint import CheckpointError
-    from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.core.run_files import CHECKPOINT_FILE
+    from magcla_ros.core.files import checkpoint
+    from magcla_ros.core.files.checkpoint import CheckpointError
+    from magcla_ros.core.files.run_files import CHECKPOINT_FILE
+    from magcla_ros.core.learning.train_config import load_train_config
     from magcla_ros.core.training.loop import train
 
     config = load_train_config('smoke', {
@@ -412,7 +413,7 @@ def test_offline_training_uses_only_recorded_episodes_and_resumes_exactly(tmp_pa
 
 
 def test_online_training_adds_collected_episodes_to_recorded_ones(tmp_path) -> None:
-    from magcla_ros.core.train_config import load_train_config
+    from magcla_ros.core.learning.train_config import load_train_config
     from magcla_ros.core.training.loop import train
 
     config = load_train_config('smoke', {'task': 'toy', 'epochs': 1, 'cycles_per_epoch': 2,

@@ -31,9 +31,10 @@ def test_camera_node_publishes_decodable_pictures_that_the_bag_keeps(
 
     from magcla_ros.bag.reader import read_messages
     from magcla_ros.commands.render import render_bag
-    from magcla_ros.core.evaluate import TEST_SEED_BASE
-    from magcla_ros.core.render import (episode_frames, FaultPlan, HandScene, live_episodes,
-                                        load_render_config)
+    from magcla_ros.core.evaluation.evaluate import TEST_SEED_BASE
+    from magcla_ros.core.render.episodes import episode_frames, FaultPlan, live_episodes
+    from magcla_ros.core.render.scene import HandScene
+    from magcla_ros.core.render.settings import load_render_config
     from magcla_ros.nodes import conversions, topics
 
     bags = tmp_path / 'bags'

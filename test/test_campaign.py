@@ -96,8 +96,8 @@ def agent_status(listener: TimedListener, finger: str, after: float, stale: bool
 @functools.lru_cache(maxsize=1)
 def hand_partition() -> Any:
     """The block hand's partition (loaded once: the checks below run in polling loops)."""
-    from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.core.tasks import load_hand_model
+    from magcla_ros.core.env.hand import partition_from_model
+    from magcla_ros.core.env.tasks import load_hand_model
 
     return partition_from_model(load_hand_model('block'))
 
@@ -362,8 +362,8 @@ def train(run_dir: pathlib.Path, *extra: str, code: str | None = None) -> subpro
 
 
 def final_state(run_dir: pathlib.Path) -> tuple[dict[str, Any], list[str]]:
-    from magcla_ros.core.checkpoint import load_tensors
-    from magcla_ros.core.run_files import CHECKPOINT_FILE
+    from magcla_ros.core.files.checkpoint import load_tensors
+    from magcla_ros.core.files.run_files import CHECKPOINT_FILE
 
     tensors, _ = load_tensors(run_dir / CHECKPOINT_FILE)
     rows = (run_dir / 'progress.csv').read_text().splitlines()
@@ -387,8 +387,8 @@ def straight_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, An
 def test_killed_training_resumes_to_the_same_parameters(
         straight_run: tuple[dict[str, Any], list[str]], tmp_path: pathlib.Path,
         moment: str) -> None:
-    from magcla_ros.core.checkpoint import load_metadata
-    from magcla_ros.core.run_files import CHECKPOINT_FILE
+    from magcla_ros.core.files.checkpoint import load_metadata
+    from magcla_ros.core.files.run_files import CHECKPOINT_FILE
 
     run_dir = tmp_path / 'run'
     if moment == 'during-checkpoint-write':

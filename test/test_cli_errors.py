@@ -10,7 +10,7 @@ import pathlib
 import pytest
 
 from magcla_ros.cli import main as magcla
-from magcla_ros.core.atomic_files import atomic_write_text, file_mode, output_file_problem
+from magcla_ros.core.files.atomic_files import atomic_write_text, file_mode, output_file_problem
 
 from test_evaluate import export_untrained, fake_result
 
@@ -55,7 +55,7 @@ def test_eval_refuses_an_unwritable_output_before_running_trials(
 def test_eval_refuses_every_bad_model_and_argument_before_the_first_trial(
         tmp_path: pathlib.Path, capsys: pytest.CaptureFixture,
         monkeypatch: pytest.MonkeyPatch) -> None:
-    import magcla_ros.core.evaluate as evaluate
+    import magcla_ros.core.evaluation.evaluate as evaluate
 
     good = export_untrained(tmp_path / 'good', 'toy')
     damaged = export_untrained(tmp_path / 'damaged', 'toy')
@@ -262,7 +262,7 @@ def test_success_floor_refuses_bad_input_before_the_first_trial(
 
     tool = load_tool('success_floor')
     # Was: a traceback, for a bad second task after the first task's whole 2-minute floor.
-    from magcla_ros.core import evaluate
+    from magcla_ros.core.evaluation import evaluate
 
     def no_trial(*args: object) -> None:
         raise AssertionError('a trial ran before the input was checked')

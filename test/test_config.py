@@ -5,7 +5,7 @@ from typing import Literal
 
 import pytest
 
-from magcla_ros.core.config import config_dir, ConfigError, from_mapping, load_yaml
+from magcla_ros.core.files.config import config_dir, ConfigError, from_mapping, load_yaml
 
 
 @dataclasses.dataclass
@@ -24,6 +24,13 @@ class Example:
 def test_config_dir_holds_the_hand_config() -> None:
     assert (config_dir() / 'hand.yaml').is_file()
     assert 'agents' in load_yaml('hand.yaml')
+
+
+def test_a_checkout_reads_its_own_config(monkeypatch: pytest.MonkeyPatch) -> None:
+    # From a source checkout the files beside the code win over an installed copy (which may
+    # be another version's).
+    monkeypatch.delenv('MAGCLA_CONFIG_DIR', raising=False)
+    assert config_dir() == pathlib.Path(__file__).resolve().parents[1] / 'config'
 
 
 def test_config_dir_override(tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch) -> None:

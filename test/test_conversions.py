@@ -7,15 +7,15 @@ from builtin_interfaces.msg import Time
 from hypothesis import given, settings, strategies as st
 from hypothesis.extra.numpy import arrays
 
-from magcla_ros.core import fault_schedule
-from magcla_ros.core.hand import partition_from_model
-from magcla_ros.core.hand_env import HandEnv
-from magcla_ros.core.tasks import load_hand_model
+from magcla_ros.core.env import fault_schedule, observation
+from magcla_ros.core.env.hand import partition_from_model
+from magcla_ros.core.env.hand_env import HandEnv
+from magcla_ros.core.env.tasks import load_hand_model
 from magcla_ros.nodes import conversions as conv, markers
 from magcla_ros.nodes.conversions import MessageError
 
 MODEL = load_hand_model('block')
-NAMES = conv.HandNames.from_model(MODEL)
+NAMES = observation.HandNames.from_model(MODEL)
 PARTITION = partition_from_model(MODEL)
 finite = st.floats(allow_nan=False, allow_infinity=False, min_value=-1e5, max_value=1e5)
 
@@ -43,7 +43,7 @@ def test_names_of_the_model() -> None:
 
 def test_state_round_trip_is_bit_exact_on_a_real_observation() -> None:
     obs, goal = real_observation()
-    tick = conv.tick_of(4, 17)
+    tick = observation.tick_of(4, 17)
     joints, odom, goal_msg = conv.state_messages(obs, goal, tick, NAMES.joints)
     assert joints.header.stamp == odom.header.stamp == goal_msg.header.stamp
     stamp = joints.header.stamp
@@ -106,10 +106,10 @@ def test_malformed_state_is_rejected(corrupt, match: str) -> None:
 
 def test_state_from_the_wrong_step_is_rejected() -> None:
     obs, goal = real_observation()
-    messages = conv.state_messages(obs, goal, conv.tick_of(1, 5), NAMES.joints)
+    messages = conv.state_messages(obs, goal, observation.tick_of(1, 5), NAMES.joints)
     with pytest.raises(MessageError, match='episode 1 step 5, expected episode 1 step 6'):
         conv.observation_from_messages(*messages, NAMES.joints,
-                                       expected_tick=conv.tick_of(1, 6))
+                                       expected_tick=observation.tick_of(1, 6))
 
 
 @settings(max_examples=60, deadline=None)
@@ -193,9 +193,9 @@ def test_malformed_command_is_rejected(names, values, tick: int, match: str) -> 
 
 
 def test_ticks_and_stamps() -> None:
-    assert conv.STEP_NS == 40_000_000 and conv.TICKS_PER_EPISODE == 101
-    assert conv.tick_of(0, 0) == 0 and conv.tick_of(2, 100) == 302
-    assert conv.split_tick(303) == (3, 0)
+    assert observation.STEP_NS == 40_000_000 and observation.TICKS_PER_EPISODE == 101
+    assert observation.tick_of(0, 0) == 0 and observation.tick_of(2, 100) == 302
+    assert observation.split_tick(303) == (3, 0)
     for tick in (0, 1, 25, 101, 10 ** 9):
         stamp = conv.tick_to_stamp(tick)
         assert conv.stamp_to_tick(stamp) == tick
@@ -207,7 +207,7 @@ def test_ticks_and_stamps() -> None:
     with pytest.raises(MessageError, match='not below 1e9'):
         conv.stamp_to_tick(Time(sec=0, nanosec=1_040_000_000))
     with pytest.raises(ValueError):
-        conv.tick_of(0, 101)
+        observation.tick_of(0, 101)
 
 
 def test_fault_schedule() -> None:
@@ -239,7 +239,7 @@ def test_fault_state_round_trip_and_rejection() -> None:
 
 
 def test_episode_status_and_diagnostics() -> None:
-    message = conv.episode_status_message(conv.tick_of(3, 42), {
+    message = conv.episode_status_message(observation.tick_of(3, 42), {
         'seed': 2 ** 31, 'success': True, 'faults': 'thumb', 'done': False})
     values = conv.episode_status_values(message)
     assert values == {'episode': 3, 'step': 42, 'tick': 345, 'seed': 2 ** 31, 'success': True,
@@ -255,8 +255,8 @@ def test_episode_status_and_diagnostics() -> None:
 def test_markers_draw_the_hand_meshes_at_mujocos_geom_poses() -> None:
     import mujoco
 
-    from magcla_ros.core.config import load_yaml
-    from magcla_ros.core.hand_meshes import mesh_directory, package_file, quat_rotate
+    from magcla_ros.core.files.config import load_yaml
+    from magcla_ros.core.viz.hand_meshes import mesh_directory, package_file, quat_rotate
 
     from rclpy.serialization import deserialize_message
     from visualization_msgs.msg import MarkerArray

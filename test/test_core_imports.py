@@ -11,10 +11,13 @@ ROS_MODULES = ('rclpy', 'std_msgs', 'sensor_msgs', 'geometry_msgs', 'nav_msgs',
 
 
 def test_core_modules_import_without_any_ros_module() -> None:
-    # Subpackages too (core/training/).
+    # Every sub-package (core/env/, core/learning/, core/training/, ...), at any depth.
     modules = sorted('.'.join(('magcla_ros', 'core', *p.relative_to(CORE).with_suffix('').parts))
                      for p in CORE.rglob('*.py') if p.stem != '__init__')
-    assert {'magcla_ros.core.hand', 'magcla_ros.core.training.loop'} <= set(modules)
+    assert {'magcla_ros.core.env.hand', 'magcla_ros.core.learning.learner',
+            'magcla_ros.core.training.loop', 'magcla_ros.core.evaluation.evaluate',
+            'magcla_ros.core.files.checkpoint', 'magcla_ros.core.viz.foxglove_relay',
+            'magcla_ros.core.render.scene'} <= set(modules)
     # A fresh interpreter, so modules other tests imported cannot hide an import.
     code = (
         'import importlib, sys\n'

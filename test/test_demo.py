@@ -43,7 +43,8 @@ def test_demo_runs_healthy_then_thumb_disabled_through_fault_topic(
     assert 'thumb' in (bags / f'{recorded[1].stem}_report'
                        / f'{recorded[1].stem}_report.md').read_text()
     # One short video per phase beside its bag: its first episode, drawn from the bag.
-    from magcla_ros.core.render import load_render_config, read_video
+    from magcla_ros.core.render.files import read_video
+    from magcla_ros.core.render.settings import load_render_config
 
     config = load_render_config()
     for bag in recorded:

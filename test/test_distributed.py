@@ -10,7 +10,7 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from magcla_ros.core import checkpoint
+from magcla_ros.core.files import checkpoint
 
 TOY = {'task': 'toy', 'epochs': 2, 'cycles_per_epoch': 2, 'batches_per_cycle': 3,
        'episodes_per_cycle': 2, 'validate_every': 1, 'validation_trials': 3,
@@ -28,7 +28,7 @@ def worker(rank: int, world_size: int, port: int, out: str) -> None:
                       WORLD_SIZE=str(world_size), RANK=str(rank), LOCAL_RANK=str(rank))
     import torch.distributed as dist
 
-    from magcla_ros.core.train_config import load_train_config
+    from magcla_ros.core.learning.train_config import load_train_config
     from magcla_ros.core.training.loop import train
 
     try:

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 from magcla_ros.cli import main as magcla
-from magcla_ros.core import evaluate
-from magcla_ros.core.hand_env import HandEnv, is_success
-from magcla_ros.core.layout import ObservationLayout
-from magcla_ros.core.learner import MultiAgentDDPG
-from magcla_ros.core.policy import export_policy, load_policy
-from magcla_ros.core.toy_task import BatchedToyEnv
-from magcla_ros.core.train_config import load_train_config
+from magcla_ros.core.env.hand_env import HandEnv, is_success
+from magcla_ros.core.env.toy_task import BatchedToyEnv
+from magcla_ros.core.evaluation import evaluate
+from magcla_ros.core.learning.layout import ObservationLayout
+from magcla_ros.core.learning.learner import MultiAgentDDPG
+from magcla_ros.core.learning.policy import export_policy, load_policy
+from magcla_ros.core.learning.train_config import load_train_config
 
 
 def export_untrained(directory: pathlib.Path, task: str, algo: str = 'magcla',
@@ -138,6 +138,13 @@ def test_table_i_layout_and_bold_best() -> None:
     assert '| DDPG+HER | .76 | .01 | .90 | .47 |' in lines
 
 
+def test_table_numbers_are_written_as_the_paper_writes_them() -> None:
+    assert [evaluate.table_number(v) for v in (0.834, 0.006, -0.05, 1.0, 0.0)] == \
+        ['.83', '.01', '-.05', '1.00', '.00']
+    assert evaluate.table_number(None) == '–'
+    assert evaluate.table_number(0.9, bold=True) == '**.90**'
+
+
 def test_compare_prints_table_ii(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
     files = []
     for i, result in enumerate([fake_result('MAGCLA+SHER', 0.91, 0.33),
@@ -229,7 +236,7 @@ def test_eval_and_plot_commands(tmp_path: pathlib.Path, capsys: pytest.CaptureFi
     assert magcla(['plot', *runs, '--out', str(png)]) == 0
     assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
 
-    from magcla_ros.core.plots import group_curves, mean_and_spread, read_run
+    from magcla_ros.core.evaluation.plots import group_curves, mean_and_spread, read_run
     groups = group_curves(read_run(r) for r in runs)
     epochs, mean, low, high = mean_and_spread(groups['toy']['MAGCLA+SHER'])
     assert epochs.tolist() == [2, 4]
@@ -247,7 +254,7 @@ def test_eval_and_plot_commands(tmp_path: pathlib.Path, capsys: pytest.CaptureFi
 
 def test_plot_against_env_steps_and_refuse_to_average_different_schedules(
         tmp_path: pathlib.Path, capsys: pytest.CaptureFixture) -> None:
-    from magcla_ros.core.plots import mean_and_spread, read_run
+    from magcla_ros.core.evaluation.plots import mean_and_spread, read_run
 
     def run_folder(name: str, seed: int, workers: int, values: list[float]) -> str:
         run_dir = tmp_path / name
@@ -284,7 +291,7 @@ def test_plot_against_env_steps_and_refuse_to_average_different_schedules(
 
 def test_plot_draws_runs_of_one_seed_apart_and_says_what_a_mean_leaves_out(
         tmp_path: pathlib.Path, caplog: pytest.LogCaptureFixture) -> None:
-    from magcla_ros.core.plots import group_curves, mean_and_spread, read_run
+    from magcla_ros.core.evaluation.plots import group_curves, mean_and_spread, read_run
 
     def run_folder(path: pathlib.Path, seed: int, values: list[float]) -> pathlib.Path:
         path.mkdir(parents=True)
@@ -298,7 +305,7 @@ def test_plot_draws_runs_of_one_seed_apart_and_says_what_a_mean_leaves_out(
     restart = run_folder(tmp_path / 'restart', 0, [0.2, 0.2])
     other_seed = run_folder(tmp_path / 'seed1', 1, [0.3, 0.4, 0.5])
     # A restart of seed 0 beside its first attempt: two curves, each whole, not a mean.
-    with caplog.at_level('WARNING', logger='magcla_ros.core.plots'):
+    with caplog.at_level('WARNING', logger='magcla_ros.core.evaluation.plots'):
         groups = group_curves(read_run(r) for r in (first, restart))['block']
     assert {label: [run.run_dir for run in runs] for label, runs in groups.items()} == {
         'MAGCLA+SHER (first-attempt)': [first], 'MAGCLA+SHER (restart)': [restart]}
@@ -311,7 +318,7 @@ def test_plot_draws_runs_of_one_seed_apart_and_says_what_a_mean_leaves_out(
     assert labels == [f'MAGCLA+SHER ({restart})', f'MAGCLA+SHER ({copy})']
     # Two seeds of different lengths are one mean, over the epochs both have, said aloud.
     caplog.clear()
-    with caplog.at_level('WARNING', logger='magcla_ros.core.plots'):
+    with caplog.at_level('WARNING', logger='magcla_ros.core.evaluation.plots'):
         seeds = group_curves(read_run(r) for r in (first, other_seed))['block']
         x, mean, _, _ = mean_and_spread(seeds['MAGCLA+SHER'])
     assert x.tolist() == [1, 2, 3]
@@ -324,7 +331,7 @@ def test_a_long_legend_goes_under_the_axes_where_it_hides_no_curve(
         tmp_path: pathlib.Path) -> None:
     import struct
 
-    from magcla_ros.core.plots import legend_placement, plot_learning_curves
+    from magcla_ros.core.evaluation.plots import legend_placement, plot_learning_curves
 
     fig5 = ['MAGCLA+SHER (n=1)', 'MAGCLA+HER (n=1)', 'MADDPG+SHER (n=1)', 'DDPG+HER (n=1)']
     assert legend_placement(fig5)['loc'] == 'lower right'
@@ -353,7 +360,7 @@ def test_a_long_legend_goes_under_the_axes_where_it_hides_no_curve(
 
 
 def test_env_step_ticks_read_as_thousands_and_millions() -> None:
-    from magcla_ros.core.plots import steps_label
+    from magcla_ros.core.evaluation.plots import steps_label
 
     assert [steps_label(v) for v in (0, 250, 500_000, 1_000_000, 2_500_000, 7e6)] == [
         '0', '250', '500k', '1M', '2.5M', '7M']

@@ -6,9 +6,9 @@ import pathlib
 import pytest
 
 from magcla_ros.commands.train import resume_overrides
-from magcla_ros.core.checkpoint import CheckpointError
-from magcla_ros.core.config import ConfigError
-from magcla_ros.core.train_config import TrainConfig, load_train_config
+from magcla_ros.core.files.checkpoint import CheckpointError
+from magcla_ros.core.files.config import ConfigError
+from magcla_ros.core.learning.train_config import TrainConfig, load_train_config
 from magcla_ros.core.training.loop import train
 
 TOY = {'task': 'toy', 'epochs': 1, 'cycles_per_epoch': 2, 'batches_per_cycle': 2,

@@ -12,9 +12,9 @@ import shutil
 import pytest
 
 from magcla_ros.cli import main as magcla
-from magcla_ros.core.config import ConfigError
-from magcla_ros.core.policy import export_target_problem, MANIFEST_FILE, PolicyError
-from magcla_ros.core.run_files import CHECKPOINT_FILE, PROGRESS_FILE
+from magcla_ros.core.files.config import ConfigError
+from magcla_ros.core.files.run_files import CHECKPOINT_FILE, PROGRESS_FILE
+from magcla_ros.core.learning.policy import export_target_problem, MANIFEST_FILE, PolicyError
 from magcla_ros.core.training.loop import train
 from magcla_ros.core.training.warm_start import learner_from_checkpoint
 

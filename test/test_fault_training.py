@@ -9,14 +9,15 @@ import numpy as np
 import pytest
 import torch
 
-from magcla_ros.core import evaluate, faults
-from magcla_ros.core.config import ConfigError
-from magcla_ros.core.hand import build_partition, HandPartition, load_yaml
-from magcla_ros.core.layout import ObservationLayout
-from magcla_ros.core.learner import MultiAgentDDPG
-from magcla_ros.core.replay import EpisodeBatch, EpisodeReplayBuffer, HindsightSampler
-from magcla_ros.core.toy_task import compute_reward, make_toy_partition
-from magcla_ros.core.train_config import load_train_config
+from magcla_ros.core.env.hand import build_partition, HandPartition, load_yaml
+from magcla_ros.core.env.toy_task import compute_reward, make_toy_partition
+from magcla_ros.core.evaluation import evaluate
+from magcla_ros.core.files.config import ConfigError
+from magcla_ros.core.learning import faults
+from magcla_ros.core.learning.layout import ObservationLayout
+from magcla_ros.core.learning.learner import MultiAgentDDPG
+from magcla_ros.core.learning.replay import EpisodeBatch, EpisodeReplayBuffer, HindsightSampler
+from magcla_ros.core.learning.train_config import load_train_config
 from test_learner import (BATCH, GOAL_DIM, HAND_ACTUATORS, make_learner, N_ACT, OBS_DIM,
                           random_batch)
 
@@ -305,7 +306,7 @@ def test_malfunction_at_breaks_the_finger_mid_episode(tmp_path: pathlib.Path) ->
     from test_evaluate import export_untrained
 
     model = export_untrained(tmp_path / 'model', 'toy')
-    from magcla_ros.core.policy import load_policy
+    from magcla_ros.core.learning.policy import load_policy
 
     policy, env = load_policy(model), evaluate.make_single_env('toy')
     success = evaluate.success_function('toy')
@@ -346,8 +347,8 @@ def test_eval_command_takes_malfunction_at(tmp_path: pathlib.Path) -> None:
 
 @pytest.fixture(scope='module')
 def hand_env():
-    from magcla_ros.core.hand_env import HandEnv
-    from magcla_ros.nodes.conversions import HandNames
+    from magcla_ros.core.env.hand_env import HandEnv
+    from magcla_ros.core.env.observation import HandNames
 
     env = HandEnv('block')
     return env, HandNames.from_model(env.model).joints
@@ -408,7 +409,7 @@ def test_layouts_list_the_partitions_agents_for_the_mask(hand: HandPartition) ->
 
 def chunk_episodes(run_dir: pathlib.Path) -> dict[str, np.ndarray]:
     """Every episode the run's replay chunks hold, by storing number."""
-    from magcla_ros.core import checkpoint
+    from magcla_ros.core.files import checkpoint
 
     out: dict[str, list[np.ndarray]] = {}
     for path in sorted((run_dir / 'replay' / 'rank0').glob('*.safetensors')):
@@ -506,7 +507,7 @@ def faulted_recorded(n: int, seed: int):
     """``n`` toy episodes with faults, as read from faulted bags (mask included)."""
     from test_trainer import toy_config
 
-    from magcla_ros.core.toy_task import BatchedToyEnv
+    from magcla_ros.core.env.toy_task import BatchedToyEnv
     from magcla_ros.core.training.collection import collect_episodes
     from magcla_ros.core.training.recorded import RecordedEpisodes
 
@@ -586,7 +587,7 @@ def test_training_with_faults_improves_success_under_a_fault(tmp_path: pathlib.P
     must counteract it. ``tools/toy_fault_training.py --seeds 0,1,2`` gives this comparison and
     two more seeds (docs/training.md).
     """
-    from magcla_ros.core.stats import n_minus_1_chi_squared
+    from magcla_ros.core.evaluation.stats import n_minus_1_chi_squared
     from magcla_ros.core.training.loop import train
 
     torch_threads = torch.get_num_threads()

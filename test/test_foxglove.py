@@ -19,7 +19,7 @@ from typing import Any, Iterator
 import pytest
 
 from magcla_ros.bag.msgdefs import full_text
-from magcla_ros.core.foxglove_relay import FoxgloveRelay
+from magcla_ros.core.viz.foxglove_relay import FoxgloveRelay
 
 SUBPROTOCOL = 'foxglove.sdk.v1'
 MESSAGE_DATA = 0x01
@@ -212,7 +212,7 @@ def test_magcla_launch_foxglove_adds_the_node_on_the_port_asked() -> None:
 
 def test_the_app_fetches_the_hand_meshes_and_nothing_else(
         relay: tuple[FoxgloveRelay, list[tuple[str, bytes]]]) -> None:
-    from magcla_ros.core.hand_meshes import mesh_directory
+    from magcla_ros.core.viz.hand_meshes import mesh_directory
 
     server, _ = relay
     with foxglove_client(server.port) as client:
@@ -234,8 +234,8 @@ def test_the_shipped_layout_is_what_the_code_builds() -> None:
 
 
 def test_the_layout_shows_the_hand_the_picture_and_the_graphs_topics() -> None:
-    from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.core.tasks import load_hand_model
+    from magcla_ros.core.env.hand import partition_from_model
+    from magcla_ros.core.env.tasks import load_hand_model
     from magcla_ros.nodes import topics
     from magcla_ros.nodes.foxglove_layout import LAYOUT_PATH, ROTATION_TOPIC
 

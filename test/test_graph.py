@@ -33,12 +33,12 @@ FINGERS = ('wrist', 'thumb', 'index', 'middle', 'ring', 'little')
 
 def export_untrained_model(directory: pathlib.Path, algo: str = 'magcla') -> pathlib.Path:
     """A randomly initialized learner exported as a model (what training would write)."""
-    from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.core.layout import ObservationLayout
-    from magcla_ros.core.learner import MultiAgentDDPG
-    from magcla_ros.core.policy import export_policy
-    from magcla_ros.core.tasks import load_hand_model
-    from magcla_ros.core.train_config import load_train_config
+    from magcla_ros.core.env.hand import partition_from_model
+    from magcla_ros.core.env.tasks import load_hand_model
+    from magcla_ros.core.learning.layout import ObservationLayout
+    from magcla_ros.core.learning.learner import MultiAgentDDPG
+    from magcla_ros.core.learning.policy import export_policy
+    from magcla_ros.core.learning.train_config import load_train_config
 
     partition = partition_from_model(load_hand_model('block'))
     layout = ObservationLayout(partition, algo, 61, 7)
@@ -250,8 +250,8 @@ class Listener:
 def replay_in_process(model: pathlib.Path, seeds: list[int],
                       faults_at: Callable[[int], frozenset[str]]) -> list[dict[str, Any]]:
     """The evaluator's trial loop with a per-step fault set (for the schedule)."""
-    from magcla_ros.core.hand_env import HandEnv, is_success
-    from magcla_ros.core.policy import load_policy
+    from magcla_ros.core.env.hand_env import HandEnv, is_success
+    from magcla_ros.core.learning.policy import load_policy
 
     policy = load_policy(model)
     env = HandEnv('block')
@@ -275,9 +275,9 @@ def replay_in_process(model: pathlib.Path, seeds: list[int],
 @pytest.mark.slow
 def test_lockstep_graph_gives_the_evaluators_episodes_bit_for_bit(
         graph: Callable[[GraphOptions], Graph], model: pathlib.Path) -> None:
-    from magcla_ros.core.evaluate import run_trial, test_seeds
-    from magcla_ros.core.hand_env import HandEnv, is_success
-    from magcla_ros.core.policy import load_policy
+    from magcla_ros.core.env.hand_env import HandEnv, is_success
+    from magcla_ros.core.evaluation.evaluate import run_trial, test_seeds
+    from magcla_ros.core.learning.policy import load_policy
 
     episodes = 3
     # A generous timeout: on a loaded machine a late agent would be (rightly) a malfunction.
@@ -323,8 +323,8 @@ def test_dead_or_hung_agent_is_held_open_reported_stale_and_rejoins(
     from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import JointState
 
-    from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.core.tasks import load_hand_model
+    from magcla_ros.core.env.hand import partition_from_model
+    from magcla_ros.core.env.tasks import load_hand_model
     from magcla_ros.nodes import conversions, topics
 
     running = graph(GraphOptions(model=str(model), episodes=0, record=False,
@@ -421,6 +421,7 @@ def test_malformed_messages_are_rejected_and_faults_are_requested_by_cli(
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray, String
 
+    from magcla_ros.core.env import observation
     from magcla_ros.nodes import conversions, topics
 
     running = graph(GraphOptions(model=str(model), episodes=0, record=True,
@@ -440,7 +441,7 @@ def test_malformed_messages_are_rejected_and_faults_are_requested_by_cli(
                                        for publisher in (bad_command, bad_state, faults)),
                            60, 'the graph to match the test publishers')
         names = ['A_THJ4', 'A_THJ3', 'A_THJ2', 'A_THJ1', 'A_THJ0']
-        tick = conversions.tick_of(10 ** 6, 0)
+        tick = observation.tick_of(10 ** 6, 0)
         for message in (
                 JointState(name=names[:4], position=[0.0] * 4),
                 JointState(name=names, position=[0.0, math.nan, 0.0, 0.0, 0.0]),
@@ -493,7 +494,7 @@ def test_malformed_messages_are_rejected_and_faults_are_requested_by_cli(
 
 
 def test_fifo_priority_goes_to_the_step_path_only_and_is_checked(model: pathlib.Path) -> None:
-    from magcla_ros.core.config import ConfigError
+    from magcla_ros.core.files.config import ConfigError
 
     specs, _ = graph_specs(GraphOptions(model=str(model), fifo_priority=40))
     priorities = {spec.name: spec.fifo_priority for spec in specs}
@@ -520,7 +521,7 @@ def test_fifo_priority_goes_to_the_step_path_only_and_is_checked(model: pathlib.
 def test_launch_refuses_node_values_out_of_range_before_anything_starts(
         model: pathlib.Path, option: dict, message: str) -> None:
     # Was: the graph started, the node the value reached exited 2, the rest waited for it.
-    from magcla_ros.core.config import ConfigError
+    from magcla_ros.core.files.config import ConfigError
 
     with pytest.raises(ConfigError, match=re.escape(message)):
         graph_specs(GraphOptions(model=str(model), **option))

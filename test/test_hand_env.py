@@ -12,9 +12,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from magcla_ros.core import hand_env as hand_env_module
-from magcla_ros.core.batched_env import BACKENDS, BatchedHandEnv, WorkerError
-from magcla_ros.core.hand_env import (
+from magcla_ros.core.env import hand_env as hand_env_module
+from magcla_ros.core.env.batched_env import BACKENDS, BatchedHandEnv, WorkerError
+from magcla_ros.core.env.hand_env import (
     CONTROL_DT,
     EPISODE_STEPS,
     HandEnv,
@@ -22,7 +22,7 @@ from magcla_ros.core.hand_env import (
     goal_distance,
     is_success,
 )
-from magcla_ros.core.tasks import TASKS, get_task, make_reference_env
+from magcla_ros.core.env.tasks import TASKS, get_task, make_reference_env
 
 TASK_NAMES = ('block', 'egg', 'egg-xyz')
 N_LANES = 3  # independent env instances per task: each its own seeds and actions
@@ -211,7 +211,7 @@ def test_process_backend_cleans_up_and_reports_dead_workers() -> None:
 def test_process_workers_exit_when_parent_dies(tmp_path: pathlib.Path) -> None:
     """A parent killed without any cleanup leaves no worker behind."""
     script = ('import os, sys\n'
-              'from magcla_ros.core.batched_env import BatchedHandEnv\n'
+              'from magcla_ros.core.env.batched_env import BatchedHandEnv\n'
               "env = BatchedHandEnv('block', 3, n_threads=3, backend='process')\n"
               'print(*[p.pid for p in env._workers.processes], flush=True)\n'
               'os.kill(os.getpid(), 9)\n')

@@ -6,14 +6,14 @@ import pytest
 import safetensors.torch
 import torch
 
-from magcla_ros.core.config import ConfigError
-from magcla_ros.core.hand import build_partition, HandPartition, load_yaml
-from magcla_ros.core.layout import ObservationLayout
-from magcla_ros.core.learner import MultiAgentDDPG
-from magcla_ros.core.networks import actor_from_tensors
-from magcla_ros.core.replay import EpisodeBatch, TransitionBatch
-from magcla_ros.core.torch_settings import cpu_has_amx, resolve_precision
-from magcla_ros.core.train_config import load_train_config, TrainConfig
+from magcla_ros.core.env.hand import build_partition, HandPartition, load_yaml
+from magcla_ros.core.files.config import ConfigError
+from magcla_ros.core.learning.layout import ObservationLayout
+from magcla_ros.core.learning.learner import MultiAgentDDPG
+from magcla_ros.core.learning.networks import actor_from_tensors
+from magcla_ros.core.learning.replay import EpisodeBatch, TransitionBatch
+from magcla_ros.core.learning.torch_settings import cpu_has_amx, resolve_precision
+from magcla_ros.core.learning.train_config import load_train_config, TrainConfig
 
 # The model's actuator order (docs/architecture.md); no MuJoCo needed for the partition.
 HAND_ACTUATORS = ('A_WRJ1', 'A_WRJ0', 'A_FFJ3', 'A_FFJ2', 'A_FFJ1', 'A_MFJ3', 'A_MFJ2',
@@ -479,7 +479,7 @@ def test_bf16_update_runs_and_fp32_is_the_reference(hand: HandPartition) -> None
     ('AMX_BF16', '', True)])                                # no /proc/cpuinfo
 def test_auto_precision_is_bf16_only_with_amx(monkeypatch: pytest.MonkeyPatch, capability: str,
                                               flags: str, amx: bool) -> None:
-    from magcla_ros.core import torch_settings
+    from magcla_ros.core.learning import torch_settings
 
     monkeypatch.setattr(torch.backends.cpu, 'get_cpu_capability', lambda: capability)
     monkeypatch.setattr(torch_settings, '_cpuinfo', lambda: flags)
@@ -512,7 +512,7 @@ model name\t: Other
     ('cpu family\t: 6\nmodel\t: 143\nmodel name\t: Xeon\n', 'Xeon (cpu family 6, model 143)')])
 def test_cpu_model_names_the_generation(monkeypatch: pytest.MonkeyPatch, cpuinfo: str,
                                         expected: str) -> None:
-    from magcla_ros.core import torch_settings
+    from magcla_ros.core.learning import torch_settings
 
     monkeypatch.setattr(torch_settings, '_cpuinfo', lambda: cpuinfo)
     assert torch_settings.cpu_model() == expected
@@ -526,7 +526,7 @@ def test_cpu_model_without_cpuinfo_falls_back_to_platform(
         monkeypatch: pytest.MonkeyPatch, processor: str, machine: str, expected: str) -> None:
     import platform
 
-    from magcla_ros.core import torch_settings
+    from magcla_ros.core.learning import torch_settings
 
     monkeypatch.setattr(torch_settings, '_cpuinfo', lambda: '')
     monkeypatch.setattr(platform, 'processor', lambda: processor)

@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from magcla_ros.cli import main as cli_main
-from magcla_ros.core import checkpoint
-from magcla_ros.core.checkpoint import CheckpointError
-from magcla_ros.core.train_config import load_train_config
+from magcla_ros.core.files import checkpoint
+from magcla_ros.core.files.checkpoint import CheckpointError
+from magcla_ros.core.learning.train_config import load_train_config
 from magcla_ros.core.training.lifeboat import (lifeboat_epoch, lifeboat_first_progress_row,
                                                read_lifeboat, write_lifeboat)
 from magcla_ros.core.training.loop import train

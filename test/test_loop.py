@@ -18,9 +18,9 @@ import numpy as np
 from domains import new_domain
 import pytest
 
-from magcla_ros.core.checkpoint import CheckpointError
-from magcla_ros.core.train_config import load_train_config
-from magcla_ros.core.run_files import CHECKPOINT_FILE
+from magcla_ros.core.files.checkpoint import CheckpointError
+from magcla_ros.core.files.run_files import CHECKPOINT_FILE
+from magcla_ros.core.learning.train_config import load_train_config
 from magcla_ros.core.training.loop import train
 
 
@@ -51,9 +51,9 @@ def test_a_source_of_another_task_with_the_same_shapes_is_refused(
 
 def test_an_exported_checkpoint_acts_as_its_learner_and_the_test_set_records_final_goals(
         block_source: pathlib.Path, tmp_path: pathlib.Path) -> None:
-    from magcla_ros.core.evaluate import evaluate_model, run_test_set, test_seeds
-    from magcla_ros.core.hand_env import HandEnv, is_success
-    from magcla_ros.core.policy import load_policy
+    from magcla_ros.core.env.hand_env import HandEnv, is_success
+    from magcla_ros.core.evaluation.evaluate import evaluate_model, run_test_set, test_seeds
+    from magcla_ros.core.learning.policy import load_policy
     from magcla_ros.core.training.warm_start import (export_checkpoint_policy,
                                                      learner_from_checkpoint)
 
@@ -97,7 +97,7 @@ def test_a_loop_from_an_init_run_killed_and_resumed_goes_round_after_round_testi
     both, each round a graph started and a training run).
     """
     from magcla_ros.cli import main
-    from magcla_ros.core.policy import load_policy
+    from magcla_ros.core.learning.policy import load_policy
 
     domain = new_domain()
     work = tmp_path / 'loop'

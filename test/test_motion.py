@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from magcla_ros.cli import main
-from magcla_ros.core.motion import (
+from magcla_ros.core.env.posed_hand import PosedHand
+from magcla_ros.core.env.tasks import CONTROL_DT
+from magcla_ros.core.evaluation.motion import (
     contact_panel, episode_motion, plot_trajectories, summarize, yaw_degrees, yaw_speed)
-from magcla_ros.core.posed_hand import PosedHand
-from magcla_ros.core.tasks import CONTROL_DT
 
 
 @pytest.fixture(scope='module')
@@ -91,7 +91,7 @@ def test_a_published_state_has_the_simulators_contacts(hand: PosedHand) -> None:
     """Contacts from (joints, object pose) alone equal those of the simulator's full state."""
     import mujoco
 
-    from magcla_ros.core.evaluate import make_single_env
+    from magcla_ros.core.evaluation.evaluate import make_single_env
 
     env = make_single_env('block')
     obs = env.reset(seed=11)

@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from magcla_ros.core.networks import actor_from_tensors, PerAgentMLP, StackedMLP
+from magcla_ros.core.learning.networks import actor_from_tensors, PerAgentMLP, StackedMLP
 
 N_AGENTS, IN_DIM, HIDDEN, OUT_DIM, BATCH = 4, 11, (16, 8), 3, 32
 

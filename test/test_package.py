@@ -100,8 +100,8 @@ def test_package_xml_declares_ament_python_and_message_dependencies() -> None:
 
 def test_models_are_found_from_any_folder_and_a_missing_one_names_where_it_looked(
         tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from magcla_ros.core.policy import PolicyError
-    from magcla_ros.core.shipped import default_model, find_model
+    from magcla_ros.core.files.shipped import default_model, find_model
+    from magcla_ros.core.learning.policy import PolicyError
 
     monkeypatch.chdir(tmp_path)  # no models/ here: found in the checkout
     assert find_model('models/block-magcla-sher') == REPO / 'models' / 'block-magcla-sher'

@@ -8,10 +8,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from magcla_ros.core.config import ConfigError, load_yaml
-from magcla_ros.core.hand import AGENT_NAMES, build_partition, HandPartition, partition_from_model
-from magcla_ros.core.hand_env import HandEnv
-from magcla_ros.core.tasks import TASKS
+from magcla_ros.core.env.hand import (AGENT_NAMES, build_partition, HandPartition,
+                                      partition_from_model)
+from magcla_ros.core.env.hand_env import HandEnv
+from magcla_ros.core.env.tasks import TASKS
+from magcla_ros.core.files.config import ConfigError, load_yaml
 
 EXPECTED_ACTUATORS = {
     'wrist': ('A_WRJ1', 'A_WRJ0'),

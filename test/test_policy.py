@@ -9,10 +9,10 @@ import pytest
 import torch
 from safetensors.numpy import save_file
 
-from magcla_ros.core.hand_env import HandEnv
-from magcla_ros.core.layout import ObservationLayout
-from magcla_ros.core.learner import MultiAgentDDPG
-from magcla_ros.core.policy import (
+from magcla_ros.core.env.hand_env import HandEnv
+from magcla_ros.core.learning.layout import ObservationLayout
+from magcla_ros.core.learning.learner import MultiAgentDDPG
+from magcla_ros.core.learning.policy import (
     export_policy,
     load_agent_policy,
     load_policy,
@@ -20,8 +20,8 @@ from magcla_ros.core.policy import (
     NORMALIZER_FILE,
     PolicyError,
 )
-from magcla_ros.core.replay import EpisodeBatch
-from magcla_ros.core.train_config import load_train_config
+from magcla_ros.core.learning.replay import EpisodeBatch
+from magcla_ros.core.learning.train_config import load_train_config
 
 
 @pytest.fixture(scope='module')

@@ -19,7 +19,7 @@ from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 
 from magcla_ros.bag import msgdefs, reader
 from magcla_ros.bag.writer import BagWriter, qos_dict
-from magcla_ros.core.hand import AGENT_NAMES
+from magcla_ros.core.env.hand import AGENT_NAMES
 from magcla_ros.launcher import graph_environment, node_command
 from magcla_ros.nodes import topics
 

@@ -20,7 +20,7 @@ SIZE = 64
 
 @pytest.fixture(scope='module')
 def scene():
-    from magcla_ros.core.render import HandScene
+    from magcla_ros.core.render.scene import HandScene
 
     with HandScene('block', SIZE, SIZE) as opened:
         yield opened
@@ -46,7 +46,7 @@ def geom_ids(scene, prefix: str) -> list[int]:
 
 
 def reset_state(seed: int) -> tuple[np.ndarray, np.ndarray]:
-    from magcla_ros.core.hand_env import HandEnv
+    from magcla_ros.core.env.hand_env import HandEnv
 
     obs = HandEnv('block').reset(seed)
     return obs['observation'], obs['desired_goal']
@@ -98,12 +98,12 @@ def test_bad_states_are_refused(scene) -> None:
 def test_bag_and_live_paths_draw_the_same_frames(scene, model, tmp_path) -> None:
     """A bag written as sim_node publishes, drawn from its messages, against the live env."""
     from magcla_ros.commands.render import render_bag
-    from magcla_ros.core.evaluate import run_trial, success_function
-    from magcla_ros.core.hand_env import HandEnv
-    from magcla_ros.core.policy import load_policy
-    from magcla_ros.core.render import (episode_frames, FaultPlan, live_episodes,
-                                        load_render_config)
-    from magcla_ros.nodes.conversions import HandNames
+    from magcla_ros.core.env.hand_env import HandEnv
+    from magcla_ros.core.env.observation import HandNames
+    from magcla_ros.core.evaluation.evaluate import run_trial, success_function
+    from magcla_ros.core.learning.policy import load_policy
+    from magcla_ros.core.render.episodes import episode_frames, FaultPlan, live_episodes
+    from magcla_ros.core.render.settings import load_render_config
     from test_bag_episodes import Rollout, write_bag
 
     seed, plan = 2 ** 31 + 3, FaultPlan(('thumb',), 40)
@@ -139,7 +139,7 @@ def test_bag_and_live_paths_draw_the_same_frames(scene, model, tmp_path) -> None
 
 @pytest.mark.slow  # end to end: three renders through the command, 404 frames
 def test_render_writes_videos_of_the_right_length_and_size(model, tmp_path, capsys) -> None:
-    from magcla_ros.core.render import read_video
+    from magcla_ros.core.render.files import read_video
 
     out = tmp_path / 'two.mp4'
     assert main(['render', str(model), '--episodes', '2', '--width', str(SIZE), '--height',
@@ -206,12 +206,15 @@ def test_without_opengl_render_commands_stop_with_one_message(model, tmp_path, c
 def test_nothing_but_rendering_loads_opengl_or_the_renderer() -> None:
     """The CLI, every other command, the core and the graph's nodes run without OpenGL."""
     package = pathlib.Path(__file__).resolve().parents[1] / 'magcla_ros'
+    # Every module of these folders, their sub-packages too (core/env/, core/training/, ...).
     modules = sorted(
-        f'magcla_ros.{p.parent.name}.{p.stem}' for folder in ('core', 'commands', 'nodes', 'bag')
-        for p in (package / folder).glob('*.py')
-        if p.stem != '__init__')
-    modules = [m for m in modules if m not in ('magcla_ros.core.render',
-                                               'magcla_ros.nodes.camera_node')]
+        '.'.join(('magcla_ros', *p.relative_to(package).with_suffix('').parts))
+        for folder in ('core', 'commands', 'nodes', 'bag')
+        for p in (package / folder).rglob('*.py') if p.stem != '__init__')
+    assert {'magcla_ros.core.env.hand_env', 'magcla_ros.core.training.loop',
+            'magcla_ros.core.render.scene'} <= set(modules)
+    modules = [m for m in modules if not m.startswith('magcla_ros.core.render.')
+               and m != 'magcla_ros.nodes.camera_node']
     code = (
         'import importlib, sys\n'
         f'for name in {modules!r}:\n'

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from magcla_ros.core.replay import (EpisodeBatch, EpisodeReplayBuffer, future_probability,
-                                    HindsightSampler)
+from magcla_ros.core.learning.replay import (EpisodeBatch, EpisodeReplayBuffer, future_probability,
+                                             HindsightSampler)
 
 HORIZON = 5
 OBS_DIM, GOAL_DIM, ACTION_DIM = 3, 2, 4

@@ -6,7 +6,7 @@ import pathlib
 import pytest
 
 from magcla_ros.cli import main as magcla
-from magcla_ros.core.run_status import find_runs, read_status, status_table
+from magcla_ros.core.evaluation.run_status import find_runs, read_status, status_table
 
 
 def run_folder(path: pathlib.Path, epochs: int, walls: list[float],

@@ -3,7 +3,7 @@ import math
 
 import pytest
 
-from magcla_ros.core import stats
+from magcla_ros.core.evaluation import stats
 
 
 def test_statistic_and_p_match_a_hand_computed_table() -> None:
@@ -190,7 +190,7 @@ def test_validation_means_average_each_window_and_refuse_a_non_run(tmp_path,
 
 
 def test_critic_bias_returns_and_a_toy_run(tmp_path, load_tool) -> None:
-    from magcla_ros.core.train_config import load_train_config
+    from magcla_ros.core.learning.train_config import load_train_config
     from magcla_ros.core.training.loop import train
 
     import numpy as np
@@ -216,7 +216,7 @@ def test_critic_bias_returns_and_a_toy_run(tmp_path, load_tool) -> None:
     # same (normalized) states, goals and actions, gives the same mean.
     import torch
 
-    from magcla_ros.core.replay import TransitionBatch
+    from magcla_ros.core.learning.replay import TransitionBatch
     from magcla_ros.core.training.warm_start import learner_from_checkpoint
 
     learner = learner_from_checkpoint(run_dir)

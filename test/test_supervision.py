@@ -221,9 +221,9 @@ def replay(model: pathlib.Path, seeds: Sequence[int],
 
     ``episodes``: the graph's episode number of each seed, for the ticks (default 0, 1, ...).
     """
-    from magcla_ros.core.hand_env import HandEnv
-    from magcla_ros.core.policy import load_policy
-    from magcla_ros.nodes.conversions import tick_of
+    from magcla_ros.core.env.hand_env import HandEnv
+    from magcla_ros.core.env.observation import tick_of
+    from magcla_ros.core.learning.policy import load_policy
 
     policy, env = load_policy(model), HandEnv('block')
     out = []
@@ -246,7 +246,7 @@ def replay(model: pathlib.Path, seeds: Sequence[int],
 def test_a_second_launch_on_a_domain_is_refused_and_sigint_stops_the_first(
         model: pathlib.Path, tmp_path: pathlib.Path) -> None:
     from magcla_ros.bag import reader
-    from magcla_ros.core.evaluate import test_seeds
+    from magcla_ros.core.evaluation.evaluate import test_seeds
 
     # What a background job of a non-interactive shell gets: SIGINT ignored.
     probe = 'import signal; print(signal.getsignal(signal.SIGINT) is signal.SIG_IGN)'
@@ -317,11 +317,12 @@ def test_the_designs_commands_started_by_hand_come_together(hand_graph: HandGrap
     from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import JointState
 
-    from magcla_ros.core.config import load_yaml
-    from magcla_ros.core.evaluate import TEST_SEED_BASE
-    from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.core.shipped import default_model
-    from magcla_ros.core.tasks import load_hand_model
+    from magcla_ros.core.env import observation
+    from magcla_ros.core.env.hand import partition_from_model
+    from magcla_ros.core.env.tasks import load_hand_model
+    from magcla_ros.core.evaluation.evaluate import TEST_SEED_BASE
+    from magcla_ros.core.files.config import load_yaml
+    from magcla_ros.core.files.shipped import default_model
     from magcla_ros.nodes import conversions, topics
 
     # Later than the launcher's bounded start-up wait (graph.yaml): a sim with that bound
@@ -356,12 +357,12 @@ def test_the_designs_commands_started_by_hand_come_together(hand_graph: HandGrap
             return parsed
 
         def reached(episode: int) -> Callable[[], bool]:
-            return lambda: any(conversions.split_tick(t)[0] >= episode for t, _ in statuses())
+            return lambda: any(observation.split_tick(t)[0] >= episode for t, _ in statuses())
 
         def whole_episodes(ticks: Collection[int]) -> list[int]:
             """The episodes every one of whose 100 steps' ticks is in ``ticks``."""
-            return [e for e in range(conversions.split_tick(max(ticks))[0] + 1)
-                    if all(conversions.tick_of(e, s) in ticks for s in range(100))]
+            return [e for e in range(observation.split_tick(max(ticks))[0] + 1)
+                    if all(observation.tick_of(e, s) in ticks for s in range(100))]
 
         def first_tick(faults: str, after: int = -1) -> int | None:
             return next((t for t, v in statuses() if t > after and v['faults'] == faults), None)
@@ -371,7 +372,7 @@ def test_the_designs_commands_started_by_hand_come_together(hand_graph: HandGrap
         requests['thumb'].process.stdin.flush()
         sim.wait_for(lambda: first_tick('thumb') is not None, 60, 'the thumb fault')
         faulted = first_tick('thumb')
-        sim.wait_for(reached(conversions.split_tick(faulted)[0] + 2), 60,
+        sim.wait_for(reached(observation.split_tick(faulted)[0] + 2), 60,
                      'a whole episode without the thumb')
         requests['none'].process.stdin.write('none\n')
         requests['none'].process.stdin.flush()
@@ -382,7 +383,7 @@ def test_the_designs_commands_started_by_hand_come_together(hand_graph: HandGrap
             """Whether an episode after the one the fault was cleared in came here whole."""
             ticks = {conversions.stamp_to_tick(m.header.stamp)
                      for m in listener.got(topics.EFFECTIVE)}
-            return any(e > conversions.split_tick(cleared)[0] for e in whole_episodes(ticks))
+            return any(e > observation.split_tick(cleared)[0] for e in whole_episodes(ticks))
 
         # Not only its first status: a starved test process can miss steps of an episode
         # (CI, 2026-12-15: the one healthy episode it had received whole was the first).
@@ -414,14 +415,14 @@ def test_the_designs_commands_started_by_hand_come_together(hand_graph: HandGrap
     # starved test process can lose steps from the writer's 100-deep history (CI, 2026-12-15:
     # episodes 2 and 3 came with gaps). Those it has must hold healthy and faulted steps.
     faulted_whole = [e for e in whole
-                     if any(faulted <= conversions.tick_of(e, s) < cleared for s in range(100))]
+                     if any(faulted <= observation.tick_of(e, s) < cleared for s in range(100))]
     assert len(whole) >= 3 and faulted_whole and len(faulted_whole) < len(whole), \
         (whole, faulted_whole)
     expected = replay(shipped, [TEST_SEED_BASE + e for e in whole],
                       lambda t: frozenset({'thumb'}) if faulted <= t < cleared else frozenset(),
                       episodes=whole)
     for episode, actions in zip(whole, expected):
-        got = np.stack([executed[conversions.tick_of(episode, s)] for s in range(100)])
+        got = np.stack([executed[observation.tick_of(episode, s)] for s in range(100)])
         assert np.array_equal(got, actions), f'episode {episode}'
     partition = partition_from_model(load_hand_model('block'))
     thumb = partition.actuators_of('thumb')

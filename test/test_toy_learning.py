@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from magcla_ros.core.layout import ObservationLayout
-from magcla_ros.core.learner import MultiAgentDDPG
-from magcla_ros.core.replay import EpisodeBatch, EpisodeReplayBuffer, HindsightSampler
-from magcla_ros.core.toy_task import (BatchedToyEnv, compute_reward, DISTANCE_THRESHOLD,
-                                      make_toy_partition)
-from magcla_ros.core.train_config import TrainConfig
+from magcla_ros.core.env.toy_task import (BatchedToyEnv, compute_reward, DISTANCE_THRESHOLD,
+                                          make_toy_partition)
+from magcla_ros.core.learning.layout import ObservationLayout
+from magcla_ros.core.learning.learner import MultiAgentDDPG
+from magcla_ros.core.learning.replay import EpisodeBatch, EpisodeReplayBuffer, HindsightSampler
+from magcla_ros.core.learning.train_config import TrainConfig
 
 VALIDATION_SEEDS = list(range(10_000, 10_050))
 TEST_SEEDS = list(range(20_000, 20_100))

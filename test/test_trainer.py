@@ -7,12 +7,12 @@ import shutil
 import pytest
 import torch
 
-from magcla_ros.core import atomic_files, checkpoint
-from magcla_ros.core.checkpoint import CheckpointError
-from magcla_ros.core.policy import load_policy
-from magcla_ros.core.train_config import load_train_config
-from magcla_ros.core.torch_settings import cpu_has_amx
-from magcla_ros.core.run_files import CHECKPOINT_FILE
+from magcla_ros.core.files import atomic_files, checkpoint
+from magcla_ros.core.files.checkpoint import CheckpointError
+from magcla_ros.core.files.run_files import CHECKPOINT_FILE
+from magcla_ros.core.learning.policy import load_policy
+from magcla_ros.core.learning.torch_settings import cpu_has_amx
+from magcla_ros.core.learning.train_config import load_train_config
 from magcla_ros.core.training.loop import train
 from magcla_ros.core.training.run_folder import CSV_FIELDS, SESSION_FIELDS
 
@@ -215,10 +215,10 @@ def test_overlapped_collection_is_reproducible_and_collects_on_the_collector_thr
 def test_an_acting_snapshot_keeps_acting_as_the_learner_did() -> None:
     import numpy as np
 
-    from magcla_ros.core.layout import ObservationLayout
-    from magcla_ros.core.learner import MultiAgentDDPG
-    from magcla_ros.core.replay import EpisodeReplayBuffer, HindsightSampler
-    from magcla_ros.core.toy_task import BatchedToyEnv, compute_reward
+    from magcla_ros.core.env.toy_task import BatchedToyEnv, compute_reward
+    from magcla_ros.core.learning.layout import ObservationLayout
+    from magcla_ros.core.learning.learner import MultiAgentDDPG
+    from magcla_ros.core.learning.replay import EpisodeReplayBuffer, HindsightSampler
     from magcla_ros.core.training.collection import collect_episodes
 
     env = BatchedToyEnv(4)
@@ -251,9 +251,9 @@ def toy_recorded(seed: int, n: int, name: str):
     """``n`` toy episodes of a random learner, as if read from a bag file ``name``."""
     import numpy as np
 
-    from magcla_ros.core.layout import ObservationLayout
-    from magcla_ros.core.learner import MultiAgentDDPG
-    from magcla_ros.core.toy_task import BatchedToyEnv
+    from magcla_ros.core.env.toy_task import BatchedToyEnv
+    from magcla_ros.core.learning.layout import ObservationLayout
+    from magcla_ros.core.learning.learner import MultiAgentDDPG
     from magcla_ros.core.training.collection import collect_episodes
     from magcla_ros.core.training.recorded import RecordedEpisodes
 
@@ -270,7 +270,7 @@ def toy_recorded(seed: int, n: int, name: str):
 def joined(*parts):
     import numpy as np
 
-    from magcla_ros.core.replay import EpisodeBatch
+    from magcla_ros.core.learning.replay import EpisodeBatch
     from magcla_ros.core.training.recorded import RecordedEpisodes
 
     batch = EpisodeBatch(*(np.concatenate([getattr(p.episodes, f) for p in parts])
@@ -546,7 +546,7 @@ def subnormals_kept() -> bool:
 
 
 def test_denormals_are_flushed_inside_the_block_only() -> None:
-    from magcla_ros.core.torch_settings import denormals_flushed
+    from magcla_ros.core.learning.torch_settings import denormals_flushed
 
     assert subnormals_kept()
     with denormals_flushed(False):
@@ -563,8 +563,8 @@ def test_denormals_are_flushed_inside_the_block_only() -> None:
 @pytest.mark.parametrize('flush', [True, False])
 def test_only_the_update_flushes_denormals_never_acting_or_stepping(
         tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch, flush: bool) -> None:
-    from magcla_ros.core import toy_task
-    from magcla_ros.core.learner import MultiAgentDDPG
+    from magcla_ros.core.env import toy_task
+    from magcla_ros.core.learning.learner import MultiAgentDDPG
 
     seen: dict[str, set[bool]] = {'update': set(), 'update_targets': set(), 'act': set(),
                                   'step': set()}

@@ -38,14 +38,14 @@ import numpy as np
 import pytest
 import torch
 
-from magcla_ros.core import checkpoint
-from magcla_ros.core.checkpoint import CheckpointError
-from magcla_ros.core.train_config import LEGACY_DEFAULTS, load_train_config
-from magcla_ros.core.training.run_folder import RESUMABLE_CHANGES
-from magcla_ros.core.run_files import CHECKPOINT_FILE
+from magcla_ros.core.files import checkpoint
+from magcla_ros.core.files.checkpoint import CheckpointError
+from magcla_ros.core.files.run_files import CHECKPOINT_FILE
+from magcla_ros.core.learning.train_config import LEGACY_DEFAULTS, load_train_config
 from magcla_ros.core.training.collection import collect_episodes
 from magcla_ros.core.training.loop import train
 from magcla_ros.core.training.recorded import RecordedEpisodes
+from magcla_ros.core.training.run_folder import RESUMABLE_CHANGES
 
 FIXTURES = pathlib.Path(__file__).resolve().parent / 'fixtures'
 DIGESTS = FIXTURES / 'trainer_equivalence.json'
@@ -88,7 +88,7 @@ def numerical_platform() -> dict[str, str]:
     """
     import mujoco
 
-    from magcla_ros.core.torch_settings import cpu_has_amx
+    from magcla_ros.core.learning.torch_settings import cpu_has_amx
 
     return {'torch': torch.__version__, 'numpy': np.__version__, 'mujoco': mujoco.__version__,
             'cpu': torch.backends.cpu.get_cpu_capability(), 'machine': platform.machine(),
@@ -194,9 +194,9 @@ def run_digest(run_dir: pathlib.Path, export_dir: pathlib.Path | None = None,
 
 def toy_recorded(seed: int, n: int, name: str) -> RecordedEpisodes:
     """``n`` toy episodes of a random learner, as if read from a bag file ``name``."""
-    from magcla_ros.core.layout import ObservationLayout
-    from magcla_ros.core.learner import MultiAgentDDPG
-    from magcla_ros.core.toy_task import BatchedToyEnv
+    from magcla_ros.core.env.toy_task import BatchedToyEnv
+    from magcla_ros.core.learning.layout import ObservationLayout
+    from magcla_ros.core.learning.learner import MultiAgentDDPG
 
     env = BatchedToyEnv(n)
     layout = ObservationLayout(env.partition, 'magcla', env.obs_dim, env.goal_dim)

@@ -6,9 +6,9 @@
 
 The optional labels name the two columns (default ``a`` and ``b``). Prints a Markdown table:
 for the healthy test and each malfunction, both success rates and the N-1 chi-squared p of their
-difference (the paper's test, :mod:`magcla_ros.core.stats`), then both average finger rd and the
-p of that difference (the paper's adaptability test). Both files must be evaluations of the same
-test seeds with the malfunctions starting at the same step.
+difference (the paper's test, :mod:`magcla_ros.core.evaluation.stats`), then both average finger rd
+and the p of that difference (the paper's adaptability test). Both files must be evaluations of the
+same test seeds with the malfunctions starting at the same step.
 """
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ def load(path: str) -> dict[str, Any]:
 def comparison_markdown(a: dict[str, Any], b: dict[str, Any], label_a: str,
                         label_b: str) -> str:
     """Return the table comparing evaluation ``a`` with evaluation ``b``."""
-    from magcla_ros.core.stats import adaptability_p, format_p, generalizability_p
+    from magcla_ros.core.evaluation.stats import adaptability_p, format_p, generalizability_p
 
     for key in ('seeds', 'malfunction_at', 'task'):
         if a.get(key) != b.get(key):

@@ -39,13 +39,14 @@ import torch
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from magcla_ros.core import evaluate  # noqa: E402
-from magcla_ros.core.checkpoint import CheckpointError  # noqa: E402
-from magcla_ros.core.atomic_files import atomic_write_text, output_options_problem  # noqa: E402
-from magcla_ros.core.config import ConfigError  # noqa: E402
-from magcla_ros.core.learner import MultiAgentDDPG  # noqa: E402
-from magcla_ros.core.plots import configuration_label  # noqa: E402
-from magcla_ros.core.run_files import CHECKPOINT_FILE  # noqa: E402
+from magcla_ros.core.evaluation import evaluate  # noqa: E402
+from magcla_ros.core.evaluation.plots import configuration_label  # noqa: E402
+from magcla_ros.core.files.atomic_files import (  # noqa: E402
+    atomic_write_text, output_options_problem)
+from magcla_ros.core.files.checkpoint import CheckpointError  # noqa: E402
+from magcla_ros.core.files.config import ConfigError  # noqa: E402
+from magcla_ros.core.files.run_files import CHECKPOINT_FILE  # noqa: E402
+from magcla_ros.core.learning.learner import MultiAgentDDPG  # noqa: E402
 from magcla_ros.core.training.collection import collect_episodes  # noqa: E402
 from magcla_ros.core.training.warm_start import learner_from_checkpoint  # noqa: E402
 

@@ -66,8 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--at', type=int, default=30, help='epoch of the lifeboat')
     parser.add_argument('--out', type=pathlib.Path, default=REPO / 'results' / 'lifeboat-check')
     args = parser.parse_args(argv)
-    from magcla_ros.core import evaluate
-    from magcla_ros.core.stats import generalizability_p
+    from magcla_ros.core.evaluation import evaluate
+    from magcla_ros.core.evaluation.stats import generalizability_p
     from magcla_ros.core.training.lifeboat import write_lifeboat
 
     args.out.mkdir(parents=True, exist_ok=True)

@@ -5,11 +5,11 @@ and turns it slowly ("gaiting"), and its DDPG+HER throws the egg up with the wri
 turn free of the hand ("tossing"), which is faster but drops the egg more often. It shows one
 trial (Fig. 6 and 7). This runs the first ``--trials`` trials of the fixed test set with each
 exported model (healthy hand, deterministic policy) and averages what
-:func:`magcla_ros.core.motion.episode_motion` measures: success, the first step at the goal,
-rotation speed about Z, the object's height range, the wrist's travel, the share of states in
-which nothing of the hand touches the object, the number of agents touching it, and each
-agent's share of states in contact. ``--faults thumb`` holds fingers open in every trial, as
-the malfunction tests do, to see what the policy does without them.
+:func:`magcla_ros.core.evaluation.motion.episode_motion` measures: success, the first step at the
+goal, rotation speed about Z, the object's height range, the wrist's travel, the share of states in
+which nothing of the hand touches the object, the number of agents touching it, and each agent's
+share of states in contact. ``--faults thumb`` holds fingers open in every trial, as the
+malfunction tests do, to see what the policy does without them.
 
     .venv/bin/python tools/motion_stats.py models/egg-magcla-sher models/egg-ddpg-her \\
         --trials 100 --json results/motion-egg.json --markdown results/motion-egg.md
@@ -27,11 +27,11 @@ from typing import Any, Sequence
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from magcla_ros.core.evaluate import TEST_SEED_BASE  # noqa: E402
-from magcla_ros.core.motion import episode_motion, summarize  # noqa: E402
-from magcla_ros.core.plots import configuration_label  # noqa: E402
-from magcla_ros.core.policy import read_manifest  # noqa: E402
-from magcla_ros.core.posed_hand import PosedHand, UNACTUATED  # noqa: E402
+from magcla_ros.core.env.posed_hand import PosedHand, UNACTUATED  # noqa: E402
+from magcla_ros.core.evaluation.evaluate import TEST_SEED_BASE  # noqa: E402
+from magcla_ros.core.evaluation.motion import episode_motion, summarize  # noqa: E402
+from magcla_ros.core.evaluation.plots import configuration_label  # noqa: E402
+from magcla_ros.core.learning.policy import read_manifest  # noqa: E402
 from magcla_ros.core.render.episodes import FaultPlan, live_episodes  # noqa: E402
 
 COLUMNS = (
@@ -54,7 +54,7 @@ def measure(model: str, trials: int, faults: str = 'none') -> dict[str, Any]:
 
     ``faults``: fingers held open for the whole of every trial, as the malfunction tests do.
     """
-    from magcla_ros.core.hand import partition_from_model
+    from magcla_ros.core.env.hand import partition_from_model
 
     manifest = read_manifest(model)
     task = manifest['task']

@@ -21,8 +21,8 @@ from typing import Any
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-from magcla_ros.core.evaluate import TABLE_ORDER  # noqa: E402
-from magcla_ros.core.hand import NO_FAULT  # noqa: E402
+from magcla_ros.core.env.hand import NO_FAULT  # noqa: E402
+from magcla_ros.core.evaluation.evaluate import TABLE_ORDER  # noqa: E402
 
 TESTS = (NO_FAULT, *TABLE_ORDER)  # Table I's order: healthy, then each agent disabled
 

@@ -62,7 +62,7 @@ from typing import IO
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-from magcla_ros.core.run_files import (  # noqa: E402 (after the path it is found on)
+from magcla_ros.core.files.run_files import (  # noqa: E402 (after the path it is found on)
     FAULTS_FILE, PROGRESS_FILE, RUN_FILE, SESSIONS_FILE)
 from magcla_ros.core.training.lifeboat import (  # noqa: E402
     lifeboat_first_progress_row)
@@ -327,7 +327,7 @@ def main() -> int:
     args = parser.parse_args()
     if args.parallel < 1:
         parser.error('--parallel must be at least 1')
-    from magcla_ros.core.train_config import load_train_config
+    from magcla_ros.core.learning.train_config import load_train_config
 
     def preset_of(run: Run) -> str:
         return run.preset or args.preset

@@ -29,9 +29,9 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(1, str(REPO / 'tools'))
 
-from magcla_ros.core.evaluate import _number as two_digits, table_markdown  # noqa: E402
-from magcla_ros.core.plots import configuration_label  # noqa: E402
-from magcla_ros.core.stats import (  # noqa: E402
+from magcla_ros.core.evaluation.evaluate import table_markdown, table_number  # noqa: E402
+from magcla_ros.core.evaluation.plots import configuration_label  # noqa: E402
+from magcla_ros.core.evaluation.stats import (  # noqa: E402
     adaptability_p, format_p, generalizability_p, SIGNIFICANCE_LEVEL, table_ii_markdown)
 
 TASKS = ('block', 'egg')
@@ -138,11 +138,11 @@ def glance(results: Results) -> str:
             ours = [results.evaluation(task, algo, replay, budget)
                     for budget in (ONE_WORKER, PAPER_BUDGET)]
             paper = results.paper_row(task, label)
-            srs = [two_digits(r and r['malfunctions']['none']['sr']) for r in ours]
-            rds = [two_digits(r and r['average_rd']) for r in ours]
+            srs = [table_number(r and r['malfunctions']['none']['sr']) for r in ours]
+            rds = [table_number(r and r['average_rd']) for r in ours]
             lines.append('| ' + ' | '.join(
-                [task, label, *srs, two_digits(paper['malfunctions']['none']['sr']), *rds,
-                 two_digits(paper['average_rd'])]) + ' |')
+                [task, label, *srs, table_number(paper['malfunctions']['none']['sr']), *rds,
+                 table_number(paper['average_rd'])]) + ' |')
     lines.append('')
     lines.append('sr: success on the 100 fixed test trials; Ave rd: the mean performance '
                  'reduction with one finger held open (lower is more robust). Ours: seed 0, '
@@ -214,9 +214,9 @@ def comparison(pairs: Sequence[tuple[str, Mapping[str, Any], str, Mapping[str, A
                              base_b['trials'])
         (won_a, of_a), (won_b, of_b) = finger_successes(a), finger_successes(b)
         pooled = generalizability_p(won_a, of_a, won_b, of_b)
-        lines.append(f'| {label_a} against {label_b} | {two_digits(base_a["sr"])} / '
-                     f'{two_digits(base_b["sr"])} | {format_p(gen)} | '
-                     f'{two_digits(a["average_rd"])} / {two_digits(b["average_rd"])} | '
+        lines.append(f'| {label_a} against {label_b} | {table_number(base_a["sr"])} / '
+                     f'{table_number(base_b["sr"])} | {format_p(gen)} | '
+                     f'{table_number(a["average_rd"])} / {table_number(b["average_rd"])} | '
                      f'{format_p(ada)} | {won_a} / {won_b} of {of_a} | {format_p(pooled)} |')
     lines.append('')
     lines.append('p: N-1 chi-squared, two-tailed, as in Table II (sr: the test successes; Ave rd: '
@@ -320,9 +320,9 @@ def critic_bias(results: Results) -> str:
                   else f'{min(per_agent):+.1f} to {max(per_agent):+.1f}')
         lines.append('| ' + ' | '.join([
             f'{row["task"]} {row["configuration"]} (`{row["run"]}`)',
-            f'{two_digits(row["success_at_T"])}, {two_digits(row["success_at_end"])}',
+            f'{table_number(row["success_at_T"])}, {table_number(row["success_at_end"])}',
             f'{row["return_mean"]:.1f}', f'{row["q_mean"]:.1f}', f'{row["bias_mean"]:+.1f}',
-            two_digits(row['correlation']), agents, f'{row["in_episode_residual_mean"]:+.1f}',
+            table_number(row['correlation']), agents, f'{row["in_episode_residual_mean"]:+.1f}',
         ]) + ' |')
     lines.append('')
     lines.append(f'{results.json("critic-bias.json")[0]["episodes"]} test episodes per run, '
@@ -349,12 +349,12 @@ def lifeboat_check(results: Results) -> str:
              '|---|---|---|---|---|---|']
     for name, run in runs.items():
         after = run['after_resume']
-        validation = ' '.join(two_digits(float(r['validation_success'])) for r in after
+        validation = ' '.join(table_number(float(r['validation_success'])) for r in after
                               if r['validation_success'])
         p = '' if 'p_vs_reference' not in run else format_p(run['p_vs_reference'])
         losses = f'{float(after[0]["critic_loss"]):.3f} / {float(after[-1]["critic_loss"]):.3f}'
         lines.append(f'| {name.removesuffix("-" + run["arm"])} | {arms[run["arm"]]} | '
-                     f'{two_digits(run["test_successes"] / run["test_trials"])} | {p} | '
+                     f'{table_number(run["test_successes"] / run["test_trials"])} | {p} | '
                      f'{validation} | {losses} |')
     return '\n'.join(lines) + '\n'
 

@@ -27,8 +27,8 @@ def main() -> int:
     parser.add_argument('--tasks', default='egg,egg-xyz,block', help='comma list of tasks')
     args = parser.parse_args()
     sys.path.insert(0, str(REPO))
-    from magcla_ros.core import evaluate
-    from magcla_ros.core.tasks import get_task
+    from magcla_ros.core.env.tasks import get_task
+    from magcla_ros.core.evaluation import evaluate
 
     tasks = [task.strip() for task in args.tasks.split(',') if task.strip()]
     try:  # before the first task's trials, not after them

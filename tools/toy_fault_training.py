@@ -29,9 +29,9 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from test_fault_training import TOY_FAULT_BUDGET   # the test's budget, not a copy
 
-    from magcla_ros.core import evaluate
-    from magcla_ros.core.stats import n_minus_1_chi_squared
-    from magcla_ros.core.train_config import load_train_config
+    from magcla_ros.core.evaluation import evaluate
+    from magcla_ros.core.evaluation.stats import n_minus_1_chi_squared
+    from magcla_ros.core.learning.train_config import load_train_config
     from magcla_ros.core.training.loop import train
 
     torch.set_num_threads(1)

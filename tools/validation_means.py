@@ -60,7 +60,7 @@ def span_name(first: int, last: int, x_axis: str) -> str:
 
 def means_markdown(run_dirs: Sequence[str], window: int, x_axis: str = 'epoch') -> str:
     """Return the markdown table: one row per run, one column per window of ``x_axis``."""
-    from magcla_ros.core import plots
+    from magcla_ros.core.evaluation import plots
 
     if x_axis not in plots.X_AXES:
         raise ValueError(f'x axis {x_axis!r}: choose one of {", ".join(plots.X_AXES)}')

@@ -4,7 +4,7 @@ A bag of the graph (``docs/graph.md``) holds, for every tick ``episode * 101 + s
 state (``/hand/joint_states``, ``/object/odom``, ``/object/goal_pose``), the episode status
 and, for steps 0..99, what the hand executed per finger (``/agents/<finger>/effective``). From
 these this module rebuilds, per episode, exactly what the in-process trainer stores
-(:class:`~magcla_ros.core.replay.EpisodeBatch`):
+(:class:`~magcla_ros.core.learning.replay.EpisodeBatch`):
 
 - ``obs`` (101, 61): joint positions and velocities, object velocity and pose, by
   :mod:`magcla_ros.nodes.conversions` (the simulator's own mapping; quaternion w, x, y, z);
@@ -43,8 +43,8 @@ import numpy as np
 
 from magcla_ros.bag import reader
 from magcla_ros.bag.records import BagReport, EpisodeRecord, EpisodesReport
-from magcla_ros.core.hand import AGENT_NAMES, HandPartition, NO_FAULT
-from magcla_ros.core.replay import EpisodeBatch
+from magcla_ros.core.env.hand import AGENT_NAMES, HandPartition, NO_FAULT
+from magcla_ros.core.learning.replay import EpisodeBatch
 
 STATE_STEPS = 101
 """States per episode: steps 0..100 (the last is the terminal state)."""
@@ -286,7 +286,7 @@ def _take(message: reader.BagMessage, decoder: _Decoder, report: BagReport,
 
 def _assemble(report: BagReport, steps: dict[tuple[int, int], _Step],
               partition: HandPartition, with_commands: bool) -> list[EpisodeRecord]:
-    from magcla_ros.nodes.conversions import split_tick
+    from magcla_ros.core.env.observation import split_tick
 
     by_episode: dict[tuple[int, int], dict[int, _Step]] = {}
     for (segment, tick), step in steps.items():
@@ -370,7 +370,7 @@ def _episode(path: str, key: tuple[int, int], steps: dict[int, _Step],
 def _disabled_mask(faults: dict[int, str], actions: np.ndarray, partition: HandPartition
                    ) -> tuple[np.ndarray, str | None]:
     """Return the (100, n_agents) mask of the fault sets of steps 0..99, or why it is bad."""
-    from magcla_ros.core.faults import disabled_from_fault_sets
+    from magcla_ros.core.learning.faults import disabled_from_fault_sets
 
     try:
         sets = [partition.parse_faults(faults[i]) for i in range(ACTION_STEPS)]
@@ -405,9 +405,9 @@ def _commands(steps: dict[int, _Step]) -> dict[str, tuple[tuple[str, ...], np.nd
 
 def hand_names(task: str = 'block') -> tuple[HandPartition, tuple[str, ...]]:
     """Return the hand's partition and its 24 joint names in observation order."""
-    from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.core.tasks import load_hand_model
-    from magcla_ros.nodes.conversions import HandNames
+    from magcla_ros.core.env.hand import partition_from_model
+    from magcla_ros.core.env.observation import HandNames
+    from magcla_ros.core.env.tasks import load_hand_model
 
     model = load_hand_model(task)
     return partition_from_model(model), HandNames.from_model(model).joints
@@ -434,7 +434,7 @@ def expand_bag_paths(patterns: Iterable[str]) -> list[pathlib.Path]:
 
 def episode_batch(records: Sequence[EpisodeRecord], n_actuators: int = 20) -> EpisodeBatch:
     """Stack used episodes into a float32 :class:`EpisodeBatch` (may hold 0 episodes)."""
-    from magcla_ros.nodes.conversions import GOAL_DIM, OBS_DIM
+    from magcla_ros.core.env.observation import GOAL_DIM, OBS_DIM
 
     used = [r for r in records if r.used]
     if not used:

@@ -12,7 +12,7 @@ from typing import Iterable
 
 import numpy as np
 
-from magcla_ros.core.hand import NO_FAULT
+from magcla_ros.core.env.hand import NO_FAULT
 
 
 @dataclasses.dataclass

@@ -20,12 +20,12 @@ import numpy as np
 
 from magcla_ros.bag.episodes import read_bag, STATE_STEPS
 from magcla_ros.bag.records import BagReport, EpisodeRecord
-from magcla_ros.core.hand import NO_FAULT
-from magcla_ros.core.motion import contact_panel, yaw_degrees, yaw_speed
-from magcla_ros.core.tasks import CONTROL_DT
+from magcla_ros.core.env.hand import NO_FAULT
+from magcla_ros.core.env.tasks import CONTROL_DT
+from magcla_ros.core.evaluation.motion import contact_panel, yaw_degrees, yaw_speed
 
 if TYPE_CHECKING:
-    from magcla_ros.core.posed_hand import PosedHand
+    from magcla_ros.core.env.posed_hand import PosedHand
 
 FAULT_COLOR = '#d62728'
 SUCCESS_COLOR = '#2ca02c'
@@ -33,7 +33,7 @@ SUCCESS_COLOR = '#2ca02c'
 
 def rotation_error_degrees(achieved: np.ndarray, desired: np.ndarray) -> float:
     """Angle (degrees) between the achieved and desired orientation (the task's distance)."""
-    from magcla_ros.core.hand_env import goal_distance
+    from magcla_ros.core.env.hand_env import goal_distance
 
     return float(np.degrees(goal_distance(achieved, desired)))
 
@@ -170,7 +170,7 @@ def write_report(bag: str | os.PathLike[str], out_dir: str | os.PathLike[str],
     an episode number the bag does not hold (a report of no plots, exit 0, before 2026-12-24).
     """
     from magcla_ros.bag.episodes import hand_names
-    from magcla_ros.core.posed_hand import PosedHand
+    from magcla_ros.core.env.posed_hand import PosedHand
 
     partition, joints = hand_names(task)
     report = read_bag(bag, partition, joints, with_commands=True)

@@ -203,8 +203,8 @@ def run_record(args: argparse.Namespace) -> int:
 def run_render(args: argparse.Namespace) -> int:
     """Draw the bag's recorded episodes into a video or a keyframe strip."""
     from magcla_ros.commands.render import BagRenderError, check_output, load_config, render_bag
-    from magcla_ros.core.config import ConfigError
-    from magcla_ros.core.render import RenderUnavailable
+    from magcla_ros.core.files.config import ConfigError
+    from magcla_ros.core.render.opengl import RenderUnavailable
 
     code = _missing(args.bag)
     if code is not None:

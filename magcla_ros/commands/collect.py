@@ -117,13 +117,13 @@ def export_untrained_model(directory: pathlib.Path, task: str, algo: str, seed: 
     """Export a freshly initialized learner of ``algo`` for ``task`` (a random policy)."""
     import torch
 
-    from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.core.layout import ObservationLayout
-    from magcla_ros.core.learner import MultiAgentDDPG
-    from magcla_ros.core.policy import export_policy
-    from magcla_ros.core.tasks import load_hand_model
-    from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.nodes.conversions import GOAL_DIM, OBS_DIM
+    from magcla_ros.core.env.hand import partition_from_model
+    from magcla_ros.core.env.observation import GOAL_DIM, OBS_DIM
+    from magcla_ros.core.env.tasks import load_hand_model
+    from magcla_ros.core.learning.layout import ObservationLayout
+    from magcla_ros.core.learning.learner import MultiAgentDDPG
+    from magcla_ros.core.learning.policy import export_policy
+    from magcla_ros.core.learning.train_config import load_train_config
 
     config = load_train_config('paper', {'task': task, 'algo': algo, 'seed': seed,
                                          'device': 'cpu'})
@@ -137,8 +137,8 @@ def export_untrained_model(directory: pathlib.Path, task: str, algo: str, seed: 
 
 def check_training_seeds(seed: int, episodes: int) -> None:
     """Refuse seeds outside the training range (they would be validation or test episodes)."""
-    from magcla_ros.core.config import ConfigError
-    from magcla_ros.core.evaluate import TRAINING_SEED_SPACE
+    from magcla_ros.core.evaluation.evaluate import TRAINING_SEED_SPACE
+    from magcla_ros.core.files.config import ConfigError
 
     if seed < 0 or seed + episodes > TRAINING_SEED_SPACE:
         raise ConfigError(f'--seed {seed}: episodes {seed}..{seed + episodes - 1} leave the '
@@ -154,9 +154,9 @@ def collect(options: CollectOptions, output: IO[str] | None = None) -> CollectRe
     from magcla_ros.bag.episodes import read_bag
     from magcla_ros.commands.launch import (
         free_graph_domain, graph_specs, GraphOptions, read_results)
-    from magcla_ros.core.config import ConfigError, load_yaml
-    from magcla_ros.core.evaluate import TRAINING_SEED_SPACE
-    from magcla_ros.core.policy import read_manifest
+    from magcla_ros.core.evaluation.evaluate import TRAINING_SEED_SPACE
+    from magcla_ros.core.files.config import ConfigError, load_yaml
+    from magcla_ros.core.learning.policy import read_manifest
     from magcla_ros.launcher import graph_environment, Launcher, stop_signals
 
     if options.episodes < 1:
@@ -237,8 +237,8 @@ def options_from_args(args: argparse.Namespace) -> CollectOptions:
 
 def run(args: argparse.Namespace) -> int:
     """Collect, print the bag and what it holds for training."""
-    from magcla_ros.core.config import ConfigError
-    from magcla_ros.core.policy import PolicyError
+    from magcla_ros.core.files.config import ConfigError
+    from magcla_ros.core.learning.policy import PolicyError
 
     options = options_from_args(args)
     try:

@@ -3,7 +3,7 @@
 Reads the JSON files ``magcla eval --json`` writes and prints the paper's Table II: N-1
 chi-squared two-tailed p-values between every pair of configurations of a task, for
 generalizability (test-set successes vs failures) and adaptability (the average finger
-performance reduction as a proportion of the trials); see ``magcla_ros.core.stats``.
+performance reduction as a proportion of the trials); see ``magcla_ros.core.evaluation.stats``.
 """
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
 
 def load_results(paths: list[str]) -> list[dict[str, Any]]:
     """Every evaluation result in the files (a file holds one result or a list)."""
-    from magcla_ros.core.evaluate import EVAL_FORMAT
+    from magcla_ros.core.evaluation.evaluate import EVAL_FORMAT
 
     results = []
     for path in paths:
@@ -85,9 +85,9 @@ def _eval_result_problem(result: dict[str, Any]) -> str | None:
 
 def run(args: argparse.Namespace) -> int:
     """Print Table II; write the files asked for."""
-    from magcla_ros.core.atomic_files import atomic_write_text, output_options_problem
-    from magcla_ros.core.stats import pairwise_p_values, select_configurations
-    from magcla_ros.core.stats import table_ii_markdown
+    from magcla_ros.core.evaluation.stats import pairwise_p_values, select_configurations
+    from magcla_ros.core.evaluation.stats import table_ii_markdown
+    from magcla_ros.core.files.atomic_files import atomic_write_text, output_options_problem
 
     problem = output_options_problem({'--json': args.json, '--markdown': args.markdown})
     if problem:

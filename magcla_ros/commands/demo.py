@@ -57,7 +57,7 @@ def _videos(bags: Sequence[pathlib.Path], task: str) -> tuple[list[pathlib.Path]
     ``RenderUnavailable`` (no offscreen OpenGL) and ``ConfigError`` (render.yaml) are raised.
     """
     from magcla_ros.commands.render import BagRenderError, render_bag
-    from magcla_ros.core.render import load_render_config
+    from magcla_ros.core.render.settings import load_render_config
 
     videos, problems = [], []
     for bag in bags:
@@ -101,14 +101,14 @@ def _run_phase(label: str, specs: Sequence[Any], env: dict[str, str], stop_timeo
 
 def run(args: argparse.Namespace) -> int:
     """Run both phases and print the comparison."""
+    from magcla_ros.bag.report import write_report
     from magcla_ros.commands.launch import (GraphOptions, graph_specs, node_parameters,
                                             print_summary, read_results)
-    from magcla_ros.bag.report import write_report
-    from magcla_ros.core.config import ConfigError, load_yaml
-    from magcla_ros.core.policy import PolicyError
-    from magcla_ros.core.render import RenderUnavailable
     from magcla_ros.commands.launch import free_graph_domain
-    from magcla_ros.core.shipped import find_model
+    from magcla_ros.core.files.config import ConfigError, load_yaml
+    from magcla_ros.core.files.shipped import find_model
+    from magcla_ros.core.learning.policy import PolicyError
+    from magcla_ros.core.render.opengl import RenderUnavailable
     from magcla_ros.launcher import graph_environment, stop_signals
 
     config = load_yaml('graph.yaml')

@@ -34,9 +34,9 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate every model, print the table, write the files asked for."""
-    from magcla_ros.core.atomic_files import atomic_write_text, output_options_problem
-    from magcla_ros.core.evaluate import check_request, evaluate_model, table_markdown
-    from magcla_ros.core.policy import PolicyError
+    from magcla_ros.core.evaluation.evaluate import check_request, evaluate_model, table_markdown
+    from magcla_ros.core.files.atomic_files import atomic_write_text, output_options_problem
+    from magcla_ros.core.learning.policy import PolicyError
 
     problem = output_options_problem({'--json': args.json, '--markdown': args.markdown})
     if problem:  # before the trials, not after them

@@ -26,9 +26,9 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Export, then say what was exported and how to evaluate it."""
-    from magcla_ros.core.checkpoint import CheckpointError
-    from magcla_ros.core.policy import export_target_problem, PolicyError
-    from magcla_ros.core.run_files import RUN_FILE
+    from magcla_ros.core.files.checkpoint import CheckpointError
+    from magcla_ros.core.files.run_files import RUN_FILE
+    from magcla_ros.core.learning.policy import export_target_problem, PolicyError
     from magcla_ros.core.training.warm_start import (export_checkpoint_policy,
                                                      init_checkpoint_path, read_init_source)
 

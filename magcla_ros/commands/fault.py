@@ -36,9 +36,9 @@ def run(args: argparse.Namespace) -> int:
     from diagnostic_msgs.msg import DiagnosticStatus
     from std_msgs.msg import String
 
-    from magcla_ros.core.fault_schedule import format_faults
-    from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.core.tasks import load_hand_model
+    from magcla_ros.core.env.fault_schedule import format_faults
+    from magcla_ros.core.env.hand import partition_from_model
+    from magcla_ros.core.env.tasks import load_hand_model
     from magcla_ros.nodes import topics
     from magcla_ros.nodes.fault_node import parse_request
 

@@ -29,11 +29,11 @@ import magcla_ros
 
 from magcla_ros.commands.common_args import (add_fault_arguments, add_start_domain_argument,
                                              count_argument)
+from magcla_ros.core.viz.foxglove_relay import DEFAULT_PORT
 from magcla_ros.launcher import (
     describe_exit, domain_is_free, environment_domain_id, fifo_core_warning, free_domain_id,
     graph_environment, keep_discovery_local, Launcher, node_command, ProcessSpec,
     SchedulingError, stop_signals, StopRequested)
-from magcla_ros.core.foxglove_relay import DEFAULT_PORT
 from magcla_ros.nodes.parameter_checks import check_agent_parameters, check_sim_parameters, MODES
 
 
@@ -131,9 +131,9 @@ def node_parameters(config: Mapping[str, Any], node: str) -> dict[str, Any]:
 def graph_specs(options: GraphOptions, config: Mapping[str, Any] | None = None
                 ) -> tuple[list[ProcessSpec], dict[str, Any]]:
     """Build the graph's processes and a description (model, task, agents) for messages."""
-    from magcla_ros.core.config import ConfigError, load_yaml
-    from magcla_ros.core.policy import read_manifest
-    from magcla_ros.core.shipped import find_model
+    from magcla_ros.core.files.config import ConfigError, load_yaml
+    from magcla_ros.core.files.shipped import find_model
+    from magcla_ros.core.learning.policy import read_manifest
 
     config = config if config is not None else load_yaml('graph.yaml')
     launch = node_parameters(config, 'launch')
@@ -218,7 +218,7 @@ def check_node_numbers(sim: Mapping[str, Any], agent: Mapping[str, Any]) -> None
     The nodes' own rules (:mod:`magcla_ros.nodes.parameter_checks`): the node a bad value
     reached would exit at start-up, and the rest of the graph wait for it.
     """
-    from magcla_ros.core.config import ConfigError
+    from magcla_ros.core.files.config import ConfigError
 
     for node, check, parameters in (('sim_node', check_sim_parameters, sim),
                                     ('agent_node', check_agent_parameters, agent)):
@@ -234,10 +234,10 @@ def check_faults(task: str, fault: Mapping[str, Any]) -> None:
     fault_node would exit at start-up with them, and the simulator, waiting for its latched
     fault state, would then never step.
     """
-    from magcla_ros.core.config import ConfigError
-    from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.core.fault_schedule import parse_fault_schedule
-    from magcla_ros.core.tasks import load_hand_model
+    from magcla_ros.core.env.fault_schedule import parse_fault_schedule
+    from magcla_ros.core.env.hand import partition_from_model
+    from magcla_ros.core.env.tasks import load_hand_model
+    from magcla_ros.core.files.config import ConfigError
 
     partition = partition_from_model(load_hand_model(task))
     try:
@@ -258,7 +258,7 @@ def choose_domain(requested: int | None) -> int:
     try:
         from_env = environment_domain_id()
     except ValueError as error:
-        from magcla_ros.core.config import ConfigError
+        from magcla_ros.core.files.config import ConfigError
 
         raise ConfigError(str(error)) from None
     return free_domain_id() if from_env is None else from_env
@@ -293,7 +293,7 @@ def free_graph_domain(requested: int | None) -> int:
     Raises ConfigError for a ROS_DOMAIN_ID that is no id, and for a busy domain, saying which
     graph holds it (:func:`check_domain`).
     """
-    from magcla_ros.core.config import ConfigError
+    from magcla_ros.core.files.config import ConfigError
 
     domain = choose_domain(requested)
     busy = check_domain(domain)
@@ -340,8 +340,8 @@ def print_summary(episodes: list[dict[str, Any]], summary: dict[str, Any] | None
 
 def run(args: argparse.Namespace) -> int:
     """Start the graph, wait for the simulator, stop the rest, report."""
-    from magcla_ros.core.config import ConfigError
-    from magcla_ros.core.policy import PolicyError
+    from magcla_ros.core.files.config import ConfigError
+    from magcla_ros.core.learning.policy import PolicyError
 
     with tempfile.TemporaryDirectory(prefix='magcla-launch-') as scratch:
         results = pathlib.Path(args.results or pathlib.Path(scratch) / 'results.jsonl')
@@ -359,7 +359,7 @@ def run(args: argparse.Namespace) -> int:
             print(f'magcla launch: {error}', file=sys.stderr)
             return 2
         if args.camera:
-            from magcla_ros.core.render import check_rendering, RenderUnavailable
+            from magcla_ros.core.render.opengl import check_rendering, RenderUnavailable
 
             try:
                 check_rendering()

@@ -20,8 +20,8 @@ Round ``r`` (0-based), all under ``--work-dir``:
 
 3. export ``models/round<r>/``: the policy of the next round's collection;
 4. with ``--test-trials N`` (default 100, 0: off) evaluate it in this process on the fixed
-   test set (the first N trials, deterministic, healthy hand; :func:`~magcla_ros.core.evaluate.
-   run_test_set`).
+   test set (the first N trials, deterministic, healthy hand;
+   :func:`~magcla_ros.core.evaluation.evaluate.run_test_set`).
 
 ``--init-run RUN`` first copies RUN's checkpoint and run.json to ``runs/init/`` (read once, so
 a run still training there is no problem; ``snapshot.json`` says from where and when) and
@@ -73,7 +73,7 @@ INCOMPLETE = 'incomplete'
 def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     """Register ``magcla loop``."""
     from magcla_ros.commands.collect import add_collect_arguments
-    from magcla_ros.core.evaluate import DEFAULT_TEST_TRIALS
+    from magcla_ros.core.evaluation.evaluate import DEFAULT_TEST_TRIALS
 
     parser = subparsers.add_parser(
         name, help='iterate: collect through the graph, train on all bags, export, test',
@@ -118,7 +118,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
 
 def round_seed(loop_seed: int, round_index: int, episodes: int) -> int:
     """First env seed of a round's collection: a training seed, different every round."""
-    from magcla_ros.core.evaluate import TRAINING_SEED_SPACE
+    from magcla_ros.core.evaluation.evaluate import TRAINING_SEED_SPACE
 
     state = np.random.SeedSequence((loop_seed, 7, round_index)).generate_state(1, np.uint64)
     return int(state[0] % (TRAINING_SEED_SPACE - episodes))
@@ -138,9 +138,9 @@ def snapshot_run(source: str | pathlib.Path, destination: pathlib.Path) -> Any:
     The source may go on training (its checkpoint is replaced atomically every epoch): the
     copy is one complete version, and the rounds and ``models/init`` all use that one.
     """
-    from magcla_ros.core.atomic_files import atomic_write_bytes, atomic_write_json
-    from magcla_ros.core.checkpoint import CheckpointError
-    from magcla_ros.core.run_files import CHECKPOINT_FILE, RUN_FILE
+    from magcla_ros.core.files.atomic_files import atomic_write_bytes, atomic_write_json
+    from magcla_ros.core.files.checkpoint import CheckpointError
+    from magcla_ros.core.files.run_files import CHECKPOINT_FILE, RUN_FILE
     from magcla_ros.core.training.warm_start import (init_checkpoint_path, read_init_source,
                                                      SNAPSHOT_FILE)
 
@@ -181,7 +181,7 @@ def _train_overrides(args: argparse.Namespace, task: str, init: Any) -> dict[str
 def evaluate_on_test_set(model: str | pathlib.Path, trials: int) -> dict[str, str]:
     """Evaluate an exported policy on the test set; loop.csv's test columns."""
     from magcla_ros.bag.report import rotation_error_degrees
-    from magcla_ros.core.evaluate import run_test_set
+    from magcla_ros.core.evaluation.evaluate import run_test_set
 
     if trials <= 0:
         return {'test_success': '', 'test_mean_final_rotation_error_deg': '', 'test_s': ''}
@@ -261,12 +261,12 @@ def run(args: argparse.Namespace) -> int:
     from magcla_ros.bag.report import rotation_error_degrees
     from magcla_ros.commands.collect import collect, options_from_args
     from magcla_ros.commands.train import load_recorded
-    from magcla_ros.core.atomic_files import atomic_write_json
-    from magcla_ros.core.checkpoint import CheckpointError
-    from magcla_ros.core.config import ConfigError
-    from magcla_ros.core.policy import PolicyError, read_manifest
-    from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.core.run_files import CHECKPOINT_FILE
+    from magcla_ros.core.files.atomic_files import atomic_write_json
+    from magcla_ros.core.files.checkpoint import CheckpointError
+    from magcla_ros.core.files.config import ConfigError
+    from magcla_ros.core.files.run_files import CHECKPOINT_FILE
+    from magcla_ros.core.learning.policy import PolicyError, read_manifest
+    from magcla_ros.core.learning.train_config import load_train_config
     from magcla_ros.core.training.loop import train
     from magcla_ros.core.training.warm_start import (check_init_source, export_checkpoint_policy,
                                                      read_init_source)

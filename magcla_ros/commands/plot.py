@@ -31,7 +31,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Write the PNG."""
-    from magcla_ros.core.plots import plot_learning_curves
+    from magcla_ros.core.evaluation.plots import plot_learning_curves
 
     try:
         fields = [f.strip() for f in args.label_with.split(',') if f.strip()]

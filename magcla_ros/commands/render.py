@@ -6,7 +6,7 @@
 
 Runs the evaluator's episodes (env seeds S, S+1, ...; by default 2**31, the first trial of the
 test set, as ``magcla launch`` numbers them) with each exported policy in this process and
-draws every state with :class:`magcla_ros.core.render.HandScene`: one frame per control step
+draws every state with :class:`magcla_ros.core.render.scene.HandScene`: one frame per control step
 at 25 frames/s (real time), a caption in the frame (step, rotation error, success, disabled
 fingers). ``--faults`` disables fingers from ``--fault-step`` on; ``--side-by-side`` puts the
 healthy run and the faulted run of the same seed next to each other; several models are
@@ -15,8 +15,8 @@ run spread over the episode, one row per run (the layout of the paper's Fig. 6).
 
 ``--plot`` writes the paper's Fig. 7 instead, without OpenGL: the object's x, y, z, its
 rotation about Z and the rotation's speed against time, one colour per run, and per run which
-agents touch the object when (:mod:`magcla_ros.core.motion`); each episode's motion (time to
-the goal, rotation speed, height range, wrist travel, contacts) is printed too.
+agents touch the object when (:mod:`magcla_ros.core.evaluation.motion`); each episode's motion
+(time to the goal, rotation speed, height range, wrist travel, contacts) is printed too.
 
 ``magcla bag render`` (:func:`render_bag`) draws a bag's recorded states the same way.
 Rendering needs offscreen OpenGL (Mesa's EGL, or OSMesa); without it these commands stop with
@@ -80,7 +80,7 @@ def add_output_arguments(parser: argparse.ArgumentParser, out_required: bool = T
 def check_output(out: pathlib.Path, keyframes: int | None, command: str,
                  plot: bool = False) -> str | None:
     """Return why ``--out``/``--keyframes``/``--plot`` do not fit together, or None."""
-    from magcla_ros.core.atomic_files import output_file_problem
+    from magcla_ros.core.files.atomic_files import output_file_problem
 
     unwritable = output_file_problem(out)
     if unwritable:
@@ -102,7 +102,7 @@ def check_output(out: pathlib.Path, keyframes: int | None, command: str,
 
 def load_config(args: argparse.Namespace) -> Any:
     """Return render.yaml's settings with the command line's size and caption on top."""
-    from magcla_ros.core.render import load_render_config
+    from magcla_ros.core.render.settings import load_render_config
 
     return load_render_config({'width': args.width, 'height': args.height,
                                'caption': args.caption})
@@ -115,28 +115,28 @@ def write_output(out: pathlib.Path, runs: Sequence[Sequence[Any]], scene: Any,
     Runs go side by side in a video (their episodes one after the other) and one row per
     episode in a strip. Returns the path and a line describing what was written.
     """
-    from magcla_ros.core import render
+    from magcla_ros.core.render import compose, episodes, files
 
     if keyframes is not None:
         rows = []
         for episode in (e for run in runs for e in run):
-            steps = render.keyframe_steps(len(episode), keyframes)  # only these are drawn
+            steps = compose.keyframe_steps(len(episode), keyframes)  # only these are drawn
             rows.append((episode.title, episode,
-                         dict(zip(steps, render.episode_frames(scene, episode, steps)))))
-        strip = render.keyframe_strip(rows, keyframes)
-        path = render.write_png(out, strip)
+                         dict(zip(steps, episodes.episode_frames(scene, episode, steps)))))
+        strip = compose.keyframe_strip(rows, keyframes)
+        path = files.write_png(out, strip)
         return path, (f'{len(rows)} row{"s" if len(rows) > 1 else ""} of up to {keyframes} '
                       f'keyframes, {strip.shape[1]}x{strip.shape[0]} pixels')
-    frames = [[render.episode_frames(scene, episode) for episode in run] for run in runs]
+    frames = [[episodes.episode_frames(scene, episode) for episode in run] for run in runs]
     panels = []
     for run, run_frames in zip(runs, frames):
         panel: list[Any] = []
         for episode, episode_frames in zip(run, run_frames):
-            panel.extend(render.captioned(episode_frames, episode) if caption
+            panel.extend(compose.captioned(episode_frames, episode) if caption
                          else episode_frames)
         panels.append(panel)
-    video = render.side_by_side(panels)
-    path = render.write_video(out, video, fps)
+    video = compose.side_by_side(panels)
+    path = files.write_video(out, video, fps)
     height, width = video[0].shape[:2]
     return path, (f'{len(video)} frames of {width}x{height} at {fps:g} frames/s '
                   f'({len(video) / fps:.1f} s)')
@@ -151,12 +151,14 @@ def describe(episode: Any) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the episodes and write the video or the keyframes."""
-    from magcla_ros.core.config import ConfigError
-    from magcla_ros.core.evaluate import episode_steps, TEST_SEED_BASE
-    from magcla_ros.core.hand import partition_from_model
-    from magcla_ros.core.policy import PolicyError, read_manifest
-    from magcla_ros.core.posed_hand import PosedHand
-    from magcla_ros.core.render import FaultPlan, HandScene, live_episodes, RenderUnavailable
+    from magcla_ros.core.env.hand import partition_from_model
+    from magcla_ros.core.env.posed_hand import PosedHand
+    from magcla_ros.core.evaluation.evaluate import episode_steps, TEST_SEED_BASE
+    from magcla_ros.core.files.config import ConfigError
+    from magcla_ros.core.learning.policy import PolicyError, read_manifest
+    from magcla_ros.core.render.episodes import FaultPlan, live_episodes
+    from magcla_ros.core.render.opengl import RenderUnavailable
+    from magcla_ros.core.render.scene import HandScene
 
     out = pathlib.Path(args.out)
     problem = check_output(out, args.keyframes, 'magcla render', args.plot)
@@ -226,7 +228,7 @@ def run(args: argparse.Namespace) -> int:
 def write_plot(out: pathlib.Path, runs: Sequence[Sequence[Any]], hand: Any,
                started: float) -> int:
     """Write Fig. 7 of the runs' episodes and print each episode's motion."""
-    from magcla_ros.core.motion import episode_motion, motion_line, plot_trajectories
+    from magcla_ros.core.evaluation.motion import episode_motion, motion_line, plot_trajectories
 
     episodes = [e for run_ in runs for e in run_]
     path = plot_trajectories(episodes, [e.title for e in episodes], out, hand,
@@ -257,7 +259,8 @@ def render_bag(bag: str | os.PathLike[str], episodes: Sequence[int] | None,
     ``RenderUnavailable`` without OpenGL.
     """
     from magcla_ros.bag.episodes import read_bag
-    from magcla_ros.core.render import EpisodeStates, HandScene
+    from magcla_ros.core.render.episodes import EpisodeStates
+    from magcla_ros.core.render.scene import HandScene
 
     bag = pathlib.Path(bag)
     report = read_bag(bag, task=task)

@@ -24,7 +24,7 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Print the table."""
-    from magcla_ros.core.run_status import find_runs, read_status, status_table
+    from magcla_ros.core.evaluation.run_status import find_runs, read_status, status_table
 
     folders = args.runs or find_runs('runs')
     if not folders:

@@ -31,7 +31,7 @@ import sys
 import threading
 from typing import Any, Iterator, Sequence
 
-from magcla_ros.core.run_files import RUN_FILE
+from magcla_ros.core.files.run_files import RUN_FILE
 
 # Command-line flag -> TrainConfig field, for the common overrides.
 OVERRIDE_FLAGS: dict[str, str] = {
@@ -123,8 +123,8 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
 
 def checkpoint_epoch(run_dir: pathlib.Path) -> int | None:
     """Return the epoch of the run's checkpoint (from its header), None without one."""
-    from magcla_ros.core.checkpoint import CheckpointError, load_metadata
-    from magcla_ros.core.run_files import CHECKPOINT_FILE
+    from magcla_ros.core.files.checkpoint import CheckpointError, load_metadata
+    from magcla_ros.core.files.run_files import CHECKPOINT_FILE
 
     try:
         return int(load_metadata(run_dir / CHECKPOINT_FILE)['epoch'])
@@ -185,7 +185,7 @@ def resume_overrides(args: argparse.Namespace) -> dict[str, Any]:
     (run.json without the key: agent) unless ``--random-scope`` says otherwise, in which case the
     trainer refuses the change.
     """
-    from magcla_ros.core.train_config import LEGACY_DEFAULTS
+    from magcla_ros.core.learning.train_config import LEGACY_DEFAULTS
 
     overrides = overrides_from_args(args)
     run_file = pathlib.Path(args.run_dir) / RUN_FILE
@@ -231,7 +231,7 @@ def recorded_bags(patterns: list[str], run_dir: str, resume: bool
 def load_recorded(paths: list[pathlib.Path], task: str) -> Any:
     """Read the bags into :class:`~.training.recorded.RecordedEpisodes`, print the report."""
     from magcla_ros.bag.episodes import file_fingerprint, read_episodes
-    from magcla_ros.core.config import ConfigError
+    from magcla_ros.core.files.config import ConfigError
     from magcla_ros.core.training.recorded import RecordedEpisodes
 
     if not paths:
@@ -250,10 +250,10 @@ def load_recorded(paths: list[pathlib.Path], task: str) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     """Train, print a one-line summary."""
-    from magcla_ros.core.checkpoint import CheckpointError
-    from magcla_ros.core.config import ConfigError
-    from magcla_ros.core.train_config import load_train_config
-    from magcla_ros.core.run_files import CHECKPOINT_FILE
+    from magcla_ros.core.files.checkpoint import CheckpointError
+    from magcla_ros.core.files.config import ConfigError
+    from magcla_ros.core.files.run_files import CHECKPOINT_FILE
+    from magcla_ros.core.learning.train_config import load_train_config
     from magcla_ros.core.training.epoch_log import format_profile
     from magcla_ros.core.training.lifeboat import lifeboat_epoch
     from magcla_ros.core.training.loop import train

@@ -2,7 +2,7 @@
 
 ``agent_node --ros-args -p finger:=thumb`` loads only the thumb's actor (``load_agent_policy``)
 of the shipped default policy (``config/graph.yaml`` ``launch.model``, found in the checkout or
-in ``share/magcla_ros/models`` of an install: :mod:`magcla_ros.core.shipped`); ``-p model:=``
+in ``share/magcla_ros/models`` of an install: :mod:`magcla_ros.core.files.shipped`); ``-p model:=``
 names another exported model. For each step it takes the state, the goal and, for MAGCLA, the
 effective actions of itself and its neighbours at the previous step (zeros at step 0), runs
 the actor and publishes ``/agents/<finger>/command``: its actuators' normalized actions,
@@ -43,8 +43,9 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from magcla_ros.core.hand import partition_from_model
-from magcla_ros.core.tasks import EPISODE_STEPS, get_task, load_hand_model
+from magcla_ros.core.env.hand import partition_from_model
+from magcla_ros.core.env.observation import HandNames, split_tick
+from magcla_ros.core.env.tasks import EPISODE_STEPS, get_task, load_hand_model
 from magcla_ros.nodes import conversions, spinning, topics
 from magcla_ros.nodes.parameter_checks import check_agent_parameters
 
@@ -84,8 +85,8 @@ class AgentNode(Node):
             raise ValueError(f'inputs must be one of {INPUTS}, got {inputs!r}')
         check_agent_parameters({'noise': noise, 'discovery_wait': discovery_wait})
         # Imported here, not at the top: the model loads while the discovery runs.
-        from magcla_ros.core.policy import load_agent_policy
-        from magcla_ros.core.shipped import default_model, find_model
+        from magcla_ros.core.files.shipped import default_model, find_model
+        from magcla_ros.core.learning.policy import load_agent_policy
 
         model_dir = (find_model(model_name) if model_name
                      else default_model(expected_task or None)).resolve()
@@ -104,7 +105,7 @@ class AgentNode(Node):
             # MuJoCo (importing and loading it cost an agent 0.24 s of CPU, a third of its
             # start-up, six times a graph).
             hand_model = load_hand_model(task)
-            self.joint_names = conversions.HandNames.from_model(hand_model).joints
+            self.joint_names = HandNames.from_model(hand_model).joints
             self.actuator_names = partition_from_model(hand_model).actuator_names
         layout_agents = self.policy.manifest['layout']['agents']
         observed = set(self.policy.observed_actuators.tolist())
@@ -152,7 +153,7 @@ class AgentNode(Node):
                                       throttle_duration_sec=1.0)
             return
         self._follow_restart(tick)
-        _, step = conversions.split_tick(tick)
+        _, step = split_tick(tick)
         if step >= EPISODE_STEPS:  # the terminal state of an episode: nothing to answer
             return
         # float32 as the effective actions are (exact: they were widened from float32).
@@ -211,7 +212,7 @@ class AgentNode(Node):
         parts = self.states.get(tick)
         if parts is None or any(p not in parts for p in STATE_PARTS):
             return
-        _, step = conversions.split_tick(tick)
+        _, step = split_tick(tick)
         if step >= EPISODE_STEPS:  # the terminal state of an episode: nothing to answer
             del self.states[tick]
             return

@@ -2,7 +2,7 @@
 
 Subscribes to the simulator's per-step state (``/hand/joint_states``, ``/object/odom``,
 ``/object/goal_pose``) and ``/episode/status``, and every ``1 / rate`` s draws the newest step
-for which all four arrived (:class:`magcla_ros.core.render.HandScene`, the camera of
+for which all four arrived (:class:`magcla_ros.core.render.scene.HandScene`, the camera of
 ``config/render.yaml``, the caption of ``magcla render``), encodes it as JPEG (or PNG) and
 publishes it stamped with that step's time. A step is drawn at most once: a paused or finished
 simulator gives no new pictures. The recorder records the topic like any other, so a bag holds
@@ -32,7 +32,8 @@ from typing import Any
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from magcla_ros.core.hand import NO_FAULT, partition_from_model
+from magcla_ros.core.env.hand import NO_FAULT, partition_from_model
+from magcla_ros.core.env.observation import HandNames, split_tick
 from magcla_ros.nodes import conversions, spinning, topics
 
 KEPT_STEPS = 8
@@ -71,10 +72,11 @@ class CameraNode(Node):
                              f'and {threads}')
         # Before the GL context exists: Mesa's llvmpipe reads it when it starts its threads.
         os.environ.setdefault('LP_NUM_THREADS', str(threads))
-        from magcla_ros.core.render import HandScene, load_render_config
+        from magcla_ros.core.render.scene import HandScene
+        from magcla_ros.core.render.settings import load_render_config
 
         self.scene = HandScene(task, width, height, load_render_config())
-        self.joint_names = conversions.HandNames.from_model(self.scene.model).joints
+        self.joint_names = HandNames.from_model(self.scene.model).joints
         self.agents = partition_from_model(self.scene.model).agents
         self.kept: dict[str, dict[int, bytes]] = {}
         for topic, message_type in self._inputs().items():
@@ -158,7 +160,9 @@ class CameraNode(Node):
         from rclpy.serialization import deserialize_message
 
         from magcla_ros.bag.episodes import checked_status
-        from magcla_ros.core.render import disabled_fingers, draw_caption, OBJECT_POSE, step_info
+        from magcla_ros.core.render.compose import draw_caption
+        from magcla_ros.core.render.episodes import disabled_fingers, step_info
+        from magcla_ros.core.render.scene import OBJECT_POSE
 
         classes = self._inputs()
         messages = {}
@@ -173,7 +177,7 @@ class CameraNode(Node):
         frame = self.scene.frame_of_observation(observation, goal)
         if self.caption:
             status = checked_status(messages[topics.EPISODE_STATUS])
-            episode, step = conversions.split_tick(tick)
+            episode, step = split_tick(tick)
             info = step_info(step, observation[OBJECT_POSE], goal,
                              bool(status.get('success', False)),
                              disabled_fingers(str(status.get('faults', NO_FAULT)), self.agents))
@@ -198,7 +202,7 @@ class CameraNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the camera until SIGINT/SIGTERM; 2 for a bad parameter or no OpenGL."""
-    from magcla_ros.core.render import RenderUnavailable
+    from magcla_ros.core.render.opengl import RenderUnavailable
 
     return spinning.run_node('camera_node', CameraNode, (ValueError, RenderUnavailable), args)
 

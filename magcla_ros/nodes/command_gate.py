@@ -25,7 +25,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from magcla_ros.nodes.conversions import split_tick
+from magcla_ros.core.env.observation import split_tick
 from magcla_ros.nodes.parameter_checks import MODES
 
 WAITING_LOG_PERIOD_S = 5.0

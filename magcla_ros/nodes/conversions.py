@@ -20,8 +20,9 @@ message costs an agent more CPU than its actor does. Commands and effective acti
 
 Every message is stamped with its step: a *tick* counts steps over the whole run,
 ``tick = episode * TICKS_PER_EPISODE + step`` (step 0..100; step 100 is the terminal state of an
-episode), and ``stamp = tick * 0.04 s`` exactly in integer nanoseconds. So ``/clock`` never
-goes backwards, and the stamp alone says the episode and the step.
+episode; :mod:`magcla_ros.core.env.observation`, with the observation's sizes and names), and
+``stamp = tick * 0.04 s`` exactly in integer nanoseconds. So ``/clock`` never goes backwards,
+and the stamp alone says the episode and the step.
 
 Every ``*_from_*`` function raises :class:`MessageError` on anything that must not reach
 MuJoCo: wrong names or count, NaN/inf, out-of-range actions, a stamp that is no step or not the
@@ -30,7 +31,6 @@ expected one.
 from __future__ import annotations
 
 import array
-import dataclasses
 import json
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -43,18 +43,13 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from magcla_ros.core.fault_schedule import (
+from magcla_ros.core.env.fault_schedule import (
     FaultSchedule, format_fault_schedule, format_faults, parse_fault_schedule)
-from magcla_ros.core.hand import HandPartition, NO_FAULT
-from magcla_ros.core.tasks import CONTROL_DT, EPISODE_STEPS
+from magcla_ros.core.env.hand import HandPartition, NO_FAULT
+from magcla_ros.core.env.observation import (GOAL_DIM, N_ROBOT_JOINTS, OBS_DIM, split_tick,
+                                             STEP_NS)
+from magcla_ros.core.env.tasks import CONTROL_DT
 
-STEP_NS = int(round(CONTROL_DT * 1e9))
-"""Nanoseconds of simulated time per step (40 ms)."""
-TICKS_PER_EPISODE = EPISODE_STEPS + 1
-"""Ticks reserved per episode: steps 0..EPISODE_STEPS (the last is the terminal state)."""
-N_ROBOT_JOINTS = 24
-OBS_DIM = 2 * N_ROBOT_JOINTS + 6 + 7
-GOAL_DIM = 7
 WORLD_FRAME = 'world'
 OBJECT_FRAME = 'object'
 MAX_ABS_STATE = 1e6
@@ -66,18 +61,6 @@ class MessageError(ValueError):
 
 
 # ---------------------------------------------------------------- ticks and stamps
-
-def tick_of(episode: int, step: int) -> int:
-    """Tick of ``step`` (0..EPISODE_STEPS) of episode ``episode`` (0-based)."""
-    if episode < 0 or not 0 <= step <= EPISODE_STEPS:
-        raise ValueError(f'no tick for episode {episode} step {step}')
-    return episode * TICKS_PER_EPISODE + step
-
-
-def split_tick(tick: int) -> tuple[int, int]:
-    """(episode, step) of a tick."""
-    return divmod(int(tick), TICKS_PER_EPISODE)
-
 
 def tick_to_stamp(tick: int) -> Time:
     """``builtin_interfaces/Time`` of a tick: ``tick * 0.04 s``, exact."""
@@ -101,51 +84,6 @@ def stamp_to_tick(stamp: Time) -> int:
 def clock_message(tick: int) -> Clock:
     """``/clock`` at ``tick``."""
     return Clock(clock=tick_to_stamp(tick))
-
-
-# ---------------------------------------------------------------- names
-
-@dataclasses.dataclass(frozen=True)
-class HandNames:
-    """The names the messages carry, read once from the MuJoCo model.
-
-    Attributes:
-        joints: the 24 robot joint names (``robot0:WRJ1`` ...), in observation order.
-        bodies: robot body names (for markers), in model order.
-        body_ids: their MuJoCo body ids.
-        body_parents: the parent body id of each (for the link lines).
-        object_body: MuJoCo id of the object body.
-    """
-
-    joints: tuple[str, ...]
-    bodies: tuple[str, ...]
-    body_ids: tuple[int, ...]
-    body_parents: tuple[int, ...]
-    object_body: int
-
-    @classmethod
-    def from_model(cls, model: Any) -> HandNames:
-        """Read the names of a ``mujoco.MjModel`` (what ``HandEnv.model`` is)."""
-        import mujoco  # local: conversions import without MuJoCo for message-only users
-
-        def name(kind: Any, index: int) -> str:
-            return mujoco.mj_id2name(model, kind, index) or ''
-
-        # The same selection as the observation (gymnasium-robotics' robot_get_obs).
-        joints = tuple(name(mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt)
-                       if name(mujoco.mjtObj.mjOBJ_JOINT, j).startswith('robot'))
-        if len(joints) != N_ROBOT_JOINTS:
-            raise ValueError(f'expected {N_ROBOT_JOINTS} robot joints, got {len(joints)}')
-        bodies = [(b, name(mujoco.mjtObj.mjOBJ_BODY, b)) for b in range(model.nbody)]
-        robot = [(b, n) for b, n in bodies if n.startswith('robot')]
-        object_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, 'object')
-        return cls(
-            joints=joints,
-            bodies=tuple(n for _, n in robot),
-            body_ids=tuple(b for b, _ in robot),
-            body_parents=tuple(int(model.body_parentid[b]) for b, _ in robot),
-            object_body=int(object_body),
-        )
 
 
 # ---------------------------------------------------------------- helpers

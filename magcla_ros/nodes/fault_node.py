@@ -26,10 +26,10 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from magcla_ros.core.fault_schedule import (
+from magcla_ros.core.env.fault_schedule import (
     format_fault_schedule, format_faults, parse_fault_schedule, scheduled_faults)
-from magcla_ros.core.hand import HandPartition, partition_from_model
-from magcla_ros.core.tasks import load_hand_model
+from magcla_ros.core.env.hand import HandPartition, partition_from_model
+from magcla_ros.core.env.tasks import load_hand_model
 from magcla_ros.nodes import conversions, spinning, topics
 
 MAX_REQUEST_CHARS = 256

@@ -10,8 +10,9 @@ latched ``/faults/active``).
 
 The rotation error is no field of any message: a user script saved in the layout
 (:data:`ROTATION_SCRIPT`) computes it from ``/object/odom`` and ``/object/goal_pose`` as the
-simulator does (``2 acos(w(q_object q_goal*))``, :func:`magcla_ros.core.hand_env.goal_distance`)
-and pairs it with the step's success from ``/episode/status``.
+simulator does (``2 acos(w(q_object q_goal*))``,
+:func:`magcla_ros.core.env.hand_env.goal_distance`) and pairs it with the step's success from
+``/episode/status``.
 
 ``python -m magcla_ros.nodes.foxglove_layout`` writes the file again; a test keeps the
 committed file equal to what :func:`build_layout` builds.
@@ -26,9 +27,9 @@ from typing import Sequence
 
 import foxglove.layouts as fl
 
-from magcla_ros.core.config import config_dir, load_yaml
-from magcla_ros.core.hand import AGENT_NAMES, partition_from_model
-from magcla_ros.core.tasks import load_hand_model
+from magcla_ros.core.env.hand import AGENT_NAMES, partition_from_model
+from magcla_ros.core.env.tasks import load_hand_model
+from magcla_ros.core.files.config import config_dir, load_yaml
 from magcla_ros.nodes import topics
 
 LAYOUT_FILE = 'foxglove_layout.json'
@@ -38,7 +39,7 @@ ROTATION_TOPIC = '/foxglove_script/rotation'
 """The user script's output (visible only inside Foxglove)."""
 ROTATION_SCRIPT = f'''\
 // The rotation error (rad) between the object and the goal, as the simulator computes it
-// (2 acos(w(q_object q_goal*)), magcla_ros/core/hand_env.py goal_distance), with the step's
+// (2 acos(w(q_object q_goal*)), magcla_ros/core/env/hand_env.py goal_distance), with the step's
 // success from {topics.EPISODE_STATUS}. The simulator publishes a step's odometry and goal
 // before its status, so each status message closes one step.
 import {{ Input }} from "./types";

@@ -3,7 +3,7 @@
 Subscribes (raw: nothing is deserialized) to every topic of the graph
 (:func:`magcla_ros.nodes.topics.graph_topics`, ``/hand/image`` included: it appears when
 ``camera_node`` runs) and relays the CDR bytes to Foxglove's own WebSocket server
-(:class:`magcla_ros.core.foxglove_relay.FoxgloveRelay`, the ``foxglove-sdk`` package), one
+(:class:`magcla_ros.core.viz.foxglove_relay.FoxgloveRelay`, the ``foxglove-sdk`` package), one
 channel per topic with its ``ros2msg`` schema, advertised when the topic's first message
 arrives (``/fault``, which clients may publish on, from the start). In the Foxglove app:
 *Open connection* > *Foxglove WebSocket* > ``ws://localhost:8765``;
@@ -34,8 +34,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from std_msgs.msg import String
 
 from magcla_ros.bag.msgdefs import full_text, interface_class
-from magcla_ros.core.foxglove_relay import DEFAULT_HOST, DEFAULT_PORT, FoxgloveRelay
-from magcla_ros.core.hand import AGENT_NAMES
+from magcla_ros.core.env.hand import AGENT_NAMES
+from magcla_ros.core.viz.foxglove_relay import DEFAULT_HOST, DEFAULT_PORT, FoxgloveRelay
 from magcla_ros.nodes import spinning, topics
 
 VIEWER_DEPTH = 10

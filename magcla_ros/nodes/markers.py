@@ -6,7 +6,7 @@ them from ``foxglove_node`` when connected live), the object with its own shape 
 cube, the egg's ellipsoid) and the goal, translucent, beside it (``render.yaml``'s
 ``goal_offset``, as in the pictures: only its rotation is scored, and at its own place it would
 hide the object). The message is built and serialized once; each step only the poses and
-stamps in its bytes change (:mod:`magcla_ros.core.hand_meshes` computes the poses).
+stamps in its bytes change (:mod:`magcla_ros.core.viz.hand_meshes` computes the poses).
 """
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 from visualization_msgs.msg import Marker, MarkerArray
 
-from magcla_ros.core.config import load_yaml
-from magcla_ros.core.hand_meshes import GOAL_RGBA, OBJECT_RGBA, VisualGeoms
+from magcla_ros.core.files.config import load_yaml
+from magcla_ros.core.viz.hand_meshes import GOAL_RGBA, OBJECT_RGBA, VisualGeoms
 from magcla_ros.nodes.conversions import tick_to_stamp, WORLD_FRAME
 
 MARKER_TYPES = {'mesh': Marker.MESH_RESOURCE, 'box': Marker.CUBE, 'sphere': Marker.SPHERE,

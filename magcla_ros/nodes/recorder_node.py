@@ -42,7 +42,7 @@ from rosgraph_msgs.msg import Clock
 
 from magcla_ros.bag.msgdefs import interface_class
 from magcla_ros.bag.writer import BagWriter, qos_dict
-from magcla_ros.core.hand import AGENT_NAMES
+from magcla_ros.core.env.hand import AGENT_NAMES
 from magcla_ros.nodes import spinning, topics
 from magcla_ros.nodes.introspection import subscription_qos
 

@@ -27,9 +27,9 @@ These rules live in :mod:`magcla_ros.nodes.command_gate` (the agents' state, no 
 the ``results_path`` records in :mod:`magcla_ros.nodes.run_report`.
 
 The executed action is ``apply_faults(commands, requested | schedule(step))`` cast to float32,
-exactly what :func:`magcla_ros.core.evaluate.run_trial` executes; the fault set comes latched
-from ``fault_node`` (``/faults/active``). Services: ``/sim/reset`` (Trigger: end the episode),
-``/sim/pause`` (SetBool), ``/sim/step`` (Trigger: one step while paused).
+exactly what :func:`magcla_ros.core.evaluation.evaluate.run_trial` executes; the fault set comes
+latched from ``fault_node`` (``/faults/active``). Services: ``/sim/reset`` (Trigger: end the
+episode), ``/sim/pause`` (SetBool), ``/sim/step`` (Trigger: one step while paused).
 
 Other parameters: ``task``, ``seed`` (episode i uses ``seed + i``; default the test set's
 first seed), ``episodes`` (0: run until stopped), ``agents`` (``''``: the six fingers, ``all``:
@@ -65,10 +65,11 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
-from magcla_ros.core.evaluate import TEST_SEED_BASE
-from magcla_ros.core.fault_schedule import FaultSchedule, format_faults, scheduled_faults
-from magcla_ros.core.hand import SINGLE_AGENT
-from magcla_ros.core.hand_env import EPISODE_STEPS, HandEnv, is_success
+from magcla_ros.core.env.fault_schedule import FaultSchedule, format_faults, scheduled_faults
+from magcla_ros.core.env.hand import SINGLE_AGENT
+from magcla_ros.core.env.hand_env import EPISODE_STEPS, HandEnv, is_success
+from magcla_ros.core.env.observation import HandNames, split_tick, tick_of
+from magcla_ros.core.evaluation.evaluate import TEST_SEED_BASE
 from magcla_ros.nodes import conversions, spinning, topics
 from magcla_ros.nodes.command_gate import AgentLink, CommandGate
 from magcla_ros.nodes.markers import MarkerBuilder
@@ -110,7 +111,7 @@ class SimNode(Node):
 
         self.env = HandEnv(self.task)
         self.partition = self.env.partition
-        self.names = conversions.HandNames.from_model(self.env.model)
+        self.names = HandNames.from_model(self.env.model)
         self.markers = MarkerBuilder(self.env.model)
         command_partition = (self.partition.single_agent() if agents_text.strip() == SINGLE_AGENT
                              else self.partition)
@@ -333,7 +334,7 @@ class SimNode(Node):
         # Realtime deadlines run on across episodes (the reset happens within a period), so
         # an episode boundary is a step like any other.
         while True:
-            tick = conversions.tick_of(episode, step)
+            tick = tick_of(episode, step)
             faults = self.faults_at(step)
             if self.mode == 'lockstep' and self.recorder_lag_steps > 0:
                 self.wait_for_recorder(tick)
@@ -454,7 +455,7 @@ class SimNode(Node):
             tick, obs['observation'], obs['desired_goal'], previous))
         joints, odom, goal = conversions.state_messages(
             obs['observation'], obs['desired_goal'], tick, self.names.joints)
-        episode, step = conversions.split_tick(tick)
+        episode, step = split_tick(tick)
         success = bool(is_success(obs['achieved_goal'], obs['desired_goal']) > 0.5)
         status = conversions.episode_status_message(tick, {
             'seed': seed, 'success': success, 'done': done, 'mode': self.mode,

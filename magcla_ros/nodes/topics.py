@@ -20,7 +20,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 # ---------------------------------------------------------------- topics
 
 CLOCK = '/clock'
-"""rosgraph_msgs/Clock: simulated time, ``tick * 0.04 s`` (see conversions.TICKS_PER_EPISODE)."""
+"""rosgraph_msgs/Clock: simulated time, ``tick * 0.04 s`` (core.env.observation's ticks)."""
 JOINT_STATES = '/hand/joint_states'
 """sensor_msgs/JointState: the 24 robot joints' positions and velocities (obs[0:48])."""
 OBJECT_ODOM = '/object/odom'

@@ -10,14 +10,15 @@ import time
 
 from rclpy.serialization import serialize_message
 
-from magcla_ros.core.hand_env import HandEnv
-from magcla_ros.nodes import conversions, markers
+from magcla_ros.core.env.hand_env import HandEnv
+from magcla_ros.core.env.observation import HandNames
+from magcla_ros.nodes import markers
 
 env = HandEnv('block')
 obs = env.reset(1)
 after = 'data' in markers.MarkerBuilder.update.__code__.co_varnames[:2]
 builder = (markers.MarkerBuilder(env.model) if after
-           else markers.MarkerBuilder(conversions.HandNames.from_model(env.model)))
+           else markers.MarkerBuilder(HandNames.from_model(env.model)))
 
 
 def step() -> bytes:

@@ -12,8 +12,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from magcla_ros.core.hand import AGENT_NAMES, NO_FAULT
-from magcla_ros.core.hand_env import GOAL_DIM, goal_distance
+from magcla_ros.core.env.hand import AGENT_NAMES, NO_FAULT
+from magcla_ros.core.env.hand_env import GOAL_DIM, goal_distance
 from magcla_ros.core.render.scene import HandScene, JOINT_POSITIONS, OBJECT_POSE
 
 
@@ -121,7 +121,7 @@ class FaultPlan:
 
     def timeline(self) -> Callable[[int], frozenset[str]]:
         """Return the fingers disabled at each step, as the evaluator applies them."""
-        from magcla_ros.core.evaluate import faults_from
+        from magcla_ros.core.evaluation.evaluate import faults_from
 
         return faults_from(self.fingers, self.from_step)
 
@@ -138,7 +138,7 @@ def record_episode(policy: Callable[..., np.ndarray], env: Any, seed: int, plan:
                    steps: int, is_success: Callable[[np.ndarray, np.ndarray], np.ndarray],
                    title: str = '') -> EpisodeStates:
     """Run the evaluator's episode of ``seed`` (``run_trial``) and keep every state."""
-    from magcla_ros.core.evaluate import run_trial
+    from magcla_ros.core.evaluation.evaluate import run_trial
 
     agents = env.partition.agents
     observations, goals, faults, successes = [], [], [], []
@@ -157,8 +157,9 @@ def record_episode(policy: Callable[..., np.ndarray], env: Any, seed: int, plan:
 def live_episodes(model_dir: str | os.PathLike[str], seeds: Sequence[int], plan: FaultPlan,
                   title: str = '') -> list[EpisodeStates]:
     """Run the evaluator's episodes of an exported model for ``seeds`` under ``plan``."""
-    from magcla_ros.core.evaluate import episode_steps, make_single_env, success_function
-    from magcla_ros.core.policy import load_policy, read_manifest
+    from magcla_ros.core.evaluation.evaluate import (episode_steps, make_single_env,
+                                                     success_function)
+    from magcla_ros.core.learning.policy import load_policy, read_manifest
 
     task = read_manifest(model_dir)['task']
     policy, env = load_policy(model_dir), make_single_env(task)

@@ -20,11 +20,11 @@ from typing import Sequence
 
 import numpy as np
 
-from magcla_ros.core.hand import AGENT_NAMES
-from magcla_ros.core.hand_env import goal_distance
-from magcla_ros.core.hand_meshes import GOAL_RGBA, OBJECT_RGBA
+from magcla_ros.core.env.hand import AGENT_NAMES
+from magcla_ros.core.env.hand_env import goal_distance
 from magcla_ros.core.render.compose import draw_caption
 from magcla_ros.core.render.scene import HandScene
+from magcla_ros.core.viz.hand_meshes import GOAL_RGBA, OBJECT_RGBA
 
 
 def as_markers(scene: HandScene) -> None:

@@ -12,8 +12,9 @@ import atexit
 import weakref
 import numpy as np
 
-from magcla_ros.core.hand_env import GOAL_DIM, OBS_DIM
-from magcla_ros.core.posed_hand import checked, JOINT_POSITIONS, N_JOINTS, OBJECT_POSE, PosedHand
+from magcla_ros.core.env.hand_env import GOAL_DIM, OBS_DIM
+from magcla_ros.core.env.posed_hand import (checked, JOINT_POSITIONS, N_JOINTS, OBJECT_POSE,
+                                            PosedHand)
 from magcla_ros.core.render.opengl import open_renderer
 from magcla_ros.core.render.settings import check_size, load_render_config, RenderConfig
 

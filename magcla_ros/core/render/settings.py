@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from magcla_ros.core.config import ConfigError, from_mapping, load_yaml
+from magcla_ros.core.files.config import ConfigError, from_mapping, load_yaml
 
 MAX_SIZE = 4096
 

@@ -1,9 +1,9 @@
 """Collection: the episodes a cycle explores with, and the validation trials.
 
-Every episode starts from a seeded reset (:func:`~magcla_ros.core.evaluate.training_seeds`:
-``(seed, rank, epoch, cycle)``), so no env state outlives a cycle and a resumed run collects
-exactly what an uninterrupted one does. The actors see the actions executed at the previous
-step (zeros at t = 0).
+Every episode starts from a seeded reset
+(:func:`~magcla_ros.core.evaluation.evaluate.training_seeds`: ``(seed, rank, epoch, cycle)``), so
+no env state outlives a cycle and a resumed run collects exactly what an uninterrupted one does.
+The actors see the actions executed at the previous step (zeros at t = 0).
 
 With ``overlap_collection`` (off by default) the next cycle's episodes are collected on a second
 thread while this cycle's updates run (:class:`BackgroundCollector`), so the envs step on one
@@ -11,8 +11,8 @@ core while the learner updates on the other; the episodes then come from the pol
 one cycle earlier. An epoch's first cycle always collects in line, so no collection spans a
 checkpoint.
 
-Fault-aware training (``train_faults`` > 0, :mod:`magcla_ros.core.faults`): each cycle's fault
-schedule comes, like its seeds, from ``(seed, rank, epoch, cycle)`` on its own stream; a
+Fault-aware training (``train_faults`` > 0, :mod:`magcla_ros.core.learning.faults`): each cycle's
+fault schedule comes, like its seeds, from ``(seed, rank, epoch, cycle)`` on its own stream; a
 disabled agent's actuators execute the open pose, and the episodes carry the ``disabled`` mask.
 With ``train_faults`` 0 nothing of it runs.
 """
@@ -23,12 +23,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from magcla_ros.core import evaluate
-from magcla_ros.core.config import ConfigError
-from magcla_ros.core.faults import EpisodeFaults, fault_candidates, training_faults
-from magcla_ros.core.learner import MultiAgentDDPG
-from magcla_ros.core.replay import EpisodeBatch
-from magcla_ros.core.train_config import TrainConfig
+from magcla_ros.core.evaluation import evaluate
+from magcla_ros.core.files.config import ConfigError
+from magcla_ros.core.learning.faults import EpisodeFaults, fault_candidates, training_faults
+from magcla_ros.core.learning.learner import MultiAgentDDPG
+from magcla_ros.core.learning.replay import EpisodeBatch
+from magcla_ros.core.learning.train_config import TrainConfig
 from magcla_ros.core.training.epoch_log import SectionTimer
 from magcla_ros.core.training.workers import single_torch_thread, Workers
 

@@ -15,7 +15,7 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-from magcla_ros.core.train_config import TrainConfig
+from magcla_ros.core.learning.train_config import TrainConfig
 from magcla_ros.core.training.run_folder import Progress, RunFolder
 
 

@@ -33,8 +33,8 @@ from typing import Any, Literal, Mapping
 import numpy as np
 import torch
 
-from magcla_ros.core.atomic_files import atomic_write_text
-from magcla_ros.core.checkpoint import (
+from magcla_ros.core.files.atomic_files import atomic_write_text
+from magcla_ros.core.files.checkpoint import (
     CheckpointError,
     load_metadata,
     load_tensors,
@@ -42,8 +42,8 @@ from magcla_ros.core.checkpoint import (
     set_generator_state,
     unflatten_state,
 )
-from magcla_ros.core.learner import MultiAgentDDPG
-from magcla_ros.core.run_files import CHECKPOINT_FILE, PROGRESS_FILE, RUN_FILE, SESSIONS_FILE
+from magcla_ros.core.files.run_files import CHECKPOINT_FILE, PROGRESS_FILE, RUN_FILE, SESSIONS_FILE
+from magcla_ros.core.learning.learner import MultiAgentDDPG
 
 LIFEBOAT_FORMAT = 'magcla-lifeboat/1'
 LifeboatContents = Literal['weights', 'full']

@@ -24,15 +24,15 @@ import numpy as np
 import torch
 
 import magcla_ros
-from magcla_ros.core import evaluate
-from magcla_ros.core.checkpoint import CheckpointError, load_metadata
-from magcla_ros.core.config import ConfigError
-from magcla_ros.core.layout import ObservationLayout
-from magcla_ros.core.learner import MultiAgentDDPG
-from magcla_ros.core.replay import EpisodeBatch, EpisodeReplayBuffer, HindsightSampler
-from magcla_ros.core.replay import TransitionBatch
-from magcla_ros.core.torch_settings import cpu_model, denormals_flushed, precision_name
-from magcla_ros.core.train_config import TrainConfig
+from magcla_ros.core.evaluation import evaluate
+from magcla_ros.core.files.checkpoint import CheckpointError, load_metadata
+from magcla_ros.core.files.config import ConfigError
+from magcla_ros.core.learning.layout import ObservationLayout
+from magcla_ros.core.learning.learner import MultiAgentDDPG
+from magcla_ros.core.learning.replay import EpisodeBatch, EpisodeReplayBuffer, HindsightSampler
+from magcla_ros.core.learning.replay import TransitionBatch
+from magcla_ros.core.learning.torch_settings import cpu_model, denormals_flushed, precision_name
+from magcla_ros.core.learning.train_config import TrainConfig
 from magcla_ros.core.training.collection import TrainingEpisodes, Validation
 from magcla_ros.core.training.epoch_log import EpochLog, SectionTimer
 from magcla_ros.core.training.lifeboat import (Lifeboat, lifeboat_epoch, read_lifeboat,
@@ -68,7 +68,7 @@ def train(config: TrainConfig, run_dir: str | os.PathLike[str], resume: bool = F
     on from it, with a refilled replay buffer.
     """
     if export_dir is not None:
-        from magcla_ros.core.policy import export_target_problem
+        from magcla_ros.core.learning.policy import export_target_problem
 
         # Before hours of training, not after them.
         if problem := export_target_problem(export_dir):
@@ -468,7 +468,7 @@ class TrainingRun:
 
     def export(self, export_dir: str | os.PathLike[str], wall_time: float) -> pathlib.Path:
         """Export the policy with the manifest's ``training`` block."""
-        from magcla_ros.core.policy import export_policy
+        from magcla_ros.core.learning.policy import export_policy
 
         progress = self.progress
         return export_policy(self.learner, export_dir, export_manifest(

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from magcla_ros.core.learner import MultiAgentDDPG
-from magcla_ros.core.replay import EpisodeBatch
+from magcla_ros.core.learning.learner import MultiAgentDDPG
+from magcla_ros.core.learning.replay import EpisodeBatch
 from magcla_ros.core.training.workers import Workers
 
 

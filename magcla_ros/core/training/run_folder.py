@@ -11,20 +11,21 @@ A run folder holds::
                                    its RNG states at that checkpoint (append-only chunks); with
                                    a disabled mask in the buffer also ``episodes.disabled``
     faults.csv                     fault-aware training only: every faulted training episode
-                                   (:data:`~magcla_ros.core.faults.FAULTS_CSV_FIELDS`, rank 0)
+                                   (rank 0,
+                                   :data:`~magcla_ros.core.learning.faults.FAULTS_CSV_FIELDS`)
     sessions.csv                   one row per start or resume: where and how it computed
                                    (:data:`SESSION_FIELDS`: the precision 'auto' resolved to,
                                    threads, CPU, versions), since a long run may be resumed on
                                    other machines (rank 0)
 
 Resuming gives bit-identical results to an uninterrupted run with the same seed: the learner
-(networks, targets, Adam, normalizers), every RNG and the replay contents are restored, and no
-env state has to be: each cycle starts from fresh resets seeded by ``(seed, rank, epoch,
-cycle)`` (:func:`~magcla_ros.core.evaluate.training_seeds`). Every file is written atomically
-(:mod:`~magcla_ros.core.checkpoint`), the main checkpoint last, so a crash at any moment leaves
-the previous consistent checkpoint; rows, events and chunks written after it are discarded on
-resume. Recorded episodes are not copied into the chunks: a resumed run is given them again
-and refuses sources that changed.
+(networks, targets, Adam, normalizers), every RNG and the replay contents are restored, and no env
+state has to be: each cycle starts from fresh resets seeded by ``(seed, rank, epoch, cycle)``
+(:func:`~magcla_ros.core.evaluation.evaluate.training_seeds`). Every file is written atomically
+(:mod:`~magcla_ros.core.files.checkpoint`), the main checkpoint last, so a crash at any moment
+leaves the previous consistent checkpoint; rows, events and chunks written after it are discarded
+on resume. Recorded episodes are not copied into the chunks: a resumed run is given them again and
+refuses sources that changed.
 """
 from __future__ import annotations
 
@@ -41,8 +42,8 @@ import numpy as np
 import torch
 
 import magcla_ros
-from magcla_ros.core.atomic_files import atomic_write_json, atomic_write_text
-from magcla_ros.core.checkpoint import (
+from magcla_ros.core.files.atomic_files import atomic_write_json, atomic_write_text
+from magcla_ros.core.files.checkpoint import (
     CheckpointError,
     flatten_state,
     generator_state,
@@ -52,13 +53,13 @@ from magcla_ros.core.checkpoint import (
     set_generator_state,
     unflatten_state,
 )
-from magcla_ros.core.faults import FAULTS_CSV_FIELDS, FAULTS_FILE
-from magcla_ros.core.layout import ObservationLayout
-from magcla_ros.core.run_files import (  # noqa: F401 (re-exported)
+from magcla_ros.core.files.run_files import (  # noqa: F401 (re-exported)
     CHECKPOINT_FILE, PROGRESS_FILE, REPLAY_DIR, RUN_FILE, SESSIONS_FILE, TENSORBOARD_DIR)
-from magcla_ros.core.learner import MultiAgentDDPG
-from magcla_ros.core.replay import EpisodeBatch, EpisodeReplayBuffer
-from magcla_ros.core.train_config import LEGACY_DEFAULTS, TrainConfig
+from magcla_ros.core.learning.faults import FAULTS_CSV_FIELDS, FAULTS_FILE
+from magcla_ros.core.learning.layout import ObservationLayout
+from magcla_ros.core.learning.learner import MultiAgentDDPG
+from magcla_ros.core.learning.replay import EpisodeBatch, EpisodeReplayBuffer
+from magcla_ros.core.learning.train_config import LEGACY_DEFAULTS, TrainConfig
 from magcla_ros.core.training.workers import Workers
 
 CHECKPOINT_FORMAT = 'magcla-checkpoint/1'

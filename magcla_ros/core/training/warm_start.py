@@ -25,12 +25,12 @@ from typing import Any
 
 import torch
 
-from magcla_ros.core import evaluate
-from magcla_ros.core.checkpoint import CheckpointError, decode_tensors
-from magcla_ros.core.config import from_mapping
-from magcla_ros.core.layout import ObservationLayout
-from magcla_ros.core.learner import MultiAgentDDPG
-from magcla_ros.core.train_config import TrainConfig
+from magcla_ros.core.evaluation import evaluate
+from magcla_ros.core.files.checkpoint import CheckpointError, decode_tensors
+from magcla_ros.core.files.config import from_mapping
+from magcla_ros.core.learning.layout import ObservationLayout
+from magcla_ros.core.learning.learner import MultiAgentDDPG
+from magcla_ros.core.learning.train_config import TrainConfig
 from magcla_ros.core.training.run_folder import (CHECKPOINT_FILE, CHECKPOINT_FORMAT,
                                                  export_manifest, RUN_FILE)
 
@@ -206,8 +206,8 @@ def export_checkpoint_policy(path: str | os.PathLike[str] | InitSource,
     path, size, SHA-256 and epoch. The run folder is only read, so a run that is training can
     be exported between two of its checkpoints.
     """
-    from magcla_ros.core.faults import fault_candidates
-    from magcla_ros.core.policy import export_policy
+    from magcla_ros.core.learning.faults import fault_candidates
+    from magcla_ros.core.learning.policy import export_policy
 
     init = path if isinstance(path, InitSource) else read_init_source(path)
     learner = learner_from_checkpoint(init)

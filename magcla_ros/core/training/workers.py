@@ -16,8 +16,8 @@ from typing import Callable, Iterator, Sequence
 
 import torch
 
-from magcla_ros.core.torch_settings import configure_torch
-from magcla_ros.core.train_config import TrainConfig
+from magcla_ros.core.learning.torch_settings import configure_torch
+from magcla_ros.core.learning.train_config import TrainConfig
 
 AllReduce = Callable[[torch.Tensor], None]
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from magcla_ros.core.shipped import PACKAGE_NAME, package_roots
+from magcla_ros.core.files.shipped import PACKAGE_NAME, package_roots
 
 MESH_FOLDER = 'meshes/hand'
 """Where the meshes are, relative to a package root (the checkout, or share/magcla_ros)."""

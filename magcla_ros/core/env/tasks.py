@@ -3,8 +3,8 @@
 Every task is a rotation-only in-hand manipulation task of gymnasium-robotics' Shadow hand:
 100 steps per episode, 20 MuJoCo substeps of 0.002 s per step (0.04 s), a sparse 0 / -1
 reward, success when the rotation difference to the goal is below 0.1 rad. The reference env
-(:func:`make_reference_env`) is the ground truth that :class:`~magcla_ros.core.hand_env.HandEnv`
-reproduces bit for bit.
+(:func:`make_reference_env`) is the ground truth that
+:class:`~magcla_ros.core.env.hand_env.HandEnv` reproduces bit for bit.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The process backend of :class:`~magcla_ros.core.batched_env.BatchedHandEnv`.
+"""The process backend of :class:`~magcla_ros.core.env.batched_env.BatchedHandEnv`.
 
 The calling process steps the first block of envs itself; one worker process per further core
 owns each other block. Per step the calling process writes the position targets into shared
@@ -23,8 +23,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from magcla_ros.core.hand_env import ACTION_DIM, GOAL_DIM, HandEnv, HandEnvState, OBS_DIM
-from magcla_ros.core.tasks import TaskSpec
+from magcla_ros.core.env.hand_env import ACTION_DIM, GOAL_DIM, HandEnv, HandEnvState, OBS_DIM
+from magcla_ros.core.env.tasks import TaskSpec
 
 WORKER_START_TIMEOUT_S = 120.0  # spawn + import + compiling the models; generous for a busy box
 WORKER_STOP_TIMEOUT_S = 5.0
@@ -89,7 +89,8 @@ class WorkerGroup:
         # Stops the workers when this group is collected without close() or at interpreter exit.
         self._finalizer = weakref.finalize(self, _stop_workers, self.processes, self.connections)
         environment = dict(os.environ)
-        package_root = str(pathlib.Path(__file__).resolve().parents[2])
+        # This file is magcla_ros/core/env/env_workers.py: parents[3] holds the package.
+        package_root = str(pathlib.Path(__file__).resolve().parents[3])
         environment['PYTHONPATH'] = os.pathsep.join(
             [package_root] + [p for p in environment.get('PYTHONPATH', '').split(os.pathsep) if p])
         try:
@@ -201,7 +202,7 @@ def _stop_workers(processes: list[subprocess.Popen],
     connections.clear()
 
 
-_WORKER_COMMAND = ('import sys; from magcla_ros.core.env_workers import _worker_main; '
+_WORKER_COMMAND = ('import sys; from magcla_ros.core.env.env_workers import _worker_main; '
                    '_worker_main(int(sys.argv[1]), int(sys.argv[2]))')
 
 

@@ -10,7 +10,7 @@ replay stores and what every actor sees as the previous action on the next step.
 
 The draws of one cycle come from their own stream, ``SeedSequence((seed, rank, epoch, cycle,
 FAULT_STREAM))``, as the cycle's env seeds come from ``(seed, rank, epoch, cycle)``
-(:func:`~magcla_ros.core.evaluate.training_seeds`): they never touch the exploration or
+(:func:`~magcla_ros.core.evaluation.evaluate.training_seeds`): they never touch the exploration or
 sampling generators, a run without faults draws nothing, and a resumed run draws the same
 faults without any state to save. Per episode three numbers are drawn whatever their values
 (faulted or not, which agent, from which step), so the schedule of one episode never depends
@@ -27,9 +27,9 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from magcla_ros.core.evaluate import EXCLUDED_FROM_AVERAGE
-from magcla_ros.core.hand import HandPartition
-from magcla_ros.core.run_files import FAULTS_FILE  # noqa: F401 (re-exported)
+from magcla_ros.core.env.hand import HandPartition
+from magcla_ros.core.evaluation.evaluate import EXCLUDED_FROM_AVERAGE
+from magcla_ros.core.files.run_files import FAULTS_FILE  # noqa: F401 (re-exported)
 
 FAULT_STREAM = 13
 """Last entry of the per-cycle SeedSequence of the fault draws (its own stream)."""

@@ -19,8 +19,8 @@ import os
 import pathlib
 import sys
 
-from magcla_ros.core.config import load_yaml
-from magcla_ros.core.policy import PolicyError, read_manifest
+from magcla_ros.core.files.config import load_yaml
+from magcla_ros.core.learning.policy import PolicyError, read_manifest
 
 PACKAGE_NAME = 'magcla_ros'
 
@@ -28,7 +28,8 @@ PACKAGE_NAME = 'magcla_ros'
 def package_roots() -> list[pathlib.Path]:
     """Return the folders holding the package's data (``models/``), in search order."""
     roots = []
-    source_tree = pathlib.Path(__file__).resolve().parents[2]
+    # This file is magcla_ros/core/files/shipped.py: parents[3] is a checkout's root.
+    source_tree = pathlib.Path(__file__).resolve().parents[3]
     if (source_tree / 'package.xml').is_file() and (source_tree / 'setup.py').is_file():
         roots.append(source_tree)
     try:

@@ -13,7 +13,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from magcla_ros.core.config import ConfigError, load_yaml
+from magcla_ros.core.files.config import ConfigError, load_yaml
 
 AGENT_NAMES: tuple[str, ...] = ('wrist', 'thumb', 'index', 'middle', 'ring', 'little')
 """The six agents of the paper, in the order of ``config/hand.yaml``."""

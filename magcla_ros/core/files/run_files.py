@@ -13,6 +13,6 @@ SESSIONS_FILE = 'sessions.csv'
 CHECKPOINT_FILE = 'checkpoint.safetensors'
 """Networks, optimizers and normalizers of the latest epoch."""
 FAULTS_FILE = 'faults.csv'
-"""The record of the faulted training episodes (core.faults.FAULTS_CSV_FIELDS), if any."""
+"""The record of the faulted training episodes (core.learning.faults.FAULTS_CSV_FIELDS), if any."""
 TENSORBOARD_DIR = 'tb'
 REPLAY_DIR = 'replay'

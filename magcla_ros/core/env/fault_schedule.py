@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from typing import Iterable
 
-from magcla_ros.core.hand import HandPartition, NO_FAULT
-from magcla_ros.core.tasks import EPISODE_STEPS
+from magcla_ros.core.env.hand import HandPartition, NO_FAULT
+from magcla_ros.core.env.tasks import EPISODE_STEPS
 
 FaultSchedule = tuple[tuple[int, frozenset[str]], ...]
 """(episode step, fault set) entries sorted by step: from that step on, that set is disabled."""

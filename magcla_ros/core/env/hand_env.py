@@ -20,8 +20,9 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from magcla_ros.core.hand import HandPartition, partition_from_model
-from magcla_ros.core.tasks import (
+from magcla_ros.core.env.hand import HandPartition, partition_from_model
+from magcla_ros.core.env.observation import GOAL_DIM, OBS_DIM
+from magcla_ros.core.env.tasks import (
     CONTROL_DT,
     EPISODE_STEPS,
     N_SUBSTEPS,
@@ -36,8 +37,6 @@ __all__ = [
     'HandEnv', 'HandEnvState', 'check_seed', 'goal_distance', 'is_success', 'compute_reward',
 ]
 
-OBS_DIM = 61
-GOAL_DIM = 7
 ACTION_DIM = 20
 ROBOT_JOINT_PREFIX = 'robot'  # gymnasium-robotics' robot_get_obs keeps joints named 'robot*'
 OBJECT_JOINT = 'object:joint'
@@ -163,7 +162,7 @@ class HandEnv:
     would; ``reset()`` without a seed continues the RNG.
 
     Attributes:
-        task: the task's :class:`~magcla_ros.core.tasks.TaskSpec`.
+        task: the task's :class:`~magcla_ros.core.env.tasks.TaskSpec`.
         model, data: the env's own ``mujoco.MjModel`` and ``mujoco.MjData``.
         partition: the hand's agents (``partition_from_model(model)``).
         np_random: the ``numpy.random.Generator`` that draws initial poses and goals.

@@ -12,8 +12,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Literal, Mapping
 
-from magcla_ros.core.config import ConfigError, from_mapping, load_yaml
-from magcla_ros.core.faults import check_fault_agents_spec, FINGERS
+from magcla_ros.core.files.config import ConfigError, from_mapping, load_yaml
+from magcla_ros.core.learning.faults import check_fault_agents_spec, FINGERS
 
 ALGOS: tuple[str, ...] = ('magcla', 'maddpg', 'ddpg')
 REPLAYS: tuple[str, ...] = ('sher', 'her')
@@ -113,7 +113,7 @@ class TrainConfig:
     grad_clip: float | None = None
     """If set, each agent's actor and critic gradient norm (its own slice) is clipped to it."""
     train_faults: float = 0.0
-    """Fault-aware training (:mod:`magcla_ros.core.faults`): the probability that an
+    """Fault-aware training (:mod:`magcla_ros.core.learning.faults`): the probability that an
     exploration episode has one agent disabled (held open, as the malfunction tests do) from a
     random step to its end. 0, the default, is the paper's healthy training, bit for bit."""
     train_fault_agents: str = FINGERS

@@ -19,11 +19,12 @@ vectorized ``reward_fn(achieved_goal[t + 1], goal)`` call.
 Previous actions (the MAGCLA actor input) are not stored: they are ``actions[t - 1]``, zeros at
 ``t = 0``.
 
-Fault-aware training (:mod:`magcla_ros.core.faults`) and faulted bags add a per-step, per-agent
-``disabled`` mask (the agent's actuators were held open, its actor's output not executed). The
-buffer keeps one from the first episode that has one (earlier and later episodes without a mask
-count as healthy), and then a sampled batch carries the mask at ``t`` and at ``t + 1``; a buffer
-that never saw a mask stores, saves and samples exactly what it did before masks existed.
+Fault-aware training (:mod:`magcla_ros.core.learning.faults`) and faulted bags add a per-step,
+per-agent ``disabled`` mask (the agent's actuators were held open, its actor's output not
+executed). The buffer keeps one from the first episode that has one (earlier and later episodes
+without a mask count as healthy), and then a sampled batch carries the mask at ``t`` and at
+``t + 1``; a buffer that never saw a mask stores, saves and samples exactly what it did before
+masks existed.
 """
 from __future__ import annotations
 

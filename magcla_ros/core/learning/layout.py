@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from magcla_ros.core.hand import HandPartition
+from magcla_ros.core.env.hand import HandPartition
 
 ALGOS_OBSERVING_ACTIONS = ('magcla',)
 

@@ -2,7 +2,7 @@
 
 'auto' precision asks the hardware: bf16 on CPUs with AMX tiles and on GPUs that support bf16,
 fp32 elsewhere. How the learner then uses bf16 (hidden layers only, fp32 master weights) is
-described in :mod:`magcla_ros.core.learner`.
+described in :mod:`magcla_ros.core.learning.learner`.
 """
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ from typing import Iterator
 
 import torch
 
-from magcla_ros.core.config import ConfigError
-from magcla_ros.core.train_config import TrainConfig
+from magcla_ros.core.files.config import ConfigError
+from magcla_ros.core.learning.train_config import TrainConfig
 
 
 @functools.lru_cache(maxsize=1)

@@ -1,8 +1,8 @@
 """States without pickle: nested states as safetensors + JSON, written atomically.
 
-Every file is written through :func:`magcla_ros.core.atomic_files.atomic_write_bytes` (temporary
-file, fsync, ``os.replace``), so a reader or a resumed run sees the old file or the whole new
-one, never half of it.
+Every file is written through :func:`magcla_ros.core.files.atomic_files.atomic_write_bytes`
+(temporary file, fsync, ``os.replace``), so a reader or a resumed run sees the old file or the
+whole new one, never half of it.
 
 Nested states (a learner's ``state_dict`` with optimizer states, RNG states, counters) are
 split by :func:`flatten_state` into a flat ``name -> tensor`` mapping, stored with safetensors,
@@ -23,7 +23,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors_bytes
 from safetensors.torch import save as save_safetensors_bytes
 
-from magcla_ros.core.atomic_files import atomic_write_bytes
+from magcla_ros.core.files.atomic_files import atomic_write_bytes
 
 METADATA_KEY = 'magcla_json'
 """The safetensors metadata entry that holds a file's JSON metadata."""

@@ -22,7 +22,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from magcla_ros.core.run_files import PROGRESS_FILE, RUN_FILE
+from magcla_ros.core.files.run_files import PROGRESS_FILE, RUN_FILE
 
 logger = logging.getLogger(__name__)
 
@@ -203,7 +203,7 @@ def plot_learning_curves(run_dirs: Sequence[str | os.PathLike[str]],
     started) are left out with a warning; ValueError when none has one.
     """
     _check_x_axis(x_axis)
-    from magcla_ros.core.atomic_files import atomic_write_bytes, output_file_problem
+    from magcla_ros.core.files.atomic_files import atomic_write_bytes, output_file_problem
 
     image_format = pathlib.Path(out_path).suffix.lower().lstrip('.')
     if image_format not in IMAGE_FORMATS:

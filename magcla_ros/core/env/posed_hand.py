@@ -7,7 +7,8 @@ the contacts. Contacts depend only on positions, so the contacts of a recorded s
 ones the simulator had in that state: a live run and its bag give the same answer.
 
 ``HandScene`` (the pictures) draws a :class:`PosedHand`; the motion analysis
-(:mod:`magcla_ros.core.motion`) asks it which agents' links touch the object. No OpenGL here.
+(:mod:`magcla_ros.core.evaluation.motion`) asks it which agents' links touch the object. No
+OpenGL here.
 """
 from __future__ import annotations
 
@@ -15,8 +16,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from magcla_ros.core.hand import partition_from_model
-from magcla_ros.core.hand_env import GOAL_DIM, OBJECT_JOINT, OBS_DIM, ROBOT_JOINT_PREFIX
+from magcla_ros.core.env.hand import partition_from_model
+from magcla_ros.core.env.hand_env import GOAL_DIM, OBJECT_JOINT, OBS_DIM, ROBOT_JOINT_PREFIX
 
 N_JOINTS = 24
 """Robot joints: HandEnv's observation is 24 positions, 24 velocities, object twist 6, pose 7."""
@@ -38,7 +39,7 @@ class PosedHand:
     def __init__(self, task: str = 'block') -> None:
         import mujoco
 
-        from magcla_ros.core.tasks import get_task
+        from magcla_ros.core.env.tasks import get_task
 
         self.task = get_task(task)
         self.model = mujoco.MjModel.from_xml_path(str(self.task.model_path))

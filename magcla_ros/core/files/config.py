@@ -37,7 +37,8 @@ def config_dir() -> pathlib.Path:
         if not path.is_dir():
             raise ConfigError(f'MAGCLA_CONFIG_DIR={override} is not a folder')
         return path
-    source_tree = pathlib.Path(__file__).resolve().parents[2] / 'config'
+    # This file is magcla_ros/core/files/config.py: parents[3] is a checkout's root.
+    source_tree = pathlib.Path(__file__).resolve().parents[3] / 'config'
     if (source_tree / 'hand.yaml').is_file():
         return source_tree
     prefixes = [p for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]

@@ -7,7 +7,7 @@ old file or the complete new one, never half of it. A crash leaves at most a str
 file, which loaders ignore.
 
 Only the standard library: the policy loader and the agent nodes use it, and they run without
-torch (:mod:`magcla_ros.core.checkpoint` holds what needs it).
+torch (:mod:`magcla_ros.core.files.checkpoint` holds what needs it).
 """
 
 from __future__ import annotations

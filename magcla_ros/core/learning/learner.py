@@ -1,12 +1,12 @@
 """MultiAgentDDPG: MAGCLA, MADDPG and DDPG (Sec. III.B, eqs. 4-6) as one implementation.
 
 Every agent *i* has a deterministic actor ``mu_i`` and a critic ``Q_i`` on the global
-``[obs, goal, all actions]``; the :class:`~magcla_ros.core.layout.ObservationLayout` decides
-what the actors see (the only difference between the algorithms). All agents' actors run in
+``[obs, goal, all actions]``; the :class:`~magcla_ros.core.learning.layout.ObservationLayout`
+decides what the actors see (the only difference between the algorithms). All agents' actors run in
 one batched pass, and all critics in another (``networks.StackedMLP``).
 
-One update on a :class:`~magcla_ros.core.replay.TransitionBatch` (group axis G = 1 under SHER,
-G = n_agents under HER, where agent *i* learns from group *i* only):
+One update on a :class:`~magcla_ros.core.learning.replay.TransitionBatch` (group axis G = 1
+under SHER, G = n_agents under HER, where agent *i* learns from group *i* only):
 
 - critic target (eq. 5): ``y_i = clip(r + gamma * Q'_i(x', mu'_1(o'_1), ..., mu'_N(o'_N)),
   -1/(1 - gamma), 0)``; every next action comes from the target actors, and the next actor
@@ -49,14 +49,14 @@ from typing import Callable, Literal
 import numpy as np
 import torch
 
-from magcla_ros.core.config import ConfigError
-from magcla_ros.core.layout import ObservationLayout
-from magcla_ros.core.networks import AgentMLP, BoundMLP, load_layer_tensors_, make_mlp
-from magcla_ros.core.normalizer import AllReduce, Normalizer
-from magcla_ros.core.replay import (EpisodeBatch, future_probability, sample_hindsight_indices,
-                                    TransitionBatch)
-from magcla_ros.core.torch_settings import resolve_precision
-from magcla_ros.core.train_config import TrainConfig
+from magcla_ros.core.files.config import ConfigError
+from magcla_ros.core.learning.layout import ObservationLayout
+from magcla_ros.core.learning.networks import AgentMLP, BoundMLP, load_layer_tensors_, make_mlp
+from magcla_ros.core.learning.normalizer import AllReduce, Normalizer
+from magcla_ros.core.learning.replay import (EpisodeBatch, future_probability,
+                                             sample_hindsight_indices, TransitionBatch)
+from magcla_ros.core.learning.torch_settings import resolve_precision
+from magcla_ros.core.learning.train_config import TrainConfig
 
 
 class MultiAgentDDPG:

@@ -8,7 +8,7 @@ steps it. Two backends spread the batch over the cores:
 bindings release the GIL inside ``mj_step``; the envs are handed out one at a time, costliest
 first, so a thread that is descheduled or meets costly contacts takes fewer.
 
-``'process'`` (:mod:`~magcla_ros.core.env_workers`): the calling process steps the first
+``'process'`` (:mod:`~magcla_ros.core.env.env_workers`): the calling process steps the first
 block of envs and one worker process per further core owns each other block. Per step the
 calling process writes the position targets into shared memory and sends each worker one byte
 over a socket; the workers step their envs, write the observations into shared memory and
@@ -33,8 +33,9 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from magcla_ros.core.hand import HandPartition
-from magcla_ros.core.hand_env import (
+from magcla_ros.core.env.env_workers import WorkerError, WorkerGroup
+from magcla_ros.core.env.hand import HandPartition
+from magcla_ros.core.env.hand_env import (
     ACTION_DIM,
     EPISODE_STEPS,
     GOAL_DIM,
@@ -44,8 +45,7 @@ from magcla_ros.core.hand_env import (
     check_seed,
     is_success,
 )
-from magcla_ros.core.env_workers import WorkerError, WorkerGroup
-from magcla_ros.core.tasks import get_task, TaskSpec
+from magcla_ros.core.env.tasks import get_task, TaskSpec
 
 __all__ = ['available_cpus', 'BACKENDS', 'BatchedHandEnv', 'DEFAULT_BACKEND', 'WorkerError']
 

@@ -11,10 +11,10 @@ ranges of the env seed, so no test episode is ever trained or validated on):
   reused for every model, as the paper reuses its test set.
 
 A trial runs one seeded episode of 100 steps with batch size 1 through
-:func:`magcla_ros.core.policy.load_policy`, the computation the ROS agent nodes run. Under a
-malfunction the disabled agent's actuators are overridden with ``partition.apply_faults`` on
-every step; the overridden action is what the hand executes and what the actors see as the
-previous action on the next step. Success is ``is_success`` at the last step.
+:func:`magcla_ros.core.learning.policy.load_policy`, the computation the ROS agent nodes run. Under
+a malfunction the disabled agent's actuators are overridden with ``partition.apply_faults`` on
+every step; the overridden action is what the hand executes and what the actors see as the previous
+action on the next step. Success is ``is_success`` at the last step.
 
 ``rd = 1 - sr_fault / sr`` (None where sr is 0). ``Ave rd`` averages the five finger tests (the
 wrist is left out, as in the paper) with each rd clipped at 0 from below: the paper treats a
@@ -31,7 +31,7 @@ from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from magcla_ros.core.hand import HandPartition, NO_FAULT
+from magcla_ros.core.env.hand import HandPartition, NO_FAULT
 
 TRAINING_SEED_SPACE = 2 ** 30
 """Training episode seeds lie in ``[0, TRAINING_SEED_SPACE)``."""
@@ -111,15 +111,15 @@ class BatchOfOne:
 
 
 # Task plumbing shared by the trainer and the evaluator: 'toy' is the cheap test task, every
-# other name a hand task of magcla_ros.core.tasks.
+# other name a hand task of magcla_ros.core.env.tasks.
 
 def make_single_env(task: str) -> SingleEnv:
     """Make a single env of ``task``: a :class:`HandEnv`, or the toy task as a batch of one."""
     if task == 'toy':
-        from magcla_ros.core.toy_task import BatchedToyEnv
+        from magcla_ros.core.env.toy_task import BatchedToyEnv
 
         return BatchOfOne(BatchedToyEnv(1))
-    from magcla_ros.core.hand_env import HandEnv
+    from magcla_ros.core.env.hand_env import HandEnv
 
     return HandEnv(task)
 
@@ -127,10 +127,10 @@ def make_single_env(task: str) -> SingleEnv:
 def make_batched_env(task: str, n_envs: int, n_threads: int | None = None) -> Any:
     """Make ``n_envs`` envs of ``task`` with the ``BatchedHandEnv`` interface."""
     if task == 'toy':
-        from magcla_ros.core.toy_task import BatchedToyEnv
+        from magcla_ros.core.env.toy_task import BatchedToyEnv
 
         return BatchedToyEnv(n_envs)
-    from magcla_ros.core.batched_env import BatchedHandEnv
+    from magcla_ros.core.env.batched_env import BatchedHandEnv
 
     return BatchedHandEnv(task, n_envs, n_threads)
 
@@ -138,10 +138,10 @@ def make_batched_env(task: str, n_envs: int, n_threads: int | None = None) -> An
 def episode_steps(task: str) -> int:
     """Return the number of steps per episode of ``task``."""
     if task == 'toy':
-        from magcla_ros.core.toy_task import EPISODE_STEPS as TOY_STEPS
+        from magcla_ros.core.env.toy_task import EPISODE_STEPS as TOY_STEPS
 
         return int(TOY_STEPS)
-    from magcla_ros.core.hand_env import EPISODE_STEPS
+    from magcla_ros.core.env.hand_env import EPISODE_STEPS
 
     return int(EPISODE_STEPS)
 
@@ -149,10 +149,10 @@ def episode_steps(task: str) -> int:
 def success_function(task: str) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """Return ``is_success(achieved, desired)`` of ``task``."""
     if task == 'toy':
-        from magcla_ros.core.toy_task import is_success as toy_is_success
+        from magcla_ros.core.env.toy_task import is_success as toy_is_success
 
         return toy_is_success
-    from magcla_ros.core.hand_env import is_success
+    from magcla_ros.core.env.hand_env import is_success
 
     return is_success
 
@@ -160,10 +160,10 @@ def success_function(task: str) -> Callable[[np.ndarray, np.ndarray], np.ndarray
 def reward_function(task: str) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """Return the vectorized ``compute_reward(achieved, desired)`` of ``task`` (for HER)."""
     if task == 'toy':
-        from magcla_ros.core.toy_task import compute_reward as toy_compute_reward
+        from magcla_ros.core.env.toy_task import compute_reward as toy_compute_reward
 
         return toy_compute_reward
-    from magcla_ros.core.hand_env import compute_reward
+    from magcla_ros.core.env.hand_env import compute_reward
 
     return compute_reward
 
@@ -237,7 +237,7 @@ def run_test_set(model_dir: str | os.PathLike[str], trials: int = DEFAULT_TEST_T
     The same deterministic episodes as :func:`evaluate_model`'s fault-free column, with each
     trial's final achieved and desired goal (for the final rotation error).
     """
-    from magcla_ros.core.policy import load_policy, read_manifest
+    from magcla_ros.core.learning.policy import load_policy, read_manifest
 
     task = read_manifest(model_dir)['task']
     policy, env = load_policy(model_dir), make_single_env(task)
@@ -250,7 +250,7 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(model_dir: str, task: str) -> None:
-    from magcla_ros.core.policy import load_policy
+    from magcla_ros.core.learning.policy import load_policy
 
     _WORKER.update(policy=load_policy(model_dir), env=make_single_env(task),
                    steps=episode_steps(task), is_success=success_function(task))
@@ -350,7 +350,7 @@ def check_request(model_dir: str | os.PathLike[str], trials: int, malfunction_at
     Loads (and so checks) every file of the model, without running it; returns its manifest.
     ``PolicyError`` for a bad model, ``ValueError`` for the rest.
     """
-    from magcla_ros.core.policy import load_policy
+    from magcla_ros.core.learning.policy import load_policy
 
     manifest = dict(load_policy(model_dir).manifest)
     _check_trials(trials)
@@ -371,7 +371,7 @@ def evaluate_model(model_dir: str | os.PathLike[str], trials: int = DEFAULT_TEST
     object moves, as ``/fault`` does in the graph); 0, the paper's test, disables it from the
     start. ``ValueError`` unless it is a step of the episode.
     """
-    from magcla_ros.core.plots import configuration_label
+    from magcla_ros.core.evaluation.plots import configuration_label
 
     model_dir = pathlib.Path(model_dir)
     manifest = check_request(model_dir, trials, malfunction_at)
@@ -397,7 +397,12 @@ def evaluate_model(model_dir: str | os.PathLike[str], trials: int = DEFAULT_TEST
     return result
 
 
-def _number(value: float | None, bold: bool = False) -> str:
+def table_number(value: float | None, bold: bool = False) -> str:
+    """Write a number as the paper's tables do: two decimals, no leading zero (``.83``, ``-.05``).
+
+    None (nothing measured) is an en dash; ``bold`` marks the best of a column (``**.83**``).
+    Table I here and the tables of ``tools/results_tables.py`` write every number with it.
+    """
     if value is None:
         return '–'
     text = f'{value:.2f}'
@@ -432,14 +437,15 @@ def table_markdown(results: Sequence[Mapping[str, Any]]) -> str:
             table = row['malfunctions']
             at = row.get('malfunction_at', 0)
             label = row['label'] + (f' (faults from step {at})' if at else '')
-            cells = [label, _number(table[NO_FAULT]['sr'],
-                                    len(rows) > 1 and table[NO_FAULT]['sr'] == best_sr)]
+            cells = [label, table_number(table[NO_FAULT]['sr'],
+                                         len(rows) > 1 and table[NO_FAULT]['sr'] == best_sr)]
             for m in malfunctions:
                 entry = table.get(m)
-                cells += ([_number(entry['sr']), _number(entry['rd'])] if entry else ['', ''])
-            cells.append(_number(row['average_rd'],
-                                 len(rows) > 1 and row['average_rd'] is not None
-                                 and row['average_rd'] == best_rd))
+                cells += ([table_number(entry['sr']), table_number(entry['rd'])] if entry
+                          else ['', ''])
+            cells.append(table_number(row['average_rd'],
+                                      len(rows) > 1 and row['average_rd'] is not None
+                                      and row['average_rd'] == best_rd))
             lines.append('| ' + ' | '.join(cells) + ' |')
     trials = sorted({r['trials'] for r in results})
     lines.append('')

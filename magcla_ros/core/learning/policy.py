@@ -34,7 +34,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from magcla_ros.core.atomic_files import folder_mode, fsync_directory
+from magcla_ros.core.files.atomic_files import folder_mode, fsync_directory
 
 MANIFEST_FILE = 'manifest.json'
 NORMALIZER_FILE = 'normalizer.safetensors'

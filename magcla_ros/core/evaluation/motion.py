@@ -21,16 +21,16 @@ from typing import Iterable, Mapping, Protocol, Sequence, TYPE_CHECKING
 
 import numpy as np
 
-from magcla_ros.core.tasks import CONTROL_DT
+from magcla_ros.core.env.tasks import CONTROL_DT
 
 if TYPE_CHECKING:  # the hand loads MuJoCo; yaw_degrees serves the bag report without it
-    from magcla_ros.core.posed_hand import PosedHand
+    from magcla_ros.core.env.posed_hand import PosedHand
 
 WRIST_JOINTS = ('robot0:WRJ1', 'robot0:WRJ0')
 
 
 class EpisodeLike(Protocol):
-    """An episode's states (``magcla_ros.core.render.EpisodeStates`` is one)."""
+    """An episode's states (``magcla_ros.core.render.episodes.EpisodeStates`` is one)."""
 
     joint_positions: np.ndarray
     object_poses: np.ndarray
@@ -97,7 +97,7 @@ def contacts_per_state(episode: EpisodeLike, hand: PosedHand) -> list[frozenset[
 
 def episode_motion(episode: EpisodeLike, hand: PosedHand) -> EpisodeMotion:
     """Measure one episode (``hand``: the episode's task, see :class:`PosedHand`)."""
-    from magcla_ros.core.posed_hand import UNACTUATED
+    from magcla_ros.core.env.posed_hand import UNACTUATED
 
     yaw = yaw_degrees(episode.object_poses[:, 3:7])
     speed = np.abs(yaw_speed(yaw))

@@ -23,7 +23,7 @@ import logging
 import threading
 from typing import Callable, Mapping, TYPE_CHECKING
 
-from magcla_ros.core.hand_meshes import package_file
+from magcla_ros.core.viz.hand_meshes import package_file
 
 if TYPE_CHECKING:
     from foxglove import Channel

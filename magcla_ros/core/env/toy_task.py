@@ -23,7 +23,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from magcla_ros.core.hand import build_partition, HandPartition
+from magcla_ros.core.env.hand import build_partition, HandPartition
 
 EPISODE_STEPS = 20
 DISTANCE_THRESHOLD = 0.1

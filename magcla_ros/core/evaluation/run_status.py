@@ -16,8 +16,8 @@ import statistics
 import time
 from typing import Sequence
 
-from magcla_ros.core.plots import configuration_label
-from magcla_ros.core.run_files import PROGRESS_FILE, RUN_FILE, SESSIONS_FILE
+from magcla_ros.core.evaluation.plots import configuration_label
+from magcla_ros.core.files.run_files import PROGRESS_FILE, RUN_FILE, SESSIONS_FILE
 
 PACE_EPOCHS = 20
 """How many of the latest epochs the pace (seconds per epoch) is the median of."""
