@@ -4,7 +4,7 @@ Run in a tree of the code (PYTHONPATH=<tree>): before (e4e6ed8: spheres and line
 MarkerArray refreshed and converted at publish) and after (mesh markers: the CDR patched in
 place, published as bytes). Best of 5 repeats of 2,000 steps.
 
-    PYTHONPATH=/tmp/old .venv/bin/python marker_cost.py
+    PYTHONPATH=/tmp/old .venv/bin/python bench/marker_cost.py
 """
 import time
 
