@@ -1,5 +1,6 @@
 """Every generated table in the docs is what tools/results_tables.py prints from the results."""
 import json
+import math
 import pathlib
 import re
 import shutil
@@ -130,3 +131,51 @@ def test_the_papers_transcribed_numbers_agree_with_each_other() -> None:
             cells = table[measure]
             assert all(cells[i][j] == cells[j][i] for i in range(4) for j in range(4)), (
                 task, measure)  # Table II is symmetric
+
+
+def n1_chi_squared_p(won_a: int, of_a: int, won_b: int, of_b: int) -> float:
+    """Two-tailed p of the N-1 chi-squared test of a 2x2 table, written out here."""
+    a, b, c, d = won_a, of_a - won_a, won_b, of_b - won_b
+    n = a + b + c + d
+    chi2 = (n - 1) * (a * d - b * c) ** 2 / ((a + b) * (c + d) * (a + c) * (b + d))
+    return math.erfc(math.sqrt(chi2 / 2))  # chi-squared with one degree of freedom
+
+
+def fake_evaluation(healthy: int, per_finger: int) -> dict:
+    """An eval.json of 100 trials per test: ``healthy`` and each finger test's successes."""
+    tests = {'none': healthy, 'wrist': 5, **dict.fromkeys(
+        ('thumb', 'index', 'middle', 'ring', 'little'), per_finger)}
+    return {'task': 'block', 'trials': 100, 'average_rd': 1 - per_finger / healthy,
+            'malfunctions': {name: {'successes': won, 'trials': 100, 'sr': won / 100}
+                             for name, won in tests.items()}}
+
+
+def test_the_variants_table_tests_each_arm_against_its_control_and_source(
+        tables: ModuleType, tmp_path: pathlib.Path) -> None:
+    for name, evaluation in (('arm.json', fake_evaluation(80, 20)),
+                             ('control.json', fake_evaluation(90, 30)),
+                             ('source.json', fake_evaluation(88, 30))):
+        (tmp_path / name).write_text(json.dumps(evaluation))
+    for name, validations in (('arm.csv', ['', '0.7']), ('control.csv', ['0.9', '']),
+                              ('stopped.csv', [''])):
+        rows = [f'{epoch},{value}' for epoch, value in enumerate(validations, start=1)]
+        (tmp_path / name).write_text('\n'.join(['epoch,validation_success', *rows]) + '\n')
+    (tmp_path / tables.FAULT_AWARE_VARIANTS).write_text(json.dumps({'variants': [
+        {'label': 'v', 'training': '`--train-faults 0.5`', 'source': 'source.json',
+         'faults': {'progress': 'arm.csv', 'at0': 'arm.json'},
+         'control': {'progress': 'control.csv', 'at0': 'control.json'}},
+        {'label': 'stopped', 'training': 'x', 'faults': {'progress': 'stopped.csv'}}]}))
+
+    table = tables.render('fault-aware-variants', tables.Results(tmp_path)).splitlines()
+    cells = table[2].strip('| ').split(' | ')
+    healthy_p = n1_chi_squared_p(80, 100, 90, 100)
+    pooled_p = n1_chi_squared_p(100, 500, 150, 500)
+    assert 0.01 < healthy_p < 0.1 and pooled_p < 1e-3  # the worked numbers of this test
+    assert cells[:5] == ['v', '`--train-faults 0.5`', '2', '.70 (e2) / .90 (e1)',
+                         f'.80 / .90 ({tables.format_p(healthy_p)})']
+    assert cells[5] == f'.80 / .88 ({tables.format_p(n1_chi_squared_p(80, 100, 88, 100))})'
+    # Ave rd .75 against 1 - 30 / 90 = .67, tested as 75 and 67 of 100 trials.
+    assert cells[6] == f'.75 / .67 ({tables.format_p(n1_chi_squared_p(75, 100, 67, 100))})'
+    assert cells[7] == f'100 / 150 of 500 ({tables.format_p(pooled_p)})'
+    assert cells[8:] == ['-', '-']  # no evaluation from step 30
+    assert table[3].strip('| ').split(' | ')[2:] == ['1', '-'] + ['-'] * 6

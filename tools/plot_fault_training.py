@@ -9,6 +9,14 @@
 Each ``LABEL=eval.json`` is one ``magcla eval --malfunction all`` result; one panel per
 ``malfunction_at`` (the step the finger breaks at), one bar colour per label, one group per
 test (healthy, then each agent disabled), with the 95 % Wilson interval of each success rate.
+
+    .venv/bin/python tools/plot_fault_training.py --variants results/fault-aware-variants.json \
+        --out docs/img/fault-aware-variants.png
+
+draws instead where each evaluated policy of the variants file lands: healthy success against
+the mean success with a finger broken (the five finger tests pooled), one panel per start step,
+each variant's fault-aware arm joined to its control by an arrow, and the goal (healthy >= .85,
+Ave rd <= .25, drawn as mean broken-finger success >= .75 x healthy) shaded.
 """
 from __future__ import annotations
 
@@ -54,12 +62,76 @@ def parse_entries(entries: list[str]) -> list[tuple[str, dict[str, Any]]]:
     return parsed
 
 
+GOAL_HEALTHY = 0.85
+GOAL_AVERAGE_RD = 0.25
+
+
+def pooled_finger_success(result: dict[str, Any]) -> float:
+    """Return the success rate of the five finger malfunction tests, pooled."""
+    tests = [result['malfunctions'][test] for test in TABLE_ORDER if test != 'wrist']
+    return sum(t['successes'] for t in tests) / sum(t['trials'] for t in tests)
+
+
+def draw_variants(manifest_path: pathlib.Path, out: str) -> None:
+    """Healthy against broken-finger success of every evaluated policy in the variants file."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    folder = manifest_path.parent
+    variants = json.loads(manifest_path.read_text())['variants']
+    figure, axes = plt.subplots(1, 2, figsize=(12, 5), sharey=True)
+    for axis, start in zip(axes, (0, 30)):
+        axis.fill_between([GOAL_HEALTHY, 1.0], [(1 - GOAL_AVERAGE_RD) * GOAL_HEALTHY,
+                                                 1 - GOAL_AVERAGE_RD], [1.0, 1.0],
+                          color='tab:green', alpha=0.12, label='goal')
+        for index, variant in enumerate(variants):
+            points = {}
+            for side in ('faults', 'control'):
+                path = (variant.get(side) or {}).get(f'at{start}')
+                if path:
+                    result = json.loads((folder / path).read_text())
+                    points[side] = (result['malfunctions'][NO_FAULT]['sr'],
+                                    pooled_finger_success(result))
+            if not points:
+                continue
+            colour = f'C{index}'
+            source = variant['training'] == 'none'
+            if 'faults' in points:
+                axis.plot(*points['faults'], marker='*' if source else 'o', ms=12 if source else 8,
+                          color=colour, ls='', label=variant['label'])
+            if 'control' in points:
+                axis.plot(*points['control'], marker='o', ms=8, mfc='none', color=colour, ls='')
+                axis.annotate('', xy=points['faults'], xytext=points['control'],
+                              arrowprops={'arrowstyle': '->', 'color': colour})
+        axis.set_title('finger broken from the first step' if start == 0
+                       else f'finger broken at step {start}')
+        axis.set_xlabel('healthy test success (100 trials)')
+        axis.set_xlim(0.4, 1.0)
+        axis.set_ylim(0.0, 1.0)
+        axis.grid(alpha=0.3)
+    axes[0].set_ylabel('success with a finger broken (five tests pooled, 500 trials)')
+    axes[1].legend(fontsize=8, loc='upper left',
+                   title='filled: with faults; hollow: its control (arrow: control to faults)',
+                   title_fontsize=7)
+    figure.tight_layout()
+    figure.savefig(out, dpi=100)
+
+
 def main() -> int:
     """Draw the chart."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    parser.add_argument('entries', nargs='+', metavar='LABEL=eval.json')
+    parser.add_argument('entries', nargs='*', metavar='LABEL=eval.json')
+    parser.add_argument('--variants', metavar='FILE', type=pathlib.Path,
+                        help='results/fault-aware-variants.json: draw the variants instead')
     parser.add_argument('--out', default='fault-training.png', help='PNG to write')
     args = parser.parse_args()
+    if args.variants:
+        draw_variants(args.variants, args.out)
+        print(f'wrote {args.out}')
+        return 0
+    if not args.entries:
+        parser.error('name LABEL=eval.json entries, or --variants FILE')
     evaluations = parse_entries(args.entries)
 
     import matplotlib

@@ -252,12 +252,10 @@ def window_means(results: Results, folders: Sequence[str], window: int,
 
 def q_means(results: Results, folders: Sequence[str], window: int = 100) -> str:
     """Each run's mean critic Q on its replay batches (``q_mean``) per window of epochs."""
-    import csv
-
     rows = []
     for folder in folders:
-        with open(results.folder / folder / 'progress.csv', newline='') as stream:
-            values = [(int(r['epoch']), float(r['q_mean'])) for r in csv.DictReader(stream)]
+        values = [(int(r['epoch']), float(r['q_mean']))
+                  for r in progress_rows(results, f'{folder}/progress.csv')]
         windows: dict[int, list[float]] = {}
         for epoch, q in values:
             windows.setdefault((epoch - 1) // window, []).append(q)
@@ -307,6 +305,85 @@ def fault_aware_p(results: Results) -> str:
     return '\n'.join(comparison_markdown(results.json(f'{folder}/eval-faultaware-at{at}.json'),
                                          results.json(f'{folder}/eval-control-at{at}.json'),
                                          'fault-aware', 'control') for at in (0, 30))
+
+
+FAULT_AWARE_VARIANTS = 'fault-aware-variants.json'
+"""The fault-aware training variants of round 2: each arm's files and its control's."""
+
+
+def progress_rows(results: Results, progress: str) -> list[dict[str, str]]:
+    """Return the rows of a run's ``progress.csv``."""
+    import csv
+
+    with open(results.folder / progress, newline='') as stream:
+        return list(csv.DictReader(stream))
+
+
+def last_validation(results: Results, progress: str) -> str:
+    """Return a run's last validation success and its epoch, as ``.80 (e10)``."""
+    rows = [r for r in progress_rows(results, progress) if r['validation_success']]
+    if not rows:
+        return '-'
+    return f'{table_number(float(rows[-1]["validation_success"]))} (e{rows[-1]["epoch"]})'
+
+
+def against(a: Mapping[str, Any] | None, b: Mapping[str, Any] | None, measure: str) -> str:
+    """One cell of the variants table: ``a / b (p)``, or ``a`` alone without ``b``.
+
+    ``measure``: 'sr' (healthy test successes), 'rd' (Ave finger rd, tested as a proportion of
+    the trials) or 'fingers' (the five finger malfunction tests' successes, pooled).
+    """
+    if a is None:
+        return '-'
+    if measure == 'rd':
+        if b is None:
+            return table_number(a['average_rd'])
+        p = adaptability_p(a['average_rd'], b['average_rd'], a['malfunctions']['none']['trials'],
+                           b['malfunctions']['none']['trials'])
+        return f'{table_number(a["average_rd"])} / {table_number(b["average_rd"])} ({format_p(p)})'
+    if measure == 'sr':
+        counts = [(r['malfunctions']['none']['successes'], r['malfunctions']['none']['trials'])
+                  for r in (a, b) if r is not None]
+        shown = [table_number(won / of) for won, of in counts]
+    else:
+        counts = [finger_successes(r) for r in (a, b) if r is not None]
+        shown = [str(won) for won, _ in counts]
+        shown[-1] += f' of {counts[-1][1]}'
+    if b is None:
+        return shown[0]
+    (won_a, of_a), (won_b, of_b) = counts
+    return f'{shown[0]} / {shown[1]} ({format_p(generalizability_p(won_a, of_a, won_b, of_b))})'
+
+
+def fault_aware_variants(results: Results) -> str:
+    """Each fault-aware variant against its healthy control (``fault-aware-variants.json``)."""
+    manifest = results.json(FAULT_AWARE_VARIANTS)
+    lines = ['| variant | fault training (beyond the control\'s) | epochs | last validation a / '
+             'control | healthy sr a / control (p) | healthy sr a / source (p) | from step 0: Ave rd a / control (p) | '
+             'from step 0: broken-finger successes a / control (p) | from step 30: Ave rd | '
+             'from step 30: broken-finger successes |', '|---|---|---|---|---|---|---|---|---|---|']
+    for variant in manifest['variants']:
+        arm, control = variant['faults'], variant.get('control') or {}
+        evals = {side: {at: results.json(files[f'at{at}']) if files.get(f'at{at}') else None
+                        for at in (0, 30)} for side, files in (('a', arm), ('b', control))}
+        source = results.json(variant['source']) if variant.get('source') else None
+        validation = last_validation(results, arm['progress'])
+        if control.get('progress'):
+            validation += ' / ' + last_validation(results, control['progress'])
+        lines.append(' | '.join([
+            f'| {variant["label"]}', variant['training'],
+            progress_rows(results, arm['progress'])[-1]['epoch'], validation,
+            against(evals['a'][0], evals['b'][0], 'sr'),
+            against(evals['a'][0], source, 'sr') if source else '-',
+            against(evals['a'][0], evals['b'][0], 'rd'),
+            against(evals['a'][0], evals['b'][0], 'fingers'),
+            against(evals['a'][30], evals['b'][30], 'rd'),
+            against(evals['a'][30], evals['b'][30], 'fingers')]) + ' |')
+    lines += ['', 'a: the variant trained with faults; control: the same training, healthy '
+              '(the source\'s row: no control, no training). p: N-1 chi-squared, two-tailed '
+              '(Ave rd as a proportion of the 100 trials; the five finger malfunction tests '
+              'pooled, 500 trials). -: not evaluated (a variant stopped early, as its label says).']
+    return '\n'.join(lines) + '\n'
 
 
 def critic_bias(results: Results) -> str:
@@ -400,6 +477,7 @@ TABLES: dict[str, Callable[[Results], str]] = {
         (f'{label}, from step 0', r.json(f'{FAULT_AWARE}/eval-{name}-at0.json'), 'the source',
          r.json('block-magcla-sher-s0/eval.json'))
         for label, name in (('fault-aware', 'faultaware'), ('control', 'control'))]),
+    'fault-aware-variants': fault_aware_variants,
     'critic-bias': critic_bias,
     'lifeboat-check': lifeboat_check,
     'q-mean-block': lambda r: q_means(r, [f'block-{a}-{p}-s0' for a, p in CONFIGURATIONS]),
