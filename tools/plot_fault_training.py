@@ -82,9 +82,9 @@ def draw_variants(manifest_path: pathlib.Path, out: str) -> None:
     variants = json.loads(manifest_path.read_text())['variants']
     figure, axes = plt.subplots(1, 2, figsize=(12, 5), sharey=True)
     for axis, start in zip(axes, (0, 30)):
-        axis.fill_between([GOAL_HEALTHY, 1.0], [(1 - GOAL_AVERAGE_RD) * GOAL_HEALTHY,
-                                                 1 - GOAL_AVERAGE_RD], [1.0, 1.0],
-                          color='tab:green', alpha=0.12, label='goal')
+        goal_floor = [(1 - GOAL_AVERAGE_RD) * GOAL_HEALTHY, 1 - GOAL_AVERAGE_RD]
+        axis.fill_between([GOAL_HEALTHY, 1.0], goal_floor, [1.0, 1.0], color='tab:green',
+                          alpha=0.12, label='goal')
         for index, variant in enumerate(variants):
             points = {}
             for side in ('faults', 'control'):

@@ -358,10 +358,12 @@ def against(a: Mapping[str, Any] | None, b: Mapping[str, Any] | None, measure: s
 def fault_aware_variants(results: Results) -> str:
     """Each fault-aware variant against its healthy control (``fault-aware-variants.json``)."""
     manifest = results.json(FAULT_AWARE_VARIANTS)
-    lines = ['| variant | fault training (beyond the control\'s) | epochs | last validation a / '
-             'control | healthy sr a / control (p) | healthy sr a / source (p) | from step 0: Ave rd a / control (p) | '
-             'from step 0: broken-finger successes a / control (p) | from step 30: Ave rd | '
-             'from step 30: broken-finger successes |', '|---|---|---|---|---|---|---|---|---|---|']
+    header = ('variant', 'fault training (beyond the control\'s)', 'epochs',
+              'last validation a / control', 'healthy sr a / control (p)',
+              'healthy sr a / source (p)', 'from step 0: Ave rd a / control (p)',
+              'from step 0: broken-finger successes a / control (p)', 'from step 30: Ave rd',
+              'from step 30: broken-finger successes')
+    lines = ['| ' + ' | '.join(header) + ' |', '|' + '---|' * len(header)]
     for variant in manifest['variants']:
         arm, control = variant['faults'], variant.get('control') or {}
         evals = {side: {at: results.json(files[f'at{at}']) if files.get(f'at{at}') else None
@@ -382,7 +384,8 @@ def fault_aware_variants(results: Results) -> str:
     lines += ['', 'a: the variant trained with faults; control: the same training, healthy '
               '(the source\'s row: no control, no training). p: N-1 chi-squared, two-tailed '
               '(Ave rd as a proportion of the 100 trials; the five finger malfunction tests '
-              'pooled, 500 trials). -: not evaluated (a variant stopped early, as its label says).']
+              'pooled, 500 trials). -: not evaluated (a variant stopped early, as its label '
+              'says).']
     return '\n'.join(lines) + '\n'
 
 
