@@ -411,11 +411,11 @@ def critic_bias(results: Results) -> str:
     return '\n'.join(lines) + '\n'
 
 
-def motion(results: Results, name: str) -> str:
-    """How the egg policies move (``tools/motion_stats.py``'s table of ``results/NAME.json``)."""
+def motion(results: Results, *names: str) -> str:
+    """How policies move: ``tools/motion_stats.py``'s table of the rows of the NAME.json files."""
     from motion_stats import markdown
 
-    return markdown(results.json(f'{name}.json'))
+    return markdown([row for name in names for row in results.json(f'{name}.json')])
 
 
 def lifeboat_check(results: Results) -> str:
@@ -487,6 +487,9 @@ TABLES: dict[str, Callable[[Results], str]] = {
     'motion-egg': lambda r: motion(r, 'motion-egg'),
     'motion-egg-thumb': lambda r: motion(r, 'motion-egg-thumb'),
     'motion-egg-little': lambda r: motion(r, 'motion-egg-little'),
+    'motion-fault-aware-r2': lambda r: motion(
+        r, 'motion-block-4w-none', 'motion-block-4w-thumb',
+        'fault-aware-r2/motion-healthy-control-b-faults-e'),
     'earlier-policies': lambda r: table1_of(r, [
         ('MAGCLA+SHER, per-agent exploration, 340 epochs', f'{PRECAMPAIGN}/eval-e340.json'),
         ('MAGCLA+SHER, per-agent exploration, 200 epochs', f'{PRECAMPAIGN}/eval.json')]),
