@@ -37,8 +37,9 @@ def small_config(**overrides) -> TrainConfig:
 
 def make_learner(hand: HandPartition, algo: str = 'magcla', network: str = 'stacked',
                  **overrides) -> MultiAgentDDPG:
-    layout = ObservationLayout(hand, algo, OBS_DIM, GOAL_DIM)
-    learner = MultiAgentDDPG(layout, small_config(**overrides), network=network)
+    config = small_config(**overrides)
+    layout = ObservationLayout(hand, algo, OBS_DIM, GOAL_DIM, fault_input=config.fault_input)
+    learner = MultiAgentDDPG(layout, config, network=network)
     rng = np.random.default_rng(11)
     # Non-trivial normalizer statistics, so normalization is part of what is compared.
     learner.update_normalizers(EpisodeBatch(

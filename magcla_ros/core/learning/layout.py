@@ -11,19 +11,26 @@ All three algorithms run the same stacked networks (``networks.py``) and the sam
 - DDPG: one agent ``'all'`` (``HandPartition.single_agent()``) commands every actuator and its
   actor sees ``[obs, goal]``.
 
+With ``fault_input`` (a training-config flag, off by default) every actor's input ends with the
+*disabled mask*: one column per agent of ``fault_agents``, 1.0 where that agent is held open by
+a fault at that step (as ``/fault`` tells the graph), 0.0 otherwise. The mask is not normalized
+and every actor sees all of it, its own agent's column included.
+:meth:`ObservationLayout.actor_input_parts` gives the order of the pieces.
+
 Every critic sees the global ``[obs, goal, all actions]``. Agents command uneven numbers of
 actuators (2/5/3/3/3/4 on the hand), so actor outputs are padded to ``max_action_size``;
 ``action_index`` / ``action_valid`` map padded outputs onto the action vector.
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 from magcla_ros.core.env.hand import HandPartition
 
 ALGOS_OBSERVING_ACTIONS = ('magcla',)
+Array = TypeVar('Array')
 
 
 class ObservationLayout:
@@ -37,7 +44,9 @@ class ObservationLayout:
         obs_dim, goal_dim: widths of the raw observation and goal.
         action_sizes: actuators per agent; ``max_action_size`` is their maximum.
         observes_actions: whether actors see previous actions (MAGCLA only).
-        actor_input_dim: obs_dim + goal_dim (+ n_actuators for MAGCLA).
+        fault_input: whether actors see the disabled mask.
+        n_fault_columns: its width: ``len(fault_agents)`` with ``fault_input``, else 0.
+        actor_input_dim: obs_dim + goal_dim (+ n_actuators for MAGCLA) + n_fault_columns.
         critic_input_dim: obs_dim + goal_dim + n_actuators.
         prev_action_mask: (n_agents, n_actuators) float32, 1 where the actor sees that
             previous action (all zeros unless MAGCLA).
@@ -53,9 +62,12 @@ class ObservationLayout:
         open_action: (n_actuators,) the open pose a disabled agent's actuators hold.
     """
 
-    def __init__(self, partition: HandPartition, algo: str, obs_dim: int, goal_dim: int):
+    def __init__(self, partition: HandPartition, algo: str, obs_dim: int, goal_dim: int,
+                 fault_input: bool = False):
         if algo not in ('magcla', 'maddpg', 'ddpg'):
             raise ValueError(f"algo: {algo!r} is not one of ['magcla', 'maddpg', 'ddpg']")
+        # What with_fault_input rebuilds from (DDPG replaces the partition below).
+        self._arguments = (partition, algo, obs_dim, goal_dim)
         self.fault_agents: tuple[str, ...] = tuple(partition.agents)
         self.fault_owner = np.zeros(partition.n_actuators, dtype=np.int64)
         for k, agent in enumerate(self.fault_agents):
@@ -73,8 +85,11 @@ class ObservationLayout:
         self.action_sizes: tuple[int, ...] = tuple(partition.action_size(a) for a in self.agents)
         self.max_action_size = max(self.action_sizes)
         self.observes_actions = algo in ALGOS_OBSERVING_ACTIONS
-        self.actor_input_dim = (self.obs_dim + self.goal_dim
-                                + (self.n_actuators if self.observes_actions else 0))
+        self.fault_input = bool(fault_input)
+        self.n_fault_columns = len(self.fault_agents) if self.fault_input else 0
+        self._fault_column_start = (self.obs_dim + self.goal_dim
+                                    + (self.n_actuators if self.observes_actions else 0))
+        self.actor_input_dim = self._fault_column_start + self.n_fault_columns
         self.critic_input_dim = self.obs_dim + self.goal_dim + self.n_actuators
 
         self.prev_action_mask = np.zeros((self.n_agents, self.n_actuators), dtype=np.float32)
@@ -95,6 +110,34 @@ class ObservationLayout:
                       self.action_valid, self.owner_agent, self.owner_slot, self.fault_owner):
             array.setflags(write=False)
 
+    def with_fault_input(self, fault_input: bool) -> ObservationLayout:
+        """Return this layout with ``fault_input`` set as given (the same one if it is)."""
+        if bool(fault_input) == self.fault_input:
+            return self
+        return ObservationLayout(*self._arguments, fault_input=fault_input)
+
+    def actor_input_parts(self, obs_goal: Array, observed_prev: Array, disabled: Array
+                          ) -> list[Array]:
+        """Return the pieces of an actor input in their order, for the caller to concatenate.
+
+        ``obs_goal``: the normalized obs and goal; ``observed_prev``: the previous actions the
+        actor sees (the stacked actor: the full vector times ``prev_action_mask``; an exported
+        one: the observed columns); ``disabled``: the float disabled mask over
+        ``fault_agents``. A piece the layout has no columns for is left out. numpy arrays or
+        torch tensors alike: the one place that orders the actor input.
+        """
+        parts = [obs_goal]
+        if self.observes_actions:
+            parts.append(observed_prev)
+        if self.fault_input:
+            parts.append(disabled)
+        return parts
+
+    def disabled_vector(self, faults: Any) -> np.ndarray:
+        """Return the (len(fault_agents),) float32 disabled mask of one fault set."""
+        faults = frozenset(faults)
+        return np.array([agent in faults for agent in self.fault_agents], dtype=np.float32)
+
     def agent_index(self, agent: str) -> int:
         """Stacking index of ``agent``; ``ValueError`` naming the known agents otherwise."""
         self.partition.check_agent(agent)
@@ -113,12 +156,15 @@ class ObservationLayout:
     def agent_actor_input_columns(self, agent: str) -> np.ndarray:
         """Columns of the stacked actor input that ``agent``'s actor really observes.
 
-        ``obs`` (obs_dim), ``goal`` (goal_dim), then the observed previous actions in index
-        order: the input of an exported per-agent actor.
+        ``obs`` (obs_dim), ``goal`` (goal_dim), the observed previous actions in index
+        order, then with ``fault_input`` the whole disabled mask: the input of an exported
+        per-agent actor.
         """
         base = np.arange(self.obs_dim + self.goal_dim)
         return np.concatenate([base, self.obs_dim + self.goal_dim
-                               + self.observed_actuators(agent)]).astype(np.int64)
+                               + self.observed_actuators(agent),
+                               self._fault_column_start + np.arange(self.n_fault_columns)]
+                              ).astype(np.int64)
 
     def manifest(self) -> dict[str, Any]:
         """JSON-ready description of the layout, stored next to exported policies."""
@@ -131,7 +177,7 @@ class ObservationLayout:
                 'action_size': size,
                 'actor_input_dim': int(len(self.agent_actor_input_columns(agent))),
             }
-        return {
+        manifest: dict[str, Any] = {
             'algo': self.algo,
             'agents': agents,
             'agent_order': list(self.agents),
@@ -141,3 +187,10 @@ class ObservationLayout:
             'goal_dim': self.goal_dim,
             'actor_input': 'normalized obs, normalized goal, observed previous actions',
         }
+        if self.fault_input:
+            # Only then: the layout of a run without the mask reads as it did before it
+            # existed (run.json layouts are compared by warm starts).
+            manifest['actor_input'] += ', disabled mask of fault_agents'
+            manifest['fault_input'] = True
+            manifest['fault_agents'] = list(self.fault_agents)
+        return manifest

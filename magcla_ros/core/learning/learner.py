@@ -33,6 +33,11 @@ sample and agent is computed as without a mask (the mean stays over the whole ba
 kept sample weighs what it weighed before). Under DDPG's single agent the mask acts per
 actuator. A batch without a mask runs exactly the update described above.
 
+With ``layout.fault_input`` the actors also *see* the mask (``layout.py``): the actor loss
+feeds each actor the ``disabled`` mask at t, the critic target feeds the target actors
+``next_disabled`` at t + 1, and acting feeds the current one; a batch or call without a mask is
+the healthy hand (zeros).
+
 Precision: with ``precision`` bf16 (or 'auto' on an AMX CPU / bf16 GPU) the update's hidden
 layers run in bf16: each network's hidden weights are cast once per update (the targets' once
 after each change of theirs), not once per op as autocast does, while the fp32 master weights,
@@ -137,18 +142,25 @@ class MultiAgentDDPG:
         """Return ``[normalized obs, normalized goal]`` along the last axis."""
         return torch.cat([self.obs_norm.normalize(obs), self.goal_norm.normalize(goal)], -1)
 
-    def _actor_input(self, obs_goal: torch.Tensor, prev_actions: torch.Tensor) -> torch.Tensor:
+    def _actor_input(self, obs_goal: torch.Tensor, prev_actions: torch.Tensor,
+                     disabled: torch.Tensor | None = None) -> torch.Tensor:
         """Stacked actor input ``(n_agents, N, actor_input_dim)``.
 
-        ``obs_goal`` (1 or n_agents, N, obs + goal) and ``prev_actions`` (1 or n_agents, N, A):
-        a leading 1 is shared by every agent. Previous actions enter as the full action vector
-        times the agent's mask, so unobserved columns are exact zeros.
+        ``obs_goal`` (1 or n_agents, N, obs + goal), ``prev_actions`` (1 or n_agents, N, A) and
+        ``disabled`` (1 or n_agents, N, n_fault_agents) float, None: nobody disabled; a leading
+        1 is shared by every agent. Previous actions enter as the full action vector times the
+        agent's mask, so unobserved columns are exact zeros; the disabled mask enters only
+        with ``layout.fault_input``, as it is (not normalized).
         """
-        n = self.layout.n_agents
-        obs_goal = obs_goal.expand(n, *obs_goal.shape[1:])
-        if not self.layout.observes_actions:
+        layout = self.layout
+        obs_goal = obs_goal.expand(layout.n_agents, *obs_goal.shape[1:])
+        if not (layout.observes_actions or layout.fault_input):
             return obs_goal
-        return torch.cat([obs_goal, prev_actions * self._prev_mask], -1)
+        if layout.fault_input:
+            disabled = (obs_goal.new_zeros(*obs_goal.shape[:-1], layout.n_fault_columns)
+                        if disabled is None else disabled.expand(*obs_goal.shape[:-1], -1))
+        return torch.cat(layout.actor_input_parts(obs_goal, prev_actions * self._prev_mask,
+                                                  disabled), -1)
 
     def _critic_input(self, obs_goal: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Stacked critic input ``(n_agents, N, critic_input_dim)`` (leading 1s broadcast)."""
@@ -165,24 +177,30 @@ class MultiAgentDDPG:
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, goal: np.ndarray, prev_actions: np.ndarray, explore: bool,
-            rng: np.random.Generator | None = None) -> np.ndarray:
+            rng: np.random.Generator | None = None, disabled: np.ndarray | None = None
+            ) -> np.ndarray:
         """Actions ``(n, A)`` float32 of every agent for ``n`` envs (1-D inputs give ``(A,)``).
 
         ``prev_actions`` are the actions each env executed at the previous step (zeros at
-        t = 0). With ``explore``, as baselines: Gaussian noise ``noise_eps`` on the actor
-        output, clipped to [-1, 1], then with probability ``random_eps`` a uniform random
-        action instead; that choice is drawn per env for the whole action vector
-        (``random_scope`` joint, as baselines) or per env *and per agent* (agent: each agent
-        explores on its own). ``rng`` draws all exploration noise (reproducible with a seeded
+        t = 0). ``disabled`` ``(n, n_fault_agents)`` (or 1-D): which agents each env holds
+        open at this step, what the actors see with ``layout.fault_input`` (None: nobody;
+        ignored without ``fault_input``). With ``explore``, as baselines: Gaussian noise
+        ``noise_eps`` on the actor output, clipped to [-1, 1], then with probability
+        ``random_eps`` a uniform random action instead; that choice is drawn per env for the
+        whole action vector (``random_scope`` joint, as baselines) or per env *and per agent*
+        (agent: each agent explores on its own). ``rng`` draws all exploration noise (reproducible with a seeded
         generator). Acting runs in fp32 whatever ``config.precision`` (only updates use bf16).
         """
         single = np.ndim(obs) == 1
         obs, goal, prev_actions = (np.atleast_2d(np.asarray(v, dtype=np.float32))
                                    for v in (obs, goal, prev_actions))
         obs_goal = self._obs_goal(self._tensor(obs), self._tensor(goal))[None]
+        mask = None
+        if disabled is not None and self.layout.fault_input:
+            mask = self._disabled_agents(np.atleast_2d(disabled), obs.shape[:1])[None]
         # Always fp32: a few envs gain nothing from bf16, and acting then computes exactly
         # what an exported actor (agent_actor_tensors, fp32) computes.
-        padded = self.actor(self._actor_input(obs_goal, self._tensor(prev_actions)[None]))
+        padded = self.actor(self._actor_input(obs_goal, self._tensor(prev_actions)[None], mask))
         actions = self._full_actions(padded).cpu().numpy()
         if explore:
             if rng is None:
@@ -249,20 +267,20 @@ class MultiAgentDDPG:
             raise ValueError(f'batch has {groups} groups; expected 1 (SHER) or {n} (HER)')
         disabled = None
         if batch.disabled is not None:
-            disabled = tuple(self._disabled_actuators(mask, rewards.shape)
+            if batch.next_disabled is None:
+                raise ValueError('a batch with a disabled mask needs next_disabled too')
+            disabled = tuple(self._disabled_agents(mask, rewards.shape)
                              for mask in (batch.disabled, batch.next_disabled))
         return self._loss_graph(obs, goal, actions, prev_actions, next_obs, rewards, disabled)
 
-    def _disabled_actuators(self, mask: np.ndarray | None, shape: torch.Size) -> torch.Tensor:
-        """Per-agent ``(G, B, n_fault_agents)`` mask -> ``(G, B, A)`` float, 1: held open."""
-        if mask is None:
-            raise ValueError('a batch with a disabled mask needs next_disabled too')
+    def _disabled_agents(self, mask: np.ndarray, shape: tuple[int, ...]) -> torch.Tensor:
+        """Check a per-agent disabled mask ``(*shape, n_fault_agents)``; float, 1: held open."""
         mask = torch.as_tensor(np.asarray(mask, dtype=bool), device=self.device)
         expected = (*shape, len(self.layout.fault_agents))
         if tuple(mask.shape) != expected:
             raise ValueError(f'disabled mask of shape {tuple(mask.shape)}, expected {expected} '
                              f'(agents {", ".join(self.layout.fault_agents)})')
-        return mask[..., self._fault_owner].float()
+        return mask.float()
 
     def _bound_targets(self) -> tuple[BoundMLP, BoundMLP]:
         """Target actor and critic in the compute dtype, cast again only once they changed.
@@ -285,8 +303,14 @@ class MultiAgentDDPG:
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """:meth:`_losses` on tensors ``(G, B, ...)``.
 
-        ``disabled``: the actuators held open at t and at t + 1, ``(G, B, A)`` float each.
+        ``disabled``: the agents (``layout.fault_agents``) held open at t and at t + 1,
+        ``(G, B, n_fault_agents)`` float each.
         """
+        agents_now = agents_next = held_now = held_next = None
+        if disabled is not None:
+            agents_now, agents_next = disabled
+            # Per actuator: 1 where its agent is held open.
+            held_now, held_next = (mask[..., self._fault_owner] for mask in disabled)
         groups, batch_size = rewards.shape
         obs_goal = self._obs_goal(obs, goal)                      # (G, B, o + g)
         next_obs_goal = self._obs_goal(next_obs, goal)
@@ -298,32 +322,33 @@ class MultiAgentDDPG:
             # Every agent's target actor acts on every group's next state: the next actor
             # input's 'previous actions' are the actions executed at t.
             flat = (1, groups * batch_size)
-            next_padded = target_actor(self._actor_input(next_obs_goal.reshape(*flat, -1),
-                                                         actions.reshape(*flat, -1)))
+            next_padded = target_actor(self._actor_input(
+                next_obs_goal.reshape(*flat, -1), actions.reshape(*flat, -1),
+                None if agents_next is None else agents_next.reshape(*flat, -1)))
             next_actions = self._full_actions(next_padded)
             next_actions = next_actions.reshape(groups, batch_size, -1)
-            if disabled is not None:
+            if held_next is not None:
                 # What the hand would execute next: a disabled agent stays open.
-                next_actions = torch.where(disabled[1] > 0, self._open_action, next_actions)
+                next_actions = torch.where(held_next > 0, self._open_action, next_actions)
             next_q = target_critic(self._critic_input(next_obs_goal, next_actions))
             target = rewards + self.gamma * next_q.squeeze(-1)   # (n, B)
             target = target.clamp(-self.clip_return, 0.0)
 
         q = critic(self._critic_input(obs_goal, actions)).squeeze(-1)
         critic_losses = (target - q).pow(2).mean(1)
-        policy = actor(self._actor_input(obs_goal, prev_actions))
+        policy = actor(self._actor_input(obs_goal, prev_actions, agents_now))
         live_slots = self._valid
-        if disabled is None:
+        if held_now is None:
             # eq. 4: agent i's slots get its actor's output, the others the executed actions.
             own = policy[:, :, self._owner_slot] * self._own_mask
             actor_actions = actions * (1.0 - self._own_mask) + own
         else:
             # ... except where agent i was disabled: there its slots keep the executed (open)
             # action and its output enters neither Q nor the penalty, so it gets no gradient.
-            acting = self._own_mask * (1.0 - disabled[0])            # (n, B, A)
+            acting = self._own_mask * (1.0 - held_now)               # (n, B, A)
             actor_actions = actions * (1.0 - acting) + policy[:, :, self._owner_slot] * acting
             n = self.layout.n_agents
-            held = disabled[0].expand(n, batch_size, -1).gather(
+            held = held_now.expand(n, batch_size, -1).gather(
                 2, self._slot_index.expand(n, batch_size, -1))       # (n, B, max_a)
             live_slots = self._valid * (1.0 - held)
         # The critics as constants: the actor loss moves the actors only, so one backward

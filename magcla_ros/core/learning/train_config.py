@@ -20,7 +20,8 @@ REPLAYS: tuple[str, ...] = ('sher', 'her')
 PRECISIONS: tuple[str, ...] = ('fp32', 'bf16', 'auto')
 RANDOM_SCOPES: tuple[str, ...] = ('joint', 'agent')
 LEGACY_DEFAULTS: dict[str, Any] = {'random_scope': 'agent', 'train_faults': 0.0,
-                                   'train_fault_agents': FINGERS, 'init_refill_epochs': 0}
+                                   'train_fault_agents': FINGERS, 'init_refill_epochs': 0,
+                                   'fault_input': False}
 """Values of fields that run.json files written before the field existed were trained with."""
 DEFAULT_PRESET = 'paper'
 TRAIN_YAML = 'train.yaml'
@@ -122,6 +123,12 @@ class TrainConfig:
     train_fault_last_start: int | None = None
     """The latest step a training fault starts at: uniform in [0, this]. None (the default):
     anywhere in the episode; 0: from the first step, as in the paper's malfunction test."""
+    fault_input: bool = False
+    """Tell the actors which agents are disabled: every actor's input gets one more column per
+    agent of the partition (the fingers and the wrist), 1.0 where that agent is held open by a
+    fault at that step, as ``/fault`` tells the graph. Without it a fault-aware policy cannot
+    tell a broken finger from a healthy one and hedges. The critics' input is unchanged (they
+    see the executed actions). False, the default, is the paper's actor input."""
 
     overlap_collection: bool = False
     """Collect the next cycle's episodes on a second thread while this cycle's updates run,

@@ -42,7 +42,8 @@ def collect_episodes(env: Any, learner: MultiAgentDDPG, seeds: Sequence[int], st
     The actors see the actions executed at the previous step (zeros at t = 0). ``timer``
     receives the time spent choosing actions ('act', fault overrides included) and stepping the
     envs ('env step'). ``faults``: one schedule per env; the executed (overridden) actions are
-    what is stepped, stored and fed back, and the episodes carry its ``disabled`` mask.
+    what is stepped, stored and fed back, and the episodes carry its ``disabled`` mask; the
+    actors are given each step's mask (what they see with ``fault_input``).
     """
     with single_torch_thread():
         return _collect(env, learner, seeds, steps, explore, rng, timer or SectionTimer(),
@@ -64,12 +65,14 @@ def _collect(env: Any, learner: MultiAgentDDPG, seeds: Sequence[int], steps: int
     success = np.zeros(n, dtype=np.float32)
     timer.add('env reset', clock() - begin)
     act_time = step_time = 0.0
+    disabled = None if faults is None else faults.disabled(env.partition.agents)
     for t in range(steps):
         observations[:, t] = obs['observation']
         achieved[:, t] = obs['achieved_goal']
         desired[:, t] = obs['desired_goal']
         tick = clock()
-        action = learner.act(obs['observation'], obs['desired_goal'], previous, explore, rng)
+        action = learner.act(obs['observation'], obs['desired_goal'], previous, explore, rng,
+                             None if disabled is None else disabled[:, t])
         if faults is not None:
             action = faults.executed(env.partition, action, t)
         tock = clock()
@@ -82,7 +85,6 @@ def _collect(env: Any, learner: MultiAgentDDPG, seeds: Sequence[int], steps: int
     achieved[:, steps] = obs['achieved_goal']
     timer.add('act', act_time)
     timer.add('env step', step_time)
-    disabled = None if faults is None else faults.disabled(env.partition.agents)
     return EpisodeBatch(observations, achieved, desired, actions, disabled), success
 
 

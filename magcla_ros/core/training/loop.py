@@ -177,7 +177,8 @@ class TrainingRun:
                                          if collect else 0, env_threads, self.explore_rng,
                                          self.timer)
         env = self.episodes.env
-        self.layout = ObservationLayout(env.partition, config.algo, env.obs_dim, env.goal_dim)
+        self.layout = ObservationLayout(env.partition, config.algo, env.obs_dim, env.goal_dim,
+                                        fault_input=config.fault_input)
         torch.manual_seed(config.seed)
         self.learner = MultiAgentDDPG(self.layout, config, device=workers.device,
                                       horizon=horizon)

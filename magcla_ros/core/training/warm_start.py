@@ -186,7 +186,8 @@ def learner_from_checkpoint(path: str | os.PathLike[str] | InitSource,
                           f'{init.checkpoint.parent / RUN_FILE}:config')
     env = evaluate.make_batched_env(config.task, 1, 1)
     try:
-        layout = ObservationLayout(env.partition, config.algo, env.obs_dim, env.goal_dim)
+        layout = ObservationLayout(env.partition, config.algo, env.obs_dim, env.goal_dim,
+                                   fault_input=config.fault_input)
     finally:
         env.close()
     learner = MultiAgentDDPG(layout, config, device=device,
