@@ -617,3 +617,140 @@ def test_training_with_faults_improves_success_under_a_fault(tmp_path: pathlib.P
     assert gain >= 0.1 and p < 0.001, (gain, p, report)
     # ... without giving up the healthy hand.
     assert healthy_sr['faulted'] >= healthy_sr['healthy'] - 0.1, report
+
+
+# --------------------------------------------------------------------------------------------
+# fault_input: the actors see the disabled mask
+
+
+def test_fault_input_widens_every_actor_by_the_mask(hand: HandPartition) -> None:
+    assert load_train_config('paper').fault_input is False
+    base = OBS_DIM + GOAL_DIM
+    for algo, previous in (('magcla', N_ACT), ('maddpg', 0), ('ddpg', 0)):
+        plain = ObservationLayout(hand, algo, OBS_DIM, GOAL_DIM)
+        seeing = ObservationLayout(hand, algo, OBS_DIM, GOAL_DIM, fault_input=True)
+        assert plain.actor_input_dim == base + previous
+        # One column per agent of the hand (six, also under DDPG's single agent).
+        assert seeing.actor_input_dim == base + previous + 6
+        assert seeing.critic_input_dim == plain.critic_input_dim == base + N_ACT
+        assert 'fault_input' not in plain.manifest()
+        assert seeing.manifest()['fault_agents'] == list(hand.agents)
+        for agent in seeing.agents:
+            columns = seeing.agent_actor_input_columns(agent)
+            assert np.array_equal(columns[:-6], plain.agent_actor_input_columns(agent))
+            assert np.array_equal(columns[-6:], np.arange(base + previous, base + previous + 6))
+    assert ObservationLayout(hand, 'magcla', OBS_DIM, GOAL_DIM).with_fault_input(True) \
+        .actor_input_dim == base + N_ACT + 6
+
+
+def test_the_actors_see_the_mask_when_acting(hand: HandPartition) -> None:
+    learner = make_learner(hand, 'magcla', fault_input=True)
+    batch = random_batch(1)
+    obs, goal, previous = batch.obs[0, :4], batch.goal[0, :4], batch.prev_actions[0, :4]
+    healthy = learner.act(obs, goal, previous, False)
+    assert np.array_equal(learner.act(obs, goal, previous, False,
+                                      disabled=np.zeros((4, 6), dtype=bool)), healthy)
+    thumb = np.zeros((4, 6), dtype=bool)
+    thumb[:, hand.agents.index('thumb')] = True
+    told = learner.act(obs, goal, previous, False, disabled=thumb)
+    # Every agent's output moves, not only the thumb's: each actor sees the whole mask.
+    for agent in hand.agents:
+        columns = hand.actuators_of(agent)
+        assert not np.allclose(told[:, columns], healthy[:, columns]), agent
+    # The stacked input: the mask columns hold the mask as given (not normalized).
+    inputs = learner._actor_input(learner._obs_goal(learner._tensor(obs),
+                                                    learner._tensor(goal))[None],
+                                  learner._tensor(previous)[None],
+                                  learner._tensor(thumb.astype(np.float32))[None])
+    assert np.array_equal(inputs[:, :, -6:].numpy(), np.broadcast_to(thumb, (6, 4, 6)))
+    with pytest.raises(ValueError, match='disabled mask'):
+        learner.act(obs, goal, previous, False, disabled=np.zeros((4, 3), dtype=bool))
+    # Without fault_input a mask changes nothing.
+    plain = make_learner(hand, 'magcla')
+    assert np.array_equal(plain.act(obs, goal, previous, False, disabled=thumb),
+                          plain.act(obs, goal, previous, False))
+
+
+@pytest.mark.parametrize('groups', [1, 6])
+def test_the_update_feeds_the_mask_at_t_to_the_actors_and_at_t1_to_the_targets(
+        hand: HandPartition, groups: int) -> None:
+    learner = make_learner(hand, 'magcla', fault_input=True, precision='fp32')
+    batch = random_batch(groups)
+    thumb = hand.agents.index('thumb')
+    healthy = np.zeros((groups, BATCH, 6), dtype=bool)
+    broken = healthy.copy()
+    broken[..., thumb] = True
+    index = learner.layout.agent_index('index')
+    # The mask at t moves the actor losses (the index finger is never disabled here, so only
+    # its input changed) and leaves the critic losses (they see the executed actions).
+    critic_a, actor_a, _ = learner._losses(with_mask(batch, healthy, healthy))
+    critic_b, actor_b, _ = learner._losses(with_mask(batch, broken, healthy))
+    torch.testing.assert_close(critic_a, critic_b, rtol=0, atol=0)
+    assert not torch.isclose(actor_a[index], actor_b[index])
+    # The mask at t + 1 reaches the target actors: the critic target, so the critic losses.
+    # The thumb held open at t + 1 moves the other agents' target actions only.
+    critic_c, actor_c, _ = learner._losses(with_mask(batch, healthy, broken))
+    assert not torch.allclose(critic_a, critic_c)
+    torch.testing.assert_close(actor_a, actor_c, rtol=0, atol=0)
+    # With zero weights on the mask columns the mask only masks, as without fault_input.
+    plain = make_learner(hand, 'magcla', precision='fp32')
+    with torch.no_grad():
+        for source, target in ((plain.actor, learner.actor),
+                               (plain.target_actor, learner.target_actor)):
+            for (w_plain, b_plain), (w, b) in zip(source.layer_tensors(),
+                                                   target.layer_tensors()):
+                if w.shape != w_plain.shape:
+                    w.zero_()[:, :w_plain.shape[1]] = w_plain
+                else:
+                    w.copy_(w_plain)
+                b.copy_(b_plain)
+        learner.critic.load_state_dict(plain.critic.state_dict())
+        learner.target_critic.load_state_dict(plain.target_critic.state_dict())
+    for got, want in zip(learner._losses(with_mask(batch, broken, broken)),
+                         plain._losses(with_mask(batch, broken, broken))):
+        torch.testing.assert_close(got, want)
+
+
+def test_collection_tells_the_actors_the_schedules_mask(
+        tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from test_trainer import toy_config
+
+    from magcla_ros.core.training.loop import train
+
+    seen: list[tuple[bool, np.ndarray]] = []
+    acting: list[bool] = []
+    act, actor_input = MultiAgentDDPG.act, MultiAgentDDPG._actor_input
+
+    def recording_act(self, obs, goal, previous, explore, rng=None, disabled=None):
+        acting.append(explore)
+        try:
+            return act(self, obs, goal, previous, explore, rng, disabled)
+        finally:
+            acting.pop()
+
+    def recording_input(self, *args):
+        inputs = actor_input(self, *args)
+        if acting:     # what the actors were fed while acting, not in updates
+            seen.append((acting[-1], inputs[0, :, -3:].cpu().numpy().copy()))
+        return inputs
+
+    monkeypatch.setattr(MultiAgentDDPG, 'act', recording_act)
+    monkeypatch.setattr(MultiAgentDDPG, '_actor_input', recording_input)
+    config = toy_config(epochs=2, train_faults=0.7, fault_input=True)
+    train(config, tmp_path / 'run', progress_bar=False)
+    explored = [mask for explore, mask in seen if explore]
+    # Validation is healthy: zeros.
+    assert all(not mask.any() for explore, mask in seen if not explore)
+    expected = []
+    for epoch in range(2):
+        for cycle in range(config.cycles_per_epoch):
+            schedule = faults.training_faults(config.seed, 0, epoch, cycle, 2, 20, 0.7,
+                                              ('a', 'b', 'c'))
+            mask = schedule.disabled(('a', 'b', 'c')).astype(np.float32)
+            expected.extend(mask[:, t] for t in range(20))
+    assert len(explored) == len(expected) == 2 * config.cycles_per_epoch * 20
+    assert all(np.array_equal(got, want) for got, want in zip(explored, expected))
+    assert any(want.any() for want in expected)
+    run = json.loads((tmp_path / 'run' / 'run.json').read_text())
+    assert run['config']['fault_input'] is True and run['layout']['fault_agents'] == ['a', 'b',
+                                                                                      'c']
