@@ -16,11 +16,13 @@ from magcla_ros.core.learning.train_config import load_train_config
 
 
 def export_untrained(directory: pathlib.Path, task: str, algo: str = 'magcla',
-                     replay: str = 'sher', seed: int = 0) -> pathlib.Path:
+                     replay: str = 'sher', seed: int = 0, fault_input: bool = False
+                     ) -> pathlib.Path:
     env = BatchedToyEnv(1) if task == 'toy' else HandEnv(task)
-    config = load_train_config('smoke', {'algo': algo, 'seed': seed})
-    learner = MultiAgentDDPG(ObservationLayout(env.partition, algo, env.obs_dim, env.goal_dim),
-                             config)
+    config = load_train_config('smoke', {'algo': algo, 'seed': seed,
+                                         'fault_input': fault_input})
+    learner = MultiAgentDDPG(ObservationLayout(env.partition, algo, env.obs_dim, env.goal_dim,
+                                               fault_input=fault_input), config)
     return export_policy(learner, directory, {'task': task, 'replay': replay, 'seed': seed})
 
 
@@ -60,6 +62,26 @@ def test_fault_override_is_executed_and_fed_back_as_previous_action(
     assert np.array_equal(seen_previous[0], np.zeros(20))
     for t in range(1, 6):
         assert np.array_equal(seen_previous[t], executed[t - 1])
+
+
+def test_a_fault_input_model_is_told_the_disabled_agent_each_step(
+        tmp_path: pathlib.Path) -> None:
+    policy = load_policy(export_untrained(tmp_path / 'model', 'toy', fault_input=True))
+    assert policy.fault_agents == ('a', 'b', 'c')
+    env = evaluate.make_single_env('toy')
+    states: list[dict[str, np.ndarray]] = []
+    trial = evaluate.run_trial(policy, env, evaluate.test_seeds(1)[0],
+                               evaluate.faults_from({'b'}, 7), 20,
+                               evaluate.success_function('toy'), record=True,
+                               observe=lambda step, obs, faults: states.append(dict(obs)))
+    previous = np.vstack([np.zeros((1, 6), np.float32), trial.executed_actions[:-1]])
+    for t in range(20):
+        obs, goal = states[t]['observation'], states[t]['desired_goal']
+        mask = np.array([0.0, float(t >= 7), 0.0], dtype=np.float32)   # b from step 7 on
+        told = policy(obs, goal, previous[t], mask)
+        assert np.array_equal(trial.policy_actions[t], told), t
+        if t >= 7:        # the mask is what changed the actions
+            assert not np.allclose(told, policy(obs, goal, previous[t]))
 
 
 def test_trials_are_reproducible_and_seeded(tmp_path: pathlib.Path) -> None:

@@ -29,9 +29,12 @@ def partition():
     return HandEnv('block').partition
 
 
-def make_learner(partition, algo: str, seed: int = 0) -> MultiAgentDDPG:
-    config = load_train_config('smoke', {'algo': algo, 'seed': seed, 'hidden_sizes': [32, 24]})
-    learner = MultiAgentDDPG(ObservationLayout(partition, algo, 61, 7), config)
+def make_learner(partition, algo: str, seed: int = 0, fault_input: bool = False
+                 ) -> MultiAgentDDPG:
+    config = load_train_config('smoke', {'algo': algo, 'seed': seed, 'hidden_sizes': [32, 24],
+                                         'fault_input': fault_input})
+    learner = MultiAgentDDPG(ObservationLayout(partition, algo, 61, 7, fault_input=fault_input),
+                             config)
     # Non-trivial normalizer statistics, so the exported normalization is really exercised.
     rng = np.random.default_rng(seed)
     episodes = EpisodeBatch(rng.normal(2.0, 3.0, (4, 11, 61)), rng.normal(0.5, 1.0, (4, 11, 7)),
@@ -270,3 +273,89 @@ def test_bad_inputs_are_refused(model: pathlib.Path) -> None:
         thumb(obs[0], goal[0], prev[0, :19])
     with pytest.raises(ValueError, match='batch sizes differ'):
         thumb(obs, goal, np.zeros((2, 20), np.float32))
+
+
+# --------------------------------------------------------------------------------------------
+# fault_input: a model that reads the disabled mask
+
+
+def random_masks(n: int, seed: int = 2) -> np.ndarray:
+    masks = np.zeros((n, 6), dtype=np.float32)
+    rng = np.random.default_rng(seed)
+    masks[np.arange(n), rng.integers(0, 6, n)] = 1.0     # one agent disabled per row
+    masks[: n // 4] = 0.0                                # and some healthy rows
+    return masks
+
+
+@pytest.mark.parametrize('algo', ['magcla', 'maddpg', 'ddpg'])
+def test_a_fault_input_model_reads_the_mask_as_the_learner_does(
+        partition, algo: str, tmp_path: pathlib.Path) -> None:
+    learner = make_learner(partition, algo, fault_input=True)
+    directory = export(learner, tmp_path / 'model')
+    manifest = json.loads((directory / MANIFEST_FILE).read_text())
+    assert manifest['fault_input'] is True
+    assert manifest['layout']['fault_agents'] == list(partition.agents)
+    obs, goal, prev = random_inputs(16)
+    masks = random_masks(16)
+    policy = load_policy(directory)
+    assert policy.fault_input and policy.fault_agents == tuple(partition.agents)
+    expected = learner.act(obs, goal, prev, explore=False, disabled=masks)
+    np.testing.assert_allclose(policy(obs, goal, prev, masks), expected, atol=2e-6, rtol=0)
+    for row in (0, 5, 9):
+        np.testing.assert_allclose(policy(obs[row], goal[row], prev[row], masks[row]),
+                                   expected[row], atol=2e-6, rtol=0)
+    # No mask is the healthy hand, and the mask changes the actions.
+    healthy = policy(obs, goal, prev)
+    assert np.array_equal(healthy, policy(obs, goal, prev, np.zeros((16, 6))))
+    faulted = masks.any(axis=1)
+    assert not np.allclose(healthy[faulted], expected[faulted])
+    first = policy.agents[0]
+    np.testing.assert_allclose(first(obs, goal, prev, masks), expected[:, first.actuators],
+                               atol=2e-6, rtol=0)
+
+
+def test_a_mask_of_the_wrong_width_is_refused_by_the_policy(partition,
+                                                           tmp_path: pathlib.Path) -> None:
+    directory = export(make_learner(partition, 'magcla', fault_input=True), tmp_path / 'model')
+    policy, thumb = load_policy(directory), load_agent_policy(directory, 'thumb')
+    obs, goal, prev = random_inputs(4)
+    for call in (policy, thumb):
+        with pytest.raises(PolicyError, match=r'disabled mask of shape \(4, 5\), expected '
+                           r'\(4, 6\).*wrist, thumb'):
+            call(obs, goal, prev, np.zeros((4, 5)))
+        with pytest.raises(PolicyError, match=r'expected \(6,\)'):
+            call(obs[0], goal[0], prev[0], np.zeros((4, 6)))
+
+
+def test_a_model_from_before_fault_input_loads_and_acts_as_before(
+        partition, tmp_path: pathlib.Path) -> None:
+    learner = make_learner(partition, 'magcla')
+    directory = export(learner, tmp_path / 'model')
+    manifest = json.loads((directory / MANIFEST_FILE).read_text())
+    assert manifest['fault_input'] is False and 'fault_agents' not in manifest['layout']
+    del manifest['fault_input']                # what a model exported before the flag holds
+    (directory / MANIFEST_FILE).write_text(json.dumps(manifest))
+    policy = load_policy(directory)
+    assert not policy.fault_input and policy.fault_agents == ()
+    obs, goal, prev = random_inputs(8)
+    expected = learner.act(obs, goal, prev, explore=False)
+    np.testing.assert_allclose(policy(obs, goal, prev), expected, atol=2e-6, rtol=0)
+    # It never saw a mask: one given is ignored.
+    assert np.array_equal(policy(obs, goal, prev, random_masks(8)), policy(obs, goal, prev))
+
+
+def test_a_bad_fault_input_manifest_is_refused(partition, tmp_path: pathlib.Path) -> None:
+    directory = export(make_learner(partition, 'magcla', fault_input=True), tmp_path / 'model')
+    manifest = json.loads((directory / MANIFEST_FILE).read_text())
+    edit_manifest(directory, fault_input='yes')
+    with pytest.raises(PolicyError, match="'fault_input' is not true or false"):
+        load_policy(directory)
+    del manifest['layout']['fault_agents']
+    (directory / MANIFEST_FILE).write_text(json.dumps(manifest))
+    with pytest.raises(PolicyError, match='needs layout.fault_agents'):
+        load_policy(directory)
+    # Files exported with the mask columns do not fit a manifest without fault_input.
+    manifest['fault_input'] = False
+    (directory / MANIFEST_FILE).write_text(json.dumps(manifest))
+    with pytest.raises(PolicyError, match='layer0.weight.*shape'):
+        load_policy(directory)

@@ -14,7 +14,8 @@ A trial runs one seeded episode of 100 steps with batch size 1 through
 :func:`magcla_ros.core.learning.policy.load_policy`, the computation the ROS agent nodes run. Under
 a malfunction the disabled agent's actuators are overridden with ``partition.apply_faults`` on
 every step; the overridden action is what the hand executes and what the actors see as the previous
-action on the next step. Success is ``is_success`` at the last step.
+action on the next step. A model trained with ``fault_input`` is also told, every step, which
+agents are disabled (its ``disabled`` mask). Success is ``is_success`` at the last step.
 
 ``rd = 1 - sr_fault / sr`` (None where sr is 0). ``Ave rd`` averages the five finger tests (the
 wrist is left out, as in the paper) with each rd clipped at 0 from below: the paper treats a
@@ -88,7 +89,10 @@ class SingleEnv(Protocol):
         """Apply one (n_actuators,) action."""
 
 
-PolicyFunction = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+PolicyFunction = Callable[..., np.ndarray]
+"""``policy(obs, goal, prev_actions)``; one with a true ``fault_input`` attribute (a
+:class:`~magcla_ros.core.learning.policy.Policy` trained with it) is also given
+``disabled=``, the mask over its ``fault_agents`` at that step."""
 
 
 class BatchOfOne:
@@ -209,7 +213,9 @@ def run_trial(policy: PolicyFunction, env: SingleEnv, seed: int,
         active = frozenset(faults_at(step))
         if observe is not None:
             observe(step, obs, active)
-        action = np.asarray(policy(obs['observation'], obs['desired_goal'], previous))
+        told = ({'disabled': np.array([a in active for a in policy.fault_agents], np.float32)}
+                if getattr(policy, 'fault_input', False) else {})
+        action = np.asarray(policy(obs['observation'], obs['desired_goal'], previous, **told))
         # The override is what the hand executes and what every actor sees next step.
         executed = partition.apply_faults(action, active).astype(np.float32)
         obs, _, _, _, _ = env.step(executed)

@@ -133,11 +133,6 @@ class ObservationLayout:
             parts.append(disabled)
         return parts
 
-    def disabled_vector(self, faults: Any) -> np.ndarray:
-        """Return the (len(fault_agents),) float32 disabled mask of one fault set."""
-        faults = frozenset(faults)
-        return np.array([agent in faults for agent in self.fault_agents], dtype=np.float32)
-
     def agent_index(self, agent: str) -> int:
         """Stacking index of ``agent``; ``ValueError`` naming the known agents otherwise."""
         self.partition.check_agent(agent)

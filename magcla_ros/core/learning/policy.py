@@ -16,8 +16,14 @@ An :class:`AgentPolicy` runs in numpy float32, the computation each ROS agent no
 
     x = [clip((clip(obs, +-clip_obs) - obs_mean) / obs_std, +-norm_clip),
          clip((clip(goal, +-clip_obs) - goal_mean) / goal_std, +-norm_clip),
-         prev_actions[observed_actuators]]
+         prev_actions[observed_actuators],
+         disabled]                                  # only for a fault_input model
     a = tanh(W_L relu(... relu(W_0 x + b_0) ...) + b_L)
+
+A model trained with ``fault_input`` (manifest ``fault_input``: true; a manifest without the key
+is a model without it) also reads the disabled mask: one float per agent of
+``layout.fault_agents``, 1.0 where that agent is held open by a fault. Callers that know no
+fault pass nothing (the healthy hand); a model without ``fault_input`` ignores the mask.
 
 Rows of a batch are computed one at a time, so a row's result never depends on the batch it
 came in (BLAS kernels differ between matrix-vector and matrix-matrix products) and the same
@@ -127,6 +133,7 @@ def export_policy(learner: Any, directory: str | os.PathLike[str],
         'goal_dim': layout.goal_dim,
         'n_actuators': layout.n_actuators,
         'layout': layout.manifest(),
+        'fault_input': layout.fault_input,
         'actor': {
             'hidden_sizes': list(learner.config.hidden_sizes),
             'hidden_activation': HIDDEN_ACTIVATION,
@@ -237,6 +244,15 @@ def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
                     for v in values):
                 raise PolicyError(f'{path}: layout.agents.{agent}.{key} is not a list of '
                                   f'action indices below {manifest["n_actuators"]}')
+    fault_input = manifest.get('fault_input', False)
+    if not isinstance(fault_input, bool):
+        raise PolicyError(f'{path}: field \'fault_input\' is not true or false')
+    fault_agents = manifest['layout'].get('fault_agents')
+    if fault_input and (not isinstance(fault_agents, list) or not fault_agents
+                        or not all(isinstance(a, str) for a in fault_agents)
+                        or len(set(fault_agents)) != len(fault_agents)):
+        raise PolicyError(f'{path}: a fault_input model needs layout.fault_agents, the '
+                          'agents of its disabled mask (a list of distinct names)')
     hidden = manifest['actor'].get('hidden_sizes')
     if not isinstance(hidden, list) or not all(isinstance(h, int) and h > 0 for h in hidden):
         raise PolicyError(f'{path}: actor.hidden_sizes is not a list of positive widths')
@@ -348,10 +364,18 @@ def _load_arrays(path: pathlib.Path) -> dict[str, np.ndarray]:
     return out
 
 
+def mask_agents(manifest: Mapping[str, Any]) -> tuple[str, ...]:
+    """Return the agents of the disabled mask a model's actors read (none without it)."""
+    if not manifest.get('fault_input', False):
+        return ()
+    return tuple(manifest['layout']['fault_agents'])
+
+
 def actor_tensor_shapes(manifest: Mapping[str, Any], agent: str) -> dict[str, tuple[int, ...]]:
     """Return the shapes ``agent``'s actor file must have under the manifest's layout."""
     entry = manifest['layout']['agents'][agent]
-    in_dim = manifest['obs_dim'] + manifest['goal_dim'] + len(entry['observed_actuators'])
+    in_dim = (manifest['obs_dim'] + manifest['goal_dim'] + len(entry['observed_actuators'])
+              + len(mask_agents(manifest)))
     sizes = [in_dim, *manifest['actor']['hidden_sizes'], len(entry['actuators'])]
     shapes = {}
     for k, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:])):
@@ -390,7 +414,7 @@ class InputNormalizer:
 
 
 class AgentPolicy:
-    """One agent's exported actor: ``(obs, goal, prev_actions (20,)) -> own actions``.
+    """One agent's exported actor: ``(obs, goal, prev_actions (20,)[, disabled]) -> actions``.
 
     Attributes:
         agent: the agent's name.
@@ -398,6 +422,8 @@ class AgentPolicy:
             order of its outputs.
         actuator_names: their names (without the ``robot0:`` prefix).
         observed_actuators: indices of the previous actions its actor reads (MAGCLA only).
+        fault_input: whether its actor reads the disabled mask.
+        fault_agents: the agents of that mask, in its order (empty without ``fault_input``).
         manifest: the model's manifest.
     """
 
@@ -411,6 +437,8 @@ class AgentPolicy:
         self.observed_actuators = np.asarray(entry['observed_actuators'], dtype=np.int64)
         self.n_actuators = int(manifest['n_actuators'])
         self.obs_dim, self.goal_dim = int(manifest['obs_dim']), int(manifest['goal_dim'])
+        self.fault_agents = mask_agents(manifest)
+        self.fault_input = bool(self.fault_agents)
         self.normalizer = normalizer
         n_layers = len(actor) // 2
         # Transposed once: a row vector times (in, out) is the forward pass.
@@ -431,9 +459,15 @@ class AgentPolicy:
             x = np.maximum(x, np.float32(0.0)) if k < last else np.tanh(x)
         return x
 
-    def __call__(self, obs: np.ndarray, goal: np.ndarray, prev_actions: np.ndarray
-                 ) -> np.ndarray:
-        """Own actions (k,) for one state, or (n, k) for n states (each row on its own)."""
+    def __call__(self, obs: np.ndarray, goal: np.ndarray, prev_actions: np.ndarray,
+                 disabled: np.ndarray | None = None) -> np.ndarray:
+        """Own actions (k,) for one state, or (n, k) for n states (each row on its own).
+
+        ``disabled``: (len(fault_agents),) or (n, len(fault_agents)), 1 where that agent is
+        held open; None: the healthy hand. A mask of another width is refused with a
+        :class:`PolicyError`; a model without ``fault_input`` ignores it.
+        """
+        mask = self._disabled_mask(disabled, np.ndim(obs) == 1, len(np.atleast_2d(obs)))
         obs, goal, prev = (np.asarray(v, dtype=np.float32) for v in (obs, goal, prev_actions))
         single = obs.ndim == 1
         obs, goal, prev = (np.atleast_2d(v) for v in (obs, goal, prev))
@@ -445,33 +479,56 @@ class AgentPolicy:
         if not len(obs) == len(goal) == len(prev):
             raise ValueError(f'{self.agent}: obs, goal and prev_actions batch sizes differ: '
                              f'{len(obs)}, {len(goal)}, {len(prev)}')
-        inputs = np.concatenate([self.normalizer(obs, goal), prev[:, self.observed_actuators]],
-                                axis=1)
+        inputs = np.concatenate([self.normalizer(obs, goal), prev[:, self.observed_actuators],
+                                 mask], axis=1)
         out = np.empty((len(inputs), self.action_size), dtype=np.float32)
         for row in range(len(inputs)):
             out[row] = self._forward_row(inputs[row:row + 1])[0]
         return out[0] if single else out
 
+    def _disabled_mask(self, disabled: np.ndarray | None, single: bool, batch: int
+                       ) -> np.ndarray:
+        """Return the (batch, len(fault_agents)) float32 mask columns of the actor input."""
+        width = len(self.fault_agents)
+        if disabled is None or not self.fault_input:
+            return np.zeros((batch, width), dtype=np.float32)
+        mask = np.asarray(disabled, dtype=np.float32)
+        if mask.shape != ((width,) if single else (batch, width)):
+            expected = f'({width},)' if single else f'({batch}, {width})'
+            raise PolicyError(f'{self.agent}: disabled mask of shape {mask.shape}, expected '
+                              f'{expected}: one entry per agent of '
+                              f'{", ".join(self.fault_agents)}')
+        return np.atleast_2d(mask)
+
 
 class Policy:
-    """Every agent's :class:`AgentPolicy` composed into the full action vector."""
+    """Every agent's :class:`AgentPolicy` composed into the full action vector.
+
+    ``fault_input`` and ``fault_agents`` are the model's, as in :class:`AgentPolicy`.
+    """
 
     def __init__(self, agents: Sequence[AgentPolicy], manifest: Mapping[str, Any]):
         self.agents = tuple(agents)
         self.manifest = manifest
         self.n_actuators = int(manifest['n_actuators'])
+        self.fault_agents = mask_agents(manifest)
+        self.fault_input = bool(self.fault_agents)
         covered = np.concatenate([a.actuators for a in self.agents])
         if sorted(covered.tolist()) != list(range(self.n_actuators)):
             raise PolicyError('the agents of the model do not command every actuator once')
 
-    def __call__(self, obs: np.ndarray, goal: np.ndarray, prev_actions: np.ndarray
-                 ) -> np.ndarray:
-        """Actions (n_actuators,) for one state or (n, n_actuators) for n states."""
+    def __call__(self, obs: np.ndarray, goal: np.ndarray, prev_actions: np.ndarray,
+                 disabled: np.ndarray | None = None) -> np.ndarray:
+        """Actions (n_actuators,) for one state or (n, n_actuators) for n states.
+
+        ``disabled``: the disabled mask over ``fault_agents`` (see :class:`AgentPolicy`).
+        """
         single = np.ndim(obs) == 1
         batch = 1 if single else len(obs)
         actions = np.zeros((batch, self.n_actuators), dtype=np.float32)
         for agent in self.agents:
-            actions[:, agent.actuators] = agent(obs, goal, prev_actions).reshape(batch, -1)
+            actions[:, agent.actuators] = agent(obs, goal, prev_actions, disabled
+                                                ).reshape(batch, -1)
         return actions[0] if single else actions
 
 
