@@ -320,6 +320,57 @@ def test_a_warm_start_begins_with_the_source_learner_bit_for_bit(tmp_path: pathl
     assert json.loads((warm / 'run.json').read_text())['seed'] == 7
 
 
+def test_a_fault_input_run_warm_started_from_one_without_acts_as_its_source(
+        tmp_path: pathlib.Path) -> None:
+    import dataclasses
+
+    import numpy as np
+
+    from magcla_ros.core.training.warm_start import learner_from_checkpoint
+
+    source = tmp_path / 'source'
+    train(toy_config(epochs=2), source, progress_bar=False)
+    saved = {k[len('learner.'):]: v for k, v in learner_tensors(source).items()}
+    config = toy_config(seed=7, fault_input=True, train_faults=0.5)
+    warm = train(config, tmp_path / 'warm', init_from=source, progress_bar=False,
+                 stop_after_epoch=0).learner
+    start = warm.state_dict()
+    assert sorted(start) == sorted(saved)
+    # Three zero rows (agents a, b, c) at the end of the actors' first layer and its moments.
+    padded = ('actor.0.weight', 'target_actor.0.weight', 'actor_optim.0.exp_avg',
+              'actor_optim.0.exp_avg_sq')
+    for name in padded:
+        assert start[name].shape[1] == saved[name].shape[1] + 3, name
+        assert torch.equal(start[name][:, :-3], saved[name]), name
+        assert torch.count_nonzero(start[name][:, -3:]) == 0, name
+    for name in set(saved) - set(padded) - {'meta.dims', 'meta.n_updates'}:
+        assert torch.equal(start[name], saved[name]), name
+    # So it acts as the source does, healthy or told of any fault, and so do its targets.
+    before = learner_from_checkpoint(source)
+    rng = np.random.default_rng(3)
+    obs, goal = rng.normal(size=(32, 4)), rng.normal(size=(32, 2))
+    previous = rng.uniform(-1, 1, (32, 6))
+    expected = before.act(obs, goal, previous, False)
+    obs_goal = before._obs_goal(before._tensor(obs), before._tensor(goal))[None]
+    expected_target = before.target_actor(before._actor_input(obs_goal,
+                                                              before._tensor(previous)[None]))
+    for mask in ([0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]):
+        masks = np.tile(np.array(mask, dtype=bool), (32, 1))
+        np.testing.assert_allclose(warm.act(obs, goal, previous, False, disabled=masks),
+                                   expected, rtol=0, atol=1e-6)
+        target = warm.target_actor(warm._actor_input(
+            obs_goal, warm._tensor(previous)[None], warm._tensor(masks.astype(np.float32))[None]))
+        torch.testing.assert_close(target, expected_target, rtol=0, atol=1e-6)
+    # The mask columns start at zero but are trained: after an epoch they have moved.
+    trained = train(dataclasses.replace(config, epochs=1), tmp_path / 'trained',
+                    init_from=source, progress_bar=False).learner
+    assert torch.count_nonzero(trained.actor.layer_tensors()[0][0][:, -3:]) > 0
+    # The other way round would drop what the source's actors learned from the mask.
+    with pytest.raises(CheckpointError, match='trained with fault_input'):
+        train(toy_config(), tmp_path / 'back', init_from=tmp_path / 'trained',
+              progress_bar=False)
+
+
 def test_warm_start_on_recorded_episodes_normalizes_only_files_the_source_did_not_see(
         tmp_path: pathlib.Path) -> None:
     import json

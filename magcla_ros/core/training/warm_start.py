@@ -13,6 +13,13 @@ updates, and the source's own ``init``, so a chain of warm starts keeps its line
 warm-started run resumes from its own checkpoint like any other (the source is not read again;
 it may have changed since); killed before its first checkpoint, it starts over from the source
 named in run.json.
+
+A run with ``fault_input`` may start from a source without it (not the other way round): the
+actors' first layers, in the networks, their targets and both Adam moments, get zero rows for
+the disabled-mask columns (:func:`with_mask_columns`), so at the start the policy acts exactly
+as the source's whatever the mask, and learns from there how to use it. Adam's step count goes
+on, so with zero moments the new weights' first steps are up to a few times ``actor_lr``
+(the bias correction of a long run no longer divides them up).
 """
 from __future__ import annotations
 
@@ -30,7 +37,7 @@ from magcla_ros.core.files.checkpoint import CheckpointError, decode_tensors
 from magcla_ros.core.files.config import from_mapping
 from magcla_ros.core.learning.layout import ObservationLayout
 from magcla_ros.core.learning.learner import MultiAgentDDPG
-from magcla_ros.core.learning.train_config import TrainConfig
+from magcla_ros.core.learning.train_config import LEGACY_DEFAULTS, TrainConfig
 from magcla_ros.core.training.run_folder import (CHECKPOINT_FILE, CHECKPOINT_FORMAT,
                                                  export_manifest, RUN_FILE)
 
@@ -142,6 +149,11 @@ def check_init_source(init: InitSource, config: TrainConfig,
     learner is loaded).
     """
     source_config = init.run.get('config') or {}
+    source_sees_faults = source_fault_input(init)
+    if source_sees_faults and not config.fault_input:
+        raise CheckpointError(f'{init.checkpoint}: cannot start this run from it: the source '
+                              'was trained with fault_input (its actors read the disabled '
+                              'mask), this run without it; set fault_input=true')
     ours = json.loads(json.dumps(dataclasses.asdict(config)))
     for key in INIT_STRUCTURE:
         theirs = source_config.get(key, init.run.get(key))
@@ -151,7 +163,9 @@ def check_init_source(init: InitSource, config: TrainConfig,
                 f'{key}={theirs!r}, this run {key}={ours[key]!r} (a warm start needs the same '
                 f'{", ".join(INIT_STRUCTURE)})')
     if layout is not None and 'layout' in init.run:
-        if init.run['layout'] != json.loads(json.dumps(layout.manifest())):
+        # The source's own actor input: a mask it lacks is padded in by warm_start.
+        source_layout = layout.with_fault_input(source_sees_faults)
+        if init.run['layout'] != json.loads(json.dumps(source_layout.manifest())):
             raise CheckpointError(
                 f'{init.checkpoint}: cannot start this run from it: its observation layout '
                 '(agents, actuators, observed neighbour actions) differs from this run\'s '
@@ -167,12 +181,51 @@ def warm_start(learner: MultiAgentDDPG, init: InitSource, config: TrainConfig) -
     uninterrupted run.
     """
     check_init_source(init, config, learner.layout)
+    tensors = init.tensors
+    if learner.layout.fault_input and not source_fault_input(init):
+        tensors = with_mask_columns(tensors, learner)
     try:
-        learner.load_state_dict(init.tensors)
+        learner.load_state_dict(tensors)
     except (KeyError, ValueError) as error:
         raise CheckpointError(f'{init.checkpoint}: cannot start this run from it: '
                               f'{error}') from error
     learner.n_updates = 0
+
+
+def source_fault_input(init: InitSource) -> bool:
+    """Whether the source's actors read the disabled mask (runs from before: no)."""
+    return bool((init.run.get('config') or {}).get('fault_input',
+                                                    LEGACY_DEFAULTS['fault_input']))
+
+
+def with_mask_columns(tensors: dict[str, torch.Tensor], learner: MultiAgentDDPG
+                      ) -> dict[str, torch.Tensor]:
+    """Return a source state without the mask columns as ``learner``'s, acting the same.
+
+    The actor's and target actor's first-layer weights ``(n, in, out)`` get
+    ``layout.n_fault_columns`` zero input rows at the end of ``in`` (where the layout puts the
+    mask), and so do the actor Adam's moments of that weight; ``meta.dims`` gets the wider
+    actor input. A zero row multiplies its input by nothing, so every output is the source's
+    for every mask. A state of another shape is returned as it is, for
+    :meth:`MultiAgentDDPG.load_state_dict` to refuse.
+    """
+    added = learner.layout.n_fault_columns
+    first_weight = learner.actor.layer_tensors()[0][0]
+    source_shape = (first_weight.shape[0], first_weight.shape[1] - added, first_weight.shape[2])
+    if 'actor.0.weight' not in tensors or tuple(tensors['actor.0.weight'].shape) != source_shape:
+        return tensors
+    index = next((k for k, p in enumerate(learner.actor.parameters()) if p is first_weight),
+                 None)     # None: a per-agent ('loop') actor, whose Adam state does not transfer
+    dims = tensors['meta.dims'].clone()
+    dims[1] += added
+    padded = dict(tensors, **{'meta.dims': dims})
+    for name, value in tensors.items():
+        if ((name in ('actor.0.weight', 'target_actor.0.weight')
+             or (index is not None and name.startswith(f'actor_optim.{index}.')))
+                and tuple(value.shape) == source_shape):
+            zeros = value.new_zeros(value.shape[0], added, value.shape[2])
+            padded[name] = torch.cat([value, zeros], 1)
+    return padded
 
 
 def learner_from_checkpoint(path: str | os.PathLike[str] | InitSource,
