@@ -568,6 +568,28 @@ def test_magcla_train_flags_reach_run_json(tmp_path: pathlib.Path) -> None:
                    str(tmp_path / 'bad'), '--train-faults', '2', '--no-progress']) == 2
 
 
+def test_magcla_train_set_fault_input_reaches_the_run_and_the_model(
+        tmp_path: pathlib.Path) -> None:
+    from magcla_ros.cli import main as magcla
+    from magcla_ros.core.learning.policy import load_policy
+
+    run_dir, model = tmp_path / 'run', tmp_path / 'model'
+    assert magcla(['train', '--task', 'toy', '--preset', 'smoke', '--run-dir', str(run_dir),
+                   '--train-faults', '0.5', '--set', 'fault_input=true', '--export',
+                   str(model), '--no-progress']) == 0
+    run = json.loads((run_dir / 'run.json').read_text())
+    assert run['config']['fault_input'] is True
+    assert load_policy(model).fault_agents == ('a', 'b', 'c')
+    # Resuming keeps it without being told; switching it off is refused.
+    assert magcla(['train', '--task', 'toy', '--preset', 'smoke', '--run-dir', str(run_dir),
+                   '--resume', '--epochs', '2', '--no-progress']) == 0
+    assert magcla(['train', '--task', 'toy', '--preset', 'smoke', '--run-dir', str(run_dir),
+                   '--resume', '--epochs', '3', '--set', 'fault_input=false',
+                   '--no-progress']) == 2
+    assert magcla(['train', '--task', 'toy', '--preset', 'smoke', '--run-dir',
+                   str(tmp_path / 'bad'), '--set', 'fault_input=3', '--no-progress']) == 2
+
+
 # --------------------------------------------------------------------------------------------
 # Learning: training with faults makes the team cope with one
 
