@@ -719,8 +719,8 @@ def test_the_update_feeds_the_mask_at_t_to_the_actors_and_at_t1_to_the_targets(
     with torch.no_grad():
         for source, target in ((plain.actor, learner.actor),
                                (plain.target_actor, learner.target_actor)):
-            for (w_plain, b_plain), (w, b) in zip(source.layer_tensors(),
-                                                   target.layer_tensors()):
+            pairs = zip(source.layer_tensors(), target.layer_tensors())
+            for (w_plain, b_plain), (w, b) in pairs:
                 if w.shape != w_plain.shape:
                     w.zero_()[:, :w_plain.shape[1]] = w_plain
                 else:

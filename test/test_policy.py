@@ -314,8 +314,8 @@ def test_a_fault_input_model_reads_the_mask_as_the_learner_does(
                                atol=2e-6, rtol=0)
 
 
-def test_a_mask_of_the_wrong_width_is_refused_by_the_policy(partition,
-                                                           tmp_path: pathlib.Path) -> None:
+def test_a_mask_of_the_wrong_width_is_refused_by_the_policy(
+        partition, tmp_path: pathlib.Path) -> None:
     directory = export(make_learner(partition, 'magcla', fault_input=True), tmp_path / 'model')
     policy, thumb = load_policy(directory), load_agent_policy(directory, 'thumb')
     obs, goal, prev = random_inputs(4)

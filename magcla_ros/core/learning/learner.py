@@ -188,8 +188,9 @@ class MultiAgentDDPG:
         ``noise_eps`` on the actor output, clipped to [-1, 1], then with probability
         ``random_eps`` a uniform random action instead; that choice is drawn per env for the
         whole action vector (``random_scope`` joint, as baselines) or per env *and per agent*
-        (agent: each agent explores on its own). ``rng`` draws all exploration noise (reproducible with a seeded
-        generator). Acting runs in fp32 whatever ``config.precision`` (only updates use bf16).
+        (agent: each agent explores on its own). ``rng`` draws all exploration noise
+        (reproducible with a seeded generator). Acting runs in fp32 whatever
+        ``config.precision`` (only updates use bf16).
         """
         single = np.ndim(obs) == 1
         obs, goal, prev_actions = (np.atleast_2d(np.asarray(v, dtype=np.float32))

@@ -194,8 +194,8 @@ def warm_start(learner: MultiAgentDDPG, init: InitSource, config: TrainConfig) -
 
 def source_fault_input(init: InitSource) -> bool:
     """Whether the source's actors read the disabled mask (runs from before: no)."""
-    return bool((init.run.get('config') or {}).get('fault_input',
-                                                    LEGACY_DEFAULTS['fault_input']))
+    config = init.run.get('config') or {}
+    return bool(config.get('fault_input', LEGACY_DEFAULTS['fault_input']))
 
 
 def with_mask_columns(tensors: dict[str, torch.Tensor], learner: MultiAgentDDPG
