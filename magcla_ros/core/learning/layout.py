@@ -30,7 +30,7 @@ import numpy as np
 from magcla_ros.core.env.hand import HandPartition
 
 ALGOS_OBSERVING_ACTIONS = ('magcla',)
-Array = TypeVar('Array')
+Array = TypeVar('Array')   # a numpy array or a torch tensor: actor_input_parts orders either
 
 
 class ObservationLayout:
