@@ -625,10 +625,33 @@ def test_simulator_parameter_of_the_wrong_type_exits_2() -> None:
     assert 'Traceback' not in result.stderr
 
 
+def agent_output_until_it_runs(command: list[str], env: dict[str, str]
+                               ) -> tuple[int | None, str]:
+    """Start an agent; return its exit code (None: it ran) and its output until then."""
+    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    lines = []
+    try:
+        for line in process.stdout:
+            lines.append(line)
+            if 'actor of' in line:  # it loaded the actor and runs
+                break
+        process.wait(timeout=1.0)
+    except subprocess.TimeoutExpired:
+        pass
+    finally:
+        if process.poll() is None:
+            process.kill()
+        code = process.wait()
+    return code, ''.join(lines)
+
+
 @pytest.mark.slow
-def test_agent_refuses_a_model_of_another_task(model: pathlib.Path,
-                                               tmp_path: pathlib.Path) -> None:
+def test_agent_refuses_a_model_of_another_task_or_one_reading_faults(
+        model: pathlib.Path, tmp_path: pathlib.Path) -> None:
     import shutil
+
+    from test_graph import export_untrained_model
 
     from magcla_ros.core.learning.policy import MANIFEST_FILE
     from magcla_ros.launcher import graph_environment, node_command
@@ -637,25 +660,16 @@ def test_agent_refuses_a_model_of_another_task(model: pathlib.Path,
     manifest = json.loads((egg / MANIFEST_FILE).read_text())
     manifest['task'] = 'egg'
     (egg / MANIFEST_FILE).write_text(json.dumps(manifest))
-    command = node_command('agent_node', {'finger': 'thumb', 'model': str(egg),
-                                          'task': 'block'})
-    process = subprocess.Popen(command, env=graph_environment(new_domain()),
-                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines = []
-    try:
-        for line in process.stdout:
-            lines.append(line)
-            if 'actor of' in line:  # it loaded the egg actor and runs
-                break
-        process.wait(timeout=1.0)
-    except subprocess.TimeoutExpired:
-        pass
-    finally:
-        if process.poll() is None:
-            process.kill()
-        process.wait()
-    assert process.returncode == 2, ''.join(lines)
-    assert "model task is 'egg', expected 'block'" in ''.join(lines)
+    # A model whose actors read the fault set: the graph does not pass it per step.
+    reading_faults = export_untrained_model(tmp_path / 'fault-input', fault_input=True)
+    env = graph_environment(new_domain())
+    for directory, text in ((egg, "model task is 'egg', expected 'block'"),
+                            (reading_faults, 'is a fault_input model')):
+        command = node_command('agent_node', {'finger': 'thumb', 'model': str(directory),
+                                              'task': 'block'})
+        code, output = agent_output_until_it_runs(command, env)
+        assert code == 2 and text in output, output
+        assert 'Traceback' not in output
 
 
 def test_the_graph_domain_is_the_option_else_ros_domain_id_else_free(

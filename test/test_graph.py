@@ -31,7 +31,8 @@ from magcla_ros.launcher import graph_environment, Launcher
 FINGERS = ('wrist', 'thumb', 'index', 'middle', 'ring', 'little')
 
 
-def export_untrained_model(directory: pathlib.Path, algo: str = 'magcla') -> pathlib.Path:
+def export_untrained_model(directory: pathlib.Path, algo: str = 'magcla',
+                           fault_input: bool = False) -> pathlib.Path:
     """A randomly initialized learner exported as a model (what training would write)."""
     from magcla_ros.core.env.hand import partition_from_model
     from magcla_ros.core.env.tasks import load_hand_model
@@ -41,9 +42,9 @@ def export_untrained_model(directory: pathlib.Path, algo: str = 'magcla') -> pat
     from magcla_ros.core.learning.train_config import load_train_config
 
     partition = partition_from_model(load_hand_model('block'))
-    layout = ObservationLayout(partition, algo, 61, 7)
-    learner = MultiAgentDDPG(layout, load_train_config('smoke', {'seed': 3, 'algo': algo}),
-                             device='cpu')
+    layout = ObservationLayout(partition, algo, 61, 7, fault_input=fault_input)
+    learner = MultiAgentDDPG(layout, load_train_config('smoke', {
+        'seed': 3, 'algo': algo, 'fault_input': fault_input}), device='cpu')
     return export_policy(learner, directory, {'task': 'block', 'replay': 'sher'})
 
 

@@ -93,6 +93,12 @@ class AgentNode(Node):
         # A model of another task of the same hand would run (same shapes) and fail silently.
         self.policy = load_agent_policy(model_dir, self.finger,
                                         expect={'task': expected_task} if expected_task else None)
+        if self.policy.fault_input:
+            # Its actor reads which fingers are held open at each step, which no topic of the
+            # graph carries per step yet: it would act as on a healthy hand, whatever /fault.
+            raise ValueError(f'{model_dir} is a fault_input model (its actors read the fault '
+                             'set of each step); the graph does not pass that yet: test it '
+                             'with magcla eval')
         # Two agents of one finger would both answer every step: refuse to be the second.
         spinning.refuse_if_taken(self, f'another agent for {self.finger}',
                                  topics.command_topic(self.finger), started, discovery_wait)
