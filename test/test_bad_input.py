@@ -197,7 +197,8 @@ def test_odometry_goal_and_whole_state_convert_exactly_or_raise(
 
 
 OBSERVATION_LAYOUT = [('tick', 1), ('observation', 61), ('desired_goal', 7),
-                      ('previous_actions', 20)]
+                      ('previous_actions', 20), ('disabled', 6)]
+"""The layout the simulator publishes; without its last dim, a publisher's from before it."""
 
 
 @st.composite
@@ -205,15 +206,17 @@ def observation_messages(draw: st.DrawFn) -> tuple[Any, list, list[float], int]:
     """``/agents/observation`` messages: valid ones, and ones broken in layout or values."""
     from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-    layout = list(OBSERVATION_LAYOUT)
+    with_mask = draw(st.booleans())
+    layout = list(OBSERVATION_LAYOUT if with_mask else OBSERVATION_LAYOUT[:-1])
     if draw(st.integers(0, 4)) == 0:
         layout = draw(st.lists(st.tuples(st.sampled_from(
-            ['tick', 'observation', 'desired_goal', 'previous_actions', '']),
-            st.integers(0, 100)), max_size=5))
+            ['tick', 'observation', 'desired_goal', 'previous_actions', 'disabled', '']),
+            st.integers(0, 100)), max_size=6))
     obs = np.linspace(-0.5, 0.5, 61)
     obs[54:61] = [0.0, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0]
     data = [float(draw(st.integers(0, 10 ** 6))), *obs, *obs[54:61],
-            *[draw(st.floats(-1.0, 1.0)) for _ in range(20)]]
+            *[draw(st.floats(-1.0, 1.0)) for _ in range(20)],
+            *[draw(st.sampled_from([0.0, 1.0])) for _ in range(6 if with_mask else 0)]]
     for _ in range(draw(st.integers(0, 3))):
         if data and draw(st.booleans()):
             data[draw(st.integers(0, len(data) - 1))] = draw(any_float)
@@ -233,24 +236,33 @@ def test_observation_messages_convert_exactly_or_raise_message_error(
         drawn: tuple[Any, list, list[float], int], expected: int | None) -> None:
     message, layout, data, offset = drawn
     values = np.array(data, dtype=np.float64)
-    valid = layout == OBSERVATION_LAYOUT and offset == 0 and values.size == 89 and \
-        bool(np.isfinite(values).all())
+    with_mask = layout == OBSERVATION_LAYOUT
+    valid = (layout in (OBSERVATION_LAYOUT, OBSERVATION_LAYOUT[:-1]) and offset == 0
+             and values.size == (95 if with_mask else 89) and bool(np.isfinite(values).all()))
     if valid:
         tick_value = values[0]
-        obs, goal, previous = values[1:62], values[62:69], values[69:]
+        obs, goal, previous, mask = values[1:62], values[62:69], values[69:89], values[89:]
         valid = (0 <= tick_value < 2 ** 53 and tick_value == int(tick_value)
                  and (expected is None or int(tick_value) == expected)
                  and np.abs(obs).max() <= LIMIT and pose_is_valid(obs[54:61])
-                 and pose_is_valid(goal) and np.abs(previous).max() <= 1.0)
+                 and pose_is_valid(goal) and np.abs(previous).max() <= 1.0
+                 and all(v in (0.0, 1.0) for v in mask))
     if not valid:
         with pytest.raises(MessageError):
             conv.observation_from_array_message(message, 20, expected_tick=expected)
         return
-    got_obs, got_goal, got_previous, got_tick = conv.observation_from_array_message(
+    got_obs, got_goal, got_previous, got_tick, got_mask = conv.observation_from_array_message(
         message, 20, expected_tick=expected)
     assert got_tick == int(values[0])
     assert got_obs.tobytes() == obs.tobytes() and got_goal.tobytes() == goal.tobytes()
     assert got_previous.tobytes() == previous.tobytes()
+    assert (got_mask is None) == (not with_mask)
+    if with_mask:
+        assert got_mask.tolist() == mask.tolist()
+        # A reader that knows its number of agents refuses a mask of another length.
+        assert conv.observation_from_array_message(message, 20, n_agents=6)[4] is not None
+        with pytest.raises(MessageError, match='layout must be'):
+            conv.observation_from_array_message(message, 20, n_agents=5)
 
 
 @SETTINGS
@@ -647,7 +659,7 @@ def agent_output_until_it_runs(command: list[str], env: dict[str, str]
 
 
 @pytest.mark.slow
-def test_agent_refuses_a_model_of_another_task_or_one_reading_faults(
+def test_agent_refuses_a_model_of_another_task_or_faults_it_cannot_read(
         model: pathlib.Path, tmp_path: pathlib.Path) -> None:
     import shutil
 
@@ -660,13 +672,14 @@ def test_agent_refuses_a_model_of_another_task_or_one_reading_faults(
     manifest = json.loads((egg / MANIFEST_FILE).read_text())
     manifest['task'] = 'egg'
     (egg / MANIFEST_FILE).write_text(json.dumps(manifest))
-    # A model whose actors read the fault set: the graph does not pass it per step.
+    # A model whose actors read each step's fault set, from topics that do not carry it.
     reading_faults = export_untrained_model(tmp_path / 'fault-input', fault_input=True)
     env = graph_environment(new_domain())
-    for directory, text in ((egg, "model task is 'egg', expected 'block'"),
-                            (reading_faults, 'is a fault_input model')):
+    for directory, inputs, text in (
+            (egg, 'observation', "model task is 'egg', expected 'block'"),
+            (reading_faults, 'topics', 'run it with inputs:=observation')):
         command = node_command('agent_node', {'finger': 'thumb', 'model': str(directory),
-                                              'task': 'block'})
+                                              'task': 'block', 'inputs': inputs})
         code, output = agent_output_until_it_runs(command, env)
         assert code == 2 and text in output, output
         assert 'Traceback' not in output

@@ -114,17 +114,32 @@ def test_state_from_the_wrong_step_is_rejected() -> None:
 
 @settings(max_examples=60, deadline=None)
 @given(arrays(np.float64, 61, elements=finite), arrays(np.float64, 7, elements=finite),
-       arrays(np.float32, 20, elements=st.floats(-1, 1, width=32)), st.integers(0, 10 ** 9))
+       arrays(np.float32, 20, elements=st.floats(-1, 1, width=32)), st.integers(0, 10 ** 9),
+       st.lists(st.booleans(), min_size=6, max_size=6))
 def test_observation_message_round_trip_is_bit_exact(obs: np.ndarray, goal: np.ndarray,
-                                                     previous: np.ndarray, tick: int) -> None:
+                                                     previous: np.ndarray, tick: int,
+                                                     disabled: list[bool]) -> None:
     obs[54:61] = unit_quaternion(obs[54:61])
     goal = unit_quaternion(goal)
-    message = conv.observation_message(tick, obs, goal, previous)
-    back, back_goal, back_previous, back_tick = conv.observation_from_array_message(
-        message, 20, expected_tick=tick)
+    message = conv.observation_message(tick, obs, goal, previous, disabled)
+    back, back_goal, back_previous, back_tick, back_disabled = \
+        conv.observation_from_array_message(message, 20, expected_tick=tick, n_agents=6)
     assert back.tobytes() == obs.tobytes() and back_goal.tobytes() == goal.tobytes()
     assert back_previous.astype(np.float32).tobytes() == previous.tobytes()
     assert back_tick == tick
+    assert back_disabled.dtype == np.float32 and back_disabled.tolist() == [
+        1.0 if held_open else 0.0 for held_open in disabled]
+
+
+def test_an_observation_without_the_disabled_segment_reads_as_saying_nothing() -> None:
+    """A publisher from before the mask: the rest reads as before, the mask as None."""
+    obs, goal = real_observation()
+    message = conv.observation_message(5, obs, goal, np.zeros(20, np.float32), [0] * 6)
+    message.layout.dim = message.layout.dim[:-1]
+    message.data = list(message.data)[:-6]
+    back, back_goal, _, tick, disabled = conv.observation_from_array_message(message, 20)
+    assert disabled is None and tick == 5
+    assert back.tobytes() == obs.tobytes() and back_goal.tobytes() == goal.tobytes()
 
 
 def _set_data(message, index: int, value: float) -> None:
@@ -138,8 +153,11 @@ def _set_data(message, index: int, value: float) -> None:
     (lambda m: setattr(m.layout.dim[1], 'label', 'obs'), 'layout must be'),
     (lambda m: setattr(m.layout, 'dim', []), 'layout must be'),
     (lambda m: setattr(m.layout, 'data_offset', 3), 'data_offset'),
-    (lambda m: setattr(m, 'data', list(m.data)[:-1]), 'expected 89 values'),
-    (lambda m: setattr(m, 'data', []), 'expected 89 values'),
+    (lambda m: setattr(m, 'data', list(m.data)[:-1]), 'expected 95 values'),
+    (lambda m: setattr(m, 'data', []), 'expected 95 values'),
+    (lambda m: setattr(m.layout.dim[4], 'label', 'faults'), 'layout must be'),
+    (lambda m: _set_data(m, 1 + 61 + 7 + 20 + 2, 0.5), 'disabled values must be 0 or 1'),
+    (lambda m: _set_data(m, 1 + 61 + 7 + 20, -1.0), 'disabled values must be 0 or 1'),
     (lambda m: _set_data(m, 0, 2.5), 'not a step number'),
     (lambda m: _set_data(m, 0, -1.0), 'not a step number'),
     (lambda m: _set_data(m, 0, 2.0 ** 60), 'not a step number'),
@@ -154,7 +172,7 @@ def _set_data(message, index: int, value: float) -> None:
 ])
 def test_malformed_observation_message_is_rejected(corrupt, match: str) -> None:
     obs, goal = real_observation()
-    message = conv.observation_message(5, obs, goal, np.zeros(20, np.float32))
+    message = conv.observation_message(5, obs, goal, np.zeros(20, np.float32), [0] * 6)
     corrupt(message)
     with pytest.raises(MessageError, match=match):
         conv.observation_from_array_message(message, 20, expected_tick=5)

@@ -249,8 +249,12 @@ class Listener:
 
 
 def replay_in_process(model: pathlib.Path, seeds: list[int],
-                      faults_at: Callable[[int], frozenset[str]]) -> list[dict[str, Any]]:
-    """The evaluator's trial loop with a per-step fault set (for the schedule)."""
+                      faults_at: Callable[[int], frozenset[str]],
+                      tell_faults: bool = True) -> list[dict[str, Any]]:
+    """The evaluator's trial loop with a per-step fault set (for the schedule).
+
+    A ``fault_input`` model is told each step's set unless ``tell_faults`` is False.
+    """
     from magcla_ros.core.env.hand_env import HandEnv, is_success
     from magcla_ros.core.learning.policy import load_policy
 
@@ -262,7 +266,9 @@ def replay_in_process(model: pathlib.Path, seeds: list[int],
         previous = np.zeros(20, dtype=np.float32)
         rows = []
         for step in range(100):
-            action = policy(obs['observation'], obs['desired_goal'], previous)
+            disabled = (np.array([agent in faults_at(step) for agent in policy.fault_agents],
+                                 np.float32) if policy.fault_input and tell_faults else None)
+            action = policy(obs['observation'], obs['desired_goal'], previous, disabled)
             executed = env.partition.apply_faults(action, faults_at(step)).astype(np.float32)
             obs, *_ = env.step(executed)
             previous = executed
@@ -316,6 +322,28 @@ def test_lockstep_graph_gives_the_evaluators_episodes_bit_for_bit(
     assert {e['faults'] for e in got} == {'thumb,index'}
     assert got[0]['actions_sha256'] != plain.episodes()[0]['actions_sha256']
     assert 'inputs topics' in faulty.text() and 'inputs observation' in plain.text()
+
+
+@pytest.mark.slow
+def test_lockstep_graph_tells_a_fault_input_model_the_fault_set_of_each_step(
+        graph: Callable[[GraphOptions], Graph], tmp_path: pathlib.Path) -> None:
+    from magcla_ros.core.evaluation.evaluate import test_seeds
+
+    # Untrained, its mask weights are random: the mask it is told moves every action.
+    model = export_untrained_model(tmp_path / 'fault-input', fault_input=True)
+    seeds = test_seeds(2)
+    faults_at = (lambda step: frozenset({'index', 'thumb'} if step >= 30 else {'index'}))
+    running = graph(GraphOptions(model=str(model), episodes=2, record=False, faults='index',
+                                 fault_schedule='30:thumb', agent_timeout=5.0))
+    running.wait_until(lambda: running.launcher.exit_codes.get('sim') is not None, 150,
+                       'the run')
+    assert running.launcher.exit_codes['sim'] == 0, running.text()
+    expected = replay_in_process(model, seeds, faults_at)
+    untold = replay_in_process(model, seeds, faults_at, tell_faults=False)
+    got = running.episodes()
+    assert [e['actions_sha256'] for e in got] == [e['actions_sha256'] for e in expected]
+    assert [e['success'] for e in got] == [e['success'] for e in expected]
+    assert all(e['actions_sha256'] != u['actions_sha256'] for e, u in zip(expected, untold))
 
 
 @pytest.mark.slow

@@ -17,7 +17,10 @@ Where the inputs come from (parameter ``inputs``):
   driver): ``/hand/joint_states``, ``/object/odom``, ``/object/goal_pose`` and, for MAGCLA,
   ``/agents/effective`` (all actuators in one message).
 
-Both give the same actions bit for bit (the same float64 values travel either way).
+Both give the same actions bit for bit (the same float64 values travel either way). A model
+trained with ``fault_input`` also reads which agents the simulator holds open at each step,
+which only ``/agents/observation`` carries (its ``disabled`` segment): such a model runs with
+``inputs:=observation`` only.
 
 Parameters: ``finger`` (required), ``model`` (default: the shipped policy), ``task`` (refuse a
 model of another task; empty: no check; ``magcla launch`` sets it), ``inputs``, ``noise`` (std
@@ -93,12 +96,12 @@ class AgentNode(Node):
         # A model of another task of the same hand would run (same shapes) and fail silently.
         self.policy = load_agent_policy(model_dir, self.finger,
                                         expect={'task': expected_task} if expected_task else None)
-        if self.policy.fault_input:
-            # Its actor reads which fingers are held open at each step, which no topic of the
-            # graph carries per step yet: it would act as on a healthy hand, whatever /fault.
+        if self.policy.fault_input and inputs != 'observation':
+            # Its actor reads which agents are held open at each step: only the simulator's
+            # observation says so, for the very step it executes (the evaluator's semantics).
             raise ValueError(f'{model_dir} is a fault_input model (its actors read the fault '
-                             'set of each step); the graph does not pass that yet: test it '
-                             'with magcla eval')
+                             'set of each step, which only /agents/observation carries): '
+                             'run it with inputs:=observation')
         # Two agents of one finger would both answer every step: refuse to be the second.
         spinning.refuse_if_taken(self, f'another agent for {self.finger}',
                                  topics.command_topic(self.finger), started, discovery_wait)
@@ -150,10 +153,15 @@ class AgentNode(Node):
             f'{", ".join(self.observed_fingers) or "nobody"}; inputs {inputs}; noise {noise})')
 
     def on_observation(self, message: Float64MultiArray) -> None:
-        """Take a step's inputs (state, goal, previous actions) and answer it."""
+        """Take a step's inputs (state, goal, previous actions, fault set) and answer it."""
+        fault_agents = self.policy.fault_agents
         try:
-            obs, goal, previous, tick = conversions.observation_from_array_message(
-                message, self.n_actuators)
+            obs, goal, previous, tick, disabled = conversions.observation_from_array_message(
+                message, self.n_actuators,
+                n_agents=len(fault_agents) if self.policy.fault_input else None)
+            if self.policy.fault_input and disabled is None:
+                raise conversions.MessageError(
+                    'no disabled segment: this model reads which agents are held open')
         except conversions.MessageError as error:
             self.get_logger().warning(f'dropped observation: {error}',
                                       throttle_duration_sec=1.0)
@@ -163,7 +171,8 @@ class AgentNode(Node):
         if step >= EPISODE_STEPS:  # the terminal state of an episode: nothing to answer
             return
         # float32 as the effective actions are (exact: they were widened from float32).
-        self.act(tick, obs, goal, previous.astype(np.float32))
+        self.act(tick, obs, goal, previous.astype(np.float32),
+                 disabled if self.policy.fault_input else None)
 
     def _follow_restart(self, tick: int) -> None:
         if tick < self.newest_tick - RESTART_TICKS:
@@ -233,9 +242,13 @@ class AgentNode(Node):
         self.effective.pop(tick - 1, None)
         self.act(tick, np.concatenate([parts['joints'], parts['odom']]), parts['goal'], previous)
 
-    def act(self, tick: int, obs: np.ndarray, goal: np.ndarray, previous: np.ndarray) -> None:
-        """Run the actor (plus exploration noise) and publish the command for ``tick``."""
-        actions = self.policy(obs, goal, previous)
+    def act(self, tick: int, obs: np.ndarray, goal: np.ndarray, previous: np.ndarray,
+            disabled: np.ndarray | None = None) -> None:
+        """Run the actor (plus exploration noise) and publish the command for ``tick``.
+
+        ``disabled``: the step's mask over ``policy.fault_agents`` (a ``fault_input`` model).
+        """
+        actions = self.policy(obs, goal, previous, disabled)
         if self.noise > 0:
             actions = np.clip(actions + self.rng.normal(0.0, self.noise, actions.shape),
                               -1.0, 1.0).astype(np.float32)

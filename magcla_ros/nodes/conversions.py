@@ -237,50 +237,69 @@ def observation_from_messages(joints: JointState, odom: Odometry, goal_pose: Pos
     return observation, goal_from_message(goal_pose), tick
 
 
-OBSERVATION_SEGMENTS = ('tick', 'observation', 'desired_goal', 'previous_actions')
-"""Labels of ``/agents/observation``'s layout dims, in data order (see observation_message)."""
+OBSERVATION_SEGMENTS = ('tick', 'observation', 'desired_goal', 'previous_actions', 'disabled')
+"""Labels of ``/agents/observation``'s layout dims, in data order (see observation_message).
+
+A message of the first four only (a publisher from before ``disabled``) is read as one that does
+not say which agents are held open."""
 MAX_TICK = 2 ** 53
 """Ticks are exact in float64 below this."""
 
 
 def observation_message(tick: int, observation: np.ndarray, goal: np.ndarray,
-                        previous_actions: np.ndarray) -> Float64MultiArray:
+                        previous_actions: np.ndarray, disabled: np.ndarray
+                        ) -> Float64MultiArray:
     """All inputs of the agents for one step in one message (``/agents/observation``).
 
-    ``data`` is the concatenation of four segments, named and sized by ``layout.dim`` in this
+    ``data`` is the concatenation of five segments, named and sized by ``layout.dim`` in this
     order: ``tick`` (1, the step as an exact float64 integer, since the message has no
-    header), ``observation`` (61, float64 as MuJoCo computed it), ``desired_goal`` (7) and
+    header), ``observation`` (61, float64 as MuJoCo computed it), ``desired_goal`` (7),
     ``previous_actions`` (what the hand executed at the previous step for all actuators in
-    model order: the float32 values widened exactly; zeros at step 0). Each dim's ``stride``
-    equals its ``size``: the dims describe consecutive segments, not nested axes.
+    model order: the float32 values widened exactly; zeros at step 0) and ``disabled`` (one
+    per agent of the hand's partition, in its order: 1.0 where the simulator holds that agent
+    open at this step, what a ``fault_input`` actor reads). Each dim's ``stride`` equals its
+    ``size``: the dims describe consecutive segments, not nested axes.
     """
     observation = np.asarray(observation, dtype=np.float64)
     goal = np.asarray(goal, dtype=np.float64)
     previous = np.asarray(previous_actions, dtype=np.float64)
-    if observation.shape != (OBS_DIM,) or goal.shape != (GOAL_DIM,) or previous.ndim != 1:
-        raise ValueError(f'expected obs ({OBS_DIM},), goal ({GOAL_DIM},) and 1-D previous '
-                         f'actions, got {observation.shape}, {goal.shape}, {previous.shape}')
+    held_open = np.asarray(disabled, dtype=bool).astype(np.float64)
+    if (observation.shape != (OBS_DIM,) or goal.shape != (GOAL_DIM,) or previous.ndim != 1
+            or held_open.ndim != 1):
+        raise ValueError(f'expected obs ({OBS_DIM},), goal ({GOAL_DIM},), 1-D previous '
+                         f'actions and a 1-D disabled mask, got {observation.shape}, '
+                         f'{goal.shape}, {previous.shape}, {held_open.shape}')
     message = Float64MultiArray()
-    sizes = (1, OBS_DIM, GOAL_DIM, previous.size)
+    sizes = (1, OBS_DIM, GOAL_DIM, previous.size, held_open.size)
     message.layout.dim = [MultiArrayDimension(label=label, size=size, stride=size)
                           for label, size in zip(OBSERVATION_SEGMENTS, sizes)]
-    message.data = _float_array(np.concatenate([[float(tick)], observation, goal, previous]))
+    message.data = _float_array(np.concatenate([[float(tick)], observation, goal, previous,
+                                                held_open]))
     return message
 
 
 def observation_from_array_message(message: Float64MultiArray, n_actuators: int,
-                                   expected_tick: int | None = None
-                                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """(obs (61,), goal (7,), previous actions (n_actuators,), tick) of an observation message.
+                                   expected_tick: int | None = None,
+                                   n_agents: int | None = None
+                                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int,
+                                              np.ndarray | None]:
+    """(obs (61,), goal (7,), previous actions (n_actuators,), tick, disabled) of a message.
 
-    Checks the layout (labels, sizes), finiteness, the state's range and quaternions, the
-    previous actions' range [-1, 1] and the tick (an integer step, ``expected_tick`` if given).
+    ``disabled``: float32, 1 where that agent of the partition is held open at this step (of
+    ``n_agents`` values if given, any number otherwise); None for a message without that
+    segment (from a publisher before it). Checks the layout (labels, sizes), finiteness, the
+    state's range and quaternions, the previous actions' range [-1, 1], the mask's values (0
+    or 1) and the tick (an integer step, ``expected_tick`` if given).
     """
-    sizes = (1, OBS_DIM, GOAL_DIM, n_actuators)
     dims = [(d.label, d.size) for d in message.layout.dim]
-    if dims != list(zip(OBSERVATION_SEGMENTS, sizes)):
-        raise MessageError(f'observation: layout must be {list(zip(OBSERVATION_SEGMENTS, sizes))}'
-                           f', got {dims[:8]}{" ..." if len(dims) > 8 else ""}')
+    sizes = (1, OBS_DIM, GOAL_DIM, n_actuators,
+             dims[-1][1] if n_agents is None and len(dims) == 5 else n_agents)
+    expected = list(zip(OBSERVATION_SEGMENTS, sizes))
+    if dims not in (expected, expected[:-1]):
+        wanted = [*expected[:-1], ('disabled', 'n agents' if n_agents is None else n_agents)]
+        raise MessageError(f'observation: layout must be {wanted} (or without disabled), '
+                           f'got {dims[:8]}{" ..." if len(dims) > 8 else ""}')
+    sizes = sizes[:len(dims)]
     if message.layout.data_offset != 0:
         raise MessageError(f'observation: data_offset must be 0, got {message.layout.data_offset}')
     values = _doubles(message.data, 'observation data', sum(sizes))
@@ -292,7 +311,13 @@ def observation_from_array_message(message: Float64MultiArray, n_actuators: int,
         raise MessageError(f'observation: tick {tick}, expected {expected_tick}')
     observation = values[1:1 + OBS_DIM]
     goal = values[1 + OBS_DIM:1 + OBS_DIM + GOAL_DIM]
-    previous = values[1 + OBS_DIM + GOAL_DIM:]
+    previous = values[1 + OBS_DIM + GOAL_DIM:1 + OBS_DIM + GOAL_DIM + n_actuators]
+    disabled = None
+    if len(sizes) == len(OBSERVATION_SEGMENTS):
+        disabled = values[1 + OBS_DIM + GOAL_DIM + n_actuators:]
+        if not np.isin(disabled, (0.0, 1.0)).all():
+            raise MessageError('observation: disabled values must be 0 or 1')
+        disabled = disabled.astype(np.float32)
     if np.abs(observation).max() > MAX_ABS_STATE:
         raise MessageError(f'observation: value beyond {MAX_ABS_STATE:g}')
     _check_pose_vector(observation[2 * N_ROBOT_JOINTS + 6:], 'observation object pose')
@@ -301,7 +326,7 @@ def observation_from_array_message(message: Float64MultiArray, n_actuators: int,
     if outside.size:
         raise MessageError(f'observation: previous actions outside [-1, 1] at indices '
                            f'{outside.tolist()}')
-    return observation, goal, previous, tick
+    return observation, goal, previous, tick, disabled
 
 
 # ---------------------------------------------------------------- actions (agents <-> sim)

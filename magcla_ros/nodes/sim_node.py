@@ -452,7 +452,8 @@ class SimNode(Node):
         # Before publishing: an agent's answer may arrive before this function returns.
         stale = self.gate.open_step(tick, done)
         self.observation_pub.publish(conversions.observation_message(
-            tick, obs['observation'], obs['desired_goal'], previous))
+            tick, obs['observation'], obs['desired_goal'], previous,
+            [agent in faults for agent in self.partition.agents]))
         joints, odom, goal = conversions.state_messages(
             obs['observation'], obs['desired_goal'], tick, self.names.joints)
         episode, step = split_tick(tick)
