@@ -653,8 +653,11 @@ def test_the_launcher_removes_what_a_killed_node_left_in_dev_shm(model: pathlib.
         removed = set(remove_abandoned_shm(before))
         assert not removed & held, removed & held
         assert not segments(index) & shm_file_names() and thumb <= shm_file_names()
-        # Ports are opened by name again by a node that comes back: they stay.
-        assert index - segments(index) <= shm_file_names()
+        # Ports are opened by name again by a node that comes back: the launcher leaves them.
+        # (Not that they are still there: a live peer's Fast DDS may reset a dead one's port,
+        # CI 2026-12-25: fastrtps_port7003_el gone with nothing of ours removing it.)
+        ports = index - segments(index)
+        assert ports and not ports & removed, (ports, removed)
         # The last one of the domain killed: nobody is left to tidy up but the launcher,
         # stopped at once (another test's launcher, stopping meanwhile, would tidy up too).
         os.kill(launcher.children['thumb'].process.pid, signal.SIGKILL)
