@@ -95,7 +95,8 @@ def draw_variants(manifest_path: pathlib.Path, out: str) -> None:
                                     pooled_finger_success(result))
             if not points:
                 continue
-            colour = f'C{index}'
+            # tab20: one colour each for up to twenty variants (C0-C9 repeat after ten).
+            colour = plt.get_cmap('tab20')(index % 20)
             source = variant['training'] == 'none'
             if 'faults' in points:
                 axis.plot(*points['faults'], marker='*' if source else 'o', ms=12 if source else 8,
