@@ -614,10 +614,13 @@ def test_bad_parameters_exit_2_with_one_clear_line(models: dict[str, pathlib.Pat
         [sys.executable, '-m', 'magcla_ros.cli', 'launch', '--model', magcla,
          '--fault-schedule', '30:pinky'],
         [sys.executable, '-m', 'magcla_ros.cli', 'launch', '--model', magcla, '--seed', '-1'],
+        [sys.executable, '-m', 'magcla_ros.cli', 'launch', '--model', magcla,
+         '--stop-timeout', '0'],
     ]
     expected = [text for _, _, text in cases] + [
         'but the model', 'unknown finger(s) pinky',
-        "unknown finger(s) pinky in fault 'pinky'", 'sim_node: seed must not be negative']
+        "unknown finger(s) pinky in fault 'pinky'", 'sim_node: seed must not be negative',
+        '--stop-timeout must be positive, got 0.0']
     for result, text in zip(run_all(commands, env), expected):
         what = ' '.join(result.args[2:])
         assert result.returncode == 2, f'{what}: {result.returncode}\n{result.stderr}'

@@ -258,7 +258,9 @@ def test_a_second_launch_on_a_domain_is_refused_and_sigint_stops_the_first(
     results, bags = tmp_path / 'results.jsonl', tmp_path / 'bags'
     first = Spawned(['sh', '-c', f'trap "" INT; exec {BIN / "magcla"} launch --model {model} '
                      f'--episodes 0 --agent-timeout 5 --bag-dir {bags} --domain-id {domain} '
-                     f'--results {results}'], env)
+                     # Nine nodes stopping at once on two loaded cores: one may take more than
+                     # graph.yaml's 5 s to exit cleanly (CI, 2026-12-25: index was SIGKILLed).
+                     f'--stop-timeout 30 --results {results}'], env)
     try:
         first.wait_for(lambda: len(episodes_in(results)) >= 1, 180, 'the first episode')
         second = subprocess.run(

@@ -59,6 +59,9 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
     parser.add_argument('--agent-timeout', type=float,
                         help='seconds the simulator waits for an agent before holding its '
                              'finger open')
+    parser.add_argument('--stop-timeout', type=float,
+                        help='seconds between SIGTERM and SIGKILL when the graph stops '
+                             '(default: graph.yaml launch.stop_timeout)')
     parser.add_argument('--respawn-agents', action='store_true',
                         help='restart an agent process that exits')
     parser.add_argument('--fifo-priority', type=int, metavar='1-99',
@@ -353,6 +356,10 @@ def run(args: argparse.Namespace) -> int:
             results_path=str(results), fifo_priority=args.fifo_priority, camera=args.camera,
             foxglove=args.foxglove or args.foxglove_port is not None,
             foxglove_overrides={} if args.foxglove_port is None else {'port': args.foxglove_port})
+        if args.stop_timeout is not None and not args.stop_timeout > 0:  # also NaN
+            print(f'magcla launch: --stop-timeout must be positive, got {args.stop_timeout}',
+                  file=sys.stderr)
+            return 2
         try:
             specs, about = graph_specs(options)
         except (ConfigError, PolicyError) as error:
@@ -377,8 +384,9 @@ def run(args: argparse.Namespace) -> int:
                                     len(os.sched_getaffinity(0)))
         if crowded:
             print(f'magcla launch: {crowded}', file=sys.stderr)
-        launcher = Launcher(specs, graph_environment(domain),
-                            stop_timeout=float(about['stop_timeout']))
+        stop_timeout = (float(about['stop_timeout']) if args.stop_timeout is None
+                        else args.stop_timeout)
+        launcher = Launcher(specs, graph_environment(domain), stop_timeout=stop_timeout)
         interrupted: int | None = None
         refused = False
         sim_code: int | None = None
