@@ -42,6 +42,7 @@ defaults:
   train_fault_agents: fingers # fingers (all but the wrist) | all | a list such as thumb,index
   train_fault_last_start: null # latest step a training fault starts at (0: from step 0); null: any
   fault_input: false    # true: every actor also sees which agents are disabled (one column each)
+  fault_learners: all   # who learns from transitions with a fault: all | critics | actors
   overlap_collection: false # true: collect the next cycle on a second thread during updates
   precision: auto       # fp32 | bf16 | auto (bf16 with AMX or a bf16 GPU)
   device: cpu

@@ -291,6 +291,65 @@ def test_critic_target_holds_an_agent_disabled_next_step_open(hand: HandPartitio
     assert not torch.allclose(before_masked, before_plain)
 
 
+def critic_and_actor_grads(learner: MultiAgentDDPG, batch) -> tuple[list[torch.Tensor], ...]:
+    """Per agent, its critic's and its actor's gradient on ``batch`` (flattened)."""
+    critic_losses, actor_losses, _ = learner._losses(batch)
+    per_agent = []
+    for losses, net in ((critic_losses, learner.critic), (actor_losses, learner.actor)):
+        grads = torch.autograd.grad(losses.sum(), list(net.parameters()))
+        per_agent.append([torch.cat([g[i].flatten() for g in grads])
+                          for i in range(learner.layout.n_agents)])
+    return tuple(per_agent)
+
+
+def rows_of(batch, rows: slice):
+    """The samples ``rows`` of every group of ``batch``."""
+    return batch._replace(**{name: getattr(batch, name)[:, rows]
+                             for name in batch._fields if getattr(batch, name) is not None})
+
+
+@pytest.mark.parametrize('groups', [1, 6])
+@pytest.mark.parametrize('learners', ['critics', 'actors'])
+def test_fault_learners_keeps_the_other_networks_off_touched_transitions(
+        hand: HandPartition, groups: int, learners: str) -> None:
+    learner = make_learner(hand, 'magcla', fault_learners=learners)
+    everyone = make_learner(hand, 'magcla')
+    batch = random_batch(groups)
+    thumb = learner.layout.agent_index('thumb')
+    # The thumb held open at t in the first quarter, at t + 1 only in the second: a fault
+    # touches the first half; the second half is healthy.
+    disabled, next_disabled = (np.zeros((groups, BATCH, 6), dtype=bool) for _ in range(2))
+    disabled[:, :BATCH // 4, thumb] = next_disabled[:, :BATCH // 2, thumb] = True
+    masked = with_mask(batch, disabled, next_disabled)
+    critic, actor = critic_and_actor_grads(learner, masked)
+    critic_all, actor_all = critic_and_actor_grads(everyone, masked)
+    healthy = rows_of(masked, slice(BATCH // 2, None))
+    critic_healthy, actor_healthy = critic_and_actor_grads(everyone, healthy)
+    # The restricted networks: only the untouched half, each sample weighed as before.
+    restricted, restricted_healthy, free, free_all = (
+        (actor, actor_healthy, critic, critic_all) if learners == 'critics'
+        else (critic, critic_healthy, actor, actor_all))
+    for i in range(6):
+        torch.testing.assert_close(restricted[i], restricted_healthy[i] * 0.5, rtol=1e-5,
+                                   atol=1e-7)
+        # The others learn from every transition, as with the default.
+        assert torch.equal(free[i], free_all[i]), learner.layout.agents[i]
+    # So the restricted ones differ from the default's.
+    restricted_all = actor_all if learners == 'critics' else critic_all
+    assert not torch.allclose(restricted[0], restricted_all[0])
+    # A batch without a fault, or without a mask, is trained exactly as by the default.
+    for plain in (batch, with_mask(batch, np.zeros_like(disabled))):
+        for got, want in zip(learner._losses(plain), everyone._losses(plain)):
+            torch.testing.assert_close(got, want, rtol=0, atol=0)
+
+
+def test_fault_learners_is_validated_and_defaults_to_all() -> None:
+    assert load_train_config('paper').fault_learners == 'all'
+    assert load_train_config('smoke', {'fault_learners': 'critics'}).fault_learners == 'critics'
+    with pytest.raises(ConfigError, match='fault_learners'):
+        load_train_config('smoke', {'fault_learners': 'nobody'})
+
+
 def test_a_mask_of_the_wrong_width_is_refused(hand: HandPartition) -> None:
     learner = make_learner(hand, 'magcla')
     bad = with_mask(random_batch(1), np.zeros((1, BATCH, 3), dtype=bool))

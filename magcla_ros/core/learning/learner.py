@@ -33,6 +33,12 @@ sample and agent is computed as without a mask (the mean stays over the whole ba
 kept sample weighs what it weighed before). Under DDPG's single agent the mask acts per
 actuator. A batch without a mask runs exactly the update described above.
 
+``config.fault_learners`` says which networks learn from a transition touched by a fault (an
+agent held open at t or at t + 1): 'all' (the default, as above), 'critics' (no actor gets a
+gradient from it: the actors learn from healthy transitions only) or 'actors' (it leaves every
+critic loss: the critics learn the healthy hand only). Either way the mean stays over the whole
+batch, as for the per-agent mask.
+
 With ``layout.fault_input`` the actors also *see* the mask (``layout.py``): the actor loss
 feeds each actor the ``disabled`` mask at t, the critic target feeds the target actors
 ``next_disabled`` at t + 1, and acting feeds the current one; a batch or call without a mask is
@@ -308,10 +314,13 @@ class MultiAgentDDPG:
         ``(G, B, n_fault_agents)`` float each.
         """
         agents_now = agents_next = held_now = held_next = None
+        untouched = None       # (G, B): 1 where nobody is held open at t nor at t + 1
         if disabled is not None:
             agents_now, agents_next = disabled
             # Per actuator: 1 where its agent is held open.
             held_now, held_next = (mask[..., self._fault_owner] for mask in disabled)
+            if self.config.fault_learners != 'all':
+                untouched = 1.0 - torch.maximum(agents_now.amax(-1), agents_next.amax(-1))
         groups, batch_size = rewards.shape
         obs_goal = self._obs_goal(obs, goal)                      # (G, B, o + g)
         next_obs_goal = self._obs_goal(next_obs, goal)
@@ -336,7 +345,10 @@ class MultiAgentDDPG:
             target = target.clamp(-self.clip_return, 0.0)
 
         q = critic(self._critic_input(obs_goal, actions)).squeeze(-1)
-        critic_losses = (target - q).pow(2).mean(1)
+        critic_errors = (target - q).pow(2)
+        if untouched is not None and self.config.fault_learners == 'actors':
+            critic_errors = critic_errors * untouched
+        critic_losses = critic_errors.mean(1)
         policy = actor(self._actor_input(obs_goal, prev_actions, agents_now))
         live_slots = self._valid
         if held_now is None:
@@ -354,10 +366,13 @@ class MultiAgentDDPG:
             live_slots = self._valid * (1.0 - held)
         # The critics as constants: the actor loss moves the actors only, so one backward
         # pass of the summed losses gives both gradients.
-        q_policy = critic.detached()(self._critic_input(obs_goal, actor_actions))
+        q_policy = critic.detached()(self._critic_input(obs_goal, actor_actions)).squeeze(-1)
+        if untouched is not None and self.config.fault_learners == 'critics':
+            q_policy = q_policy * untouched
+            live_slots = live_slots * untouched[..., None]
         action_penalty = ((policy * live_slots).pow(2).sum((1, 2))
                           / (batch_size * self._action_sizes))
-        actor_losses = -q_policy.squeeze(-1).mean(1) + self.action_l2 * action_penalty
+        actor_losses = -q_policy.mean(1) + self.action_l2 * action_penalty
         return critic_losses, actor_losses, q.mean()
 
     def update(self, batch: TransitionBatch, all_reduce: AllReduce | None = None

@@ -19,9 +19,10 @@ ALGOS: tuple[str, ...] = ('magcla', 'maddpg', 'ddpg')
 REPLAYS: tuple[str, ...] = ('sher', 'her')
 PRECISIONS: tuple[str, ...] = ('fp32', 'bf16', 'auto')
 RANDOM_SCOPES: tuple[str, ...] = ('joint', 'agent')
+FAULT_LEARNERS: tuple[str, ...] = ('all', 'critics', 'actors')
 LEGACY_DEFAULTS: dict[str, Any] = {'random_scope': 'agent', 'train_faults': 0.0,
                                    'train_fault_agents': FINGERS, 'init_refill_epochs': 0,
-                                   'fault_input': False}
+                                   'fault_input': False, 'fault_learners': 'all'}
 """Values of fields that run.json files written before the field existed were trained with."""
 DEFAULT_PRESET = 'paper'
 TRAIN_YAML = 'train.yaml'
@@ -129,6 +130,11 @@ class TrainConfig:
     fault at that step, as ``/fault`` tells the graph. Without it a fault-aware policy cannot
     tell a broken finger from a healthy one and hedges. The critics' input is unchanged (they
     see the executed actions). False, the default, is the paper's actor input."""
+    fault_learners: Literal['all', 'critics', 'actors'] = 'all'
+    """Which networks learn from a transition touched by a fault (an agent held open at t or
+    t + 1): 'all' (the default); 'critics': the actors learn from healthy transitions only;
+    'actors': the critics learn the healthy hand only (``learner.py``). Without faults in the
+    batch it changes nothing."""
 
     overlap_collection: bool = False
     """Collect the next cycle's episodes on a second thread while this cycle's updates run,
@@ -181,7 +187,7 @@ class TrainConfig:
     def validate(self) -> None:
         """Raise :class:`ConfigError` naming the first invalid field."""
         choices = {'algo': ALGOS, 'replay': REPLAYS, 'precision': PRECISIONS,
-                   'random_scope': RANDOM_SCOPES}
+                   'random_scope': RANDOM_SCOPES, 'fault_learners': FAULT_LEARNERS}
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
                 raise ConfigError(f'{key}: {getattr(self, key)!r} is not one of {list(allowed)}')
