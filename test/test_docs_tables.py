@@ -179,3 +179,44 @@ def test_the_variants_table_tests_each_arm_against_its_control_and_source(
     assert cells[7] == f'100 / 150 of 500 ({tables.format_p(pooled_p)})'
     assert cells[8:] == ['-', '-']  # no evaluation from step 30
     assert table[3].strip('| ').split(' | ')[2:] == ['1', '-'] + ['-'] * 6
+
+
+def test_the_claims_table_tests_each_pair_of_paper_budget_runs(
+        tables: ModuleType, tmp_path: pathlib.Path) -> None:
+    shutil.copy(REPO / 'results' / 'paper.json', tmp_path)
+    results = tables.Results(tmp_path)
+    assert 'No claim' in tables.render('claims-paper-budget', results)
+    # Two one-worker block runs stand in for paper-budget ones.
+    for run in ('block-magcla-sher', 'block-ddpg-her'):
+        (tmp_path / f'{run}-paper-4w-s0').mkdir()
+        for name in ('eval.json', 'progress.csv'):
+            shutil.copy(REPO / 'results' / f'{run}-s0' / name, tmp_path / f'{run}-paper-4w-s0')
+    table = tables.render('claims-paper-budget', results)
+    rows = [[cell.strip() for cell in line[1:-1].split('|')]
+            for line in table.splitlines() if line.startswith('| ')][1:]
+    # Only the pairs both of whose runs exist: one per claim, as a, b.
+    assert [r[1] for r in rows if r[1]] == ['block: MAGCLA+SHER against DDPG+HER'] * 3
+    assert [r[0][:2] for r in rows] == ['1.', '', '', '2.', '3.', '']
+
+    def validations(run: str) -> dict[int, float]:
+        text = (REPO / 'results' / f'{run}-s0' / 'progress.csv').read_text().splitlines()
+        header = text[0].split(',')
+        epoch, success = header.index('epoch'), header.index('validation_success')
+        return {int(f[epoch]): float(f[success]) for f in (line.split(',') for line in text[1:])
+                if f[success]}
+
+    a, b = validations('block-magcla-sher'), validations('block-ddpg-her')
+    assert rows[0][3] == f'{sum(a.values()) / len(a):.2f} / {sum(b.values()) / len(b):.2f}'
+    ahead = sum(a[e] > b[e] for e in a)
+    behind = sum(a[e] < b[e] for e in a)
+    assert rows[2][3] == f'{ahead} / {behind} / {len(a) - ahead - behind}'
+    assert rows[2][4] == tables.format_p(tables.sign_test_p(ahead, behind))
+    evaluations = [json.loads((REPO / 'results' / f'{run}-s0' / 'eval.json').read_text())
+                   for run in ('block-magcla-sher', 'block-ddpg-her')]
+    (won_a, of_a), (won_b, of_b) = (
+        (e['malfunctions']['none']['successes'], e['malfunctions']['none']['trials'])
+        for e in evaluations)
+    assert rows[3][2:4] == ['test sr', f'{won_a / of_a:.2f}'.lstrip('0') + ' / '
+                            + f'{won_b / of_b:.2f}'.lstrip('0')]
+    assert rows[3][4] == tables.format_p(tables.generalizability_p(won_a, of_a, won_b, of_b))
+    assert rows[4][2] == 'Ave finger rd' and rows[5][2] == 'broken-finger successes'

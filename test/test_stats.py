@@ -234,3 +234,13 @@ def test_critic_bias_returns_and_a_toy_run(tmp_path, load_tool) -> None:
     with torch.no_grad():
         q_mean = learner._losses(batch)[2].item()
     assert values.mean() == pytest.approx(q_mean, rel=1e-5)
+
+
+def test_sign_test_matches_the_binomial_by_hand() -> None:
+    # 8 against 2: P(X <= 2) for Binomial(10, 1/2) is (1 + 10 + 45) / 1024, doubled.
+    assert stats.sign_test_p(8, 2) == pytest.approx(2 * 56 / 1024)
+    assert stats.sign_test_p(2, 8) == stats.sign_test_p(8, 2)
+    assert stats.sign_test_p(5, 5) == 1.0 and stats.sign_test_p(0, 0) == 1.0
+    assert stats.sign_test_p(10, 0) == pytest.approx(2 / 1024)
+    with pytest.raises(ValueError, match='non-negative'):
+        stats.sign_test_p(-1, 3)

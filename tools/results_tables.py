@@ -32,7 +32,8 @@ sys.path.insert(1, str(REPO / 'tools'))
 from magcla_ros.core.evaluation.evaluate import table_markdown, table_number  # noqa: E402
 from magcla_ros.core.evaluation.plots import configuration_label  # noqa: E402
 from magcla_ros.core.evaluation.stats import (  # noqa: E402
-    adaptability_p, format_p, generalizability_p, SIGNIFICANCE_LEVEL, table_ii_markdown)
+    adaptability_p, format_p, generalizability_p, sign_test_p, SIGNIFICANCE_LEVEL,
+    table_ii_markdown)
 
 TASKS = ('block', 'egg')
 CONFIGURATIONS = (('magcla', 'sher'), ('magcla', 'her'), ('maddpg', 'sher'), ('ddpg', 'her'))
@@ -288,6 +289,90 @@ def paper_budget_windows(results: Results, x_axis: str) -> str:
     return window_means(results, folders, 100 if x_axis == 'epoch' else 1_000_000, x_axis)
 
 
+CLAIMS = (
+    ('1. SHER lets MAGCLA learn as fast as one policy', 'speed',
+     ((('magcla', 'sher'), ('ddpg', 'her')), (('magcla', 'sher'), ('magcla', 'her')))),
+    ('2. MAGCLA generalizes better', 'sr',
+     ((('magcla', 'sher'), ('magcla', 'her')), (('magcla', 'sher'), ('maddpg', 'sher')),
+      (('magcla', 'sher'), ('ddpg', 'her')))),
+    ('3. MAGCLA adapts better', 'rd',
+     ((('magcla', 'sher'), ('maddpg', 'sher')), (('magcla', 'sher'), ('ddpg', 'her')),
+      (('magcla', 'her'), ('maddpg', 'sher')), (('magcla', 'her'), ('ddpg', 'her')))))
+"""The paper's three claims: per claim its measure and the (a, b) pairs of configurations."""
+SPEED_THRESHOLD = 0.5
+"""Learning speed: the env steps at a run's first validation at or above this success."""
+
+
+def validations(results: Results, task: str, algo: str, replay: str
+                ) -> list[tuple[int, int, float]]:
+    """Return a paper-budget run's ``(epoch, env steps, validation success)`` rows."""
+    folder = results.run_dir(task, algo, replay, PAPER_BUDGET).name
+    return [(int(r['epoch']), int(r['env_steps']), float(r['validation_success']))
+            for r in progress_rows(results, f'{folder}/progress.csv') if r['validation_success']]
+
+
+def speed_rows(label: str, a: list[tuple[int, int, float]], b: list[tuple[int, int, float]]
+               ) -> list[str]:
+    """Learning speed of two runs: mean validation, steps to the threshold, the sign test."""
+    by_epoch = {epoch: success for epoch, _, success in b}
+    pairs = [(success, by_epoch[epoch]) for epoch, _, success in a if epoch in by_epoch]
+    ahead = sum(x > y for x, y in pairs)
+    behind = sum(x < y for x, y in pairs)
+
+    def mean(rows: list[tuple[int, int, float]]) -> str:
+        return f'{sum(r[2] for r in rows) / len(rows):.2f}'
+
+    def reached(rows: list[tuple[int, int, float]]) -> str:
+        steps = next((s for _, s, success in rows if success >= SPEED_THRESHOLD), None)
+        return 'never' if steps is None else f'{steps / 1e6:.2f}M'
+
+    return [f'| | {label} | mean validation success over the run | {mean(a)} / {mean(b)} | |',
+            f'| | | env steps to a validation of {SPEED_THRESHOLD:.1f} | {reached(a)} / '
+            f'{reached(b)} | |',
+            f'| | | validations at the same epoch: a ahead / behind / tied | {ahead} / '
+            f'{behind} / {len(pairs) - ahead - behind} | {format_p(sign_test_p(ahead, behind))} '
+            '|']
+
+
+def claims_paper_budget(results: Results) -> str:
+    """The paper's three claims tested on the paper-budget runs that exist, per task."""
+    lines = ['| claim | a against b | measure | a / b | p |', '|---|---|---|---|---|']
+    for task in TASKS:
+        found = {(algo, replay): result for algo, replay in CONFIGURATIONS
+                 if (result := results.evaluation(task, algo, replay, PAPER_BUDGET))}
+        for claim, measure, pairs in CLAIMS:
+            rows = []
+            for a, b in pairs:
+                if a not in found or b not in found:
+                    continue
+                label = (f'{task}: {configuration_label(*a)} against '
+                         f'{configuration_label(*b)}')
+                if measure == 'speed':
+                    rows += speed_rows(label, validations(results, task, *a),
+                                       validations(results, task, *b))
+                else:
+                    shown = ((('test sr', 'sr'),) if measure == 'sr' else
+                             (('Ave finger rd', 'rd'), ('broken-finger successes', 'fingers')))
+                    for row, (name, key) in enumerate(shown):
+                        values, p = measured(found[a], found[b], key)
+                        first = f'| | {label} |' if row == 0 else '| | |'
+                        rows.append(f'{first} {name} | {values} | {p} |')
+            if rows:
+                rows[0] = f'| {claim} ' + rows[0][2:]
+                lines += rows
+    if len(lines) == 2:
+        return ('No claim can be tested at the paper\'s budget yet: its rows appear here when '
+                'two of its configurations have `results/<task>-<algo>-<replay>-paper-4w-s0/'
+                'eval.json`.\n')
+    lines.append('')
+    lines.append('a / b: the two runs (one seed each, `--preset paper-4w`, 400 epochs). p: N-1 '
+                 'chi-squared, two-tailed, on the 100 test trials (Ave rd as a proportion of '
+                 'them; broken-finger successes: the five finger malfunction tests pooled); for '
+                 'learning speed the two-tailed sign test over the validations (50 fixed seeds, '
+                 'every 5 epochs) at the same epoch, ties left out.')
+    return '\n'.join(lines) + '\n'
+
+
 def table1_of(results: Results, rows: Sequence[tuple[str, str]], task: str = 'block',
               paper: str | None = None) -> str:
     """Table I of the ``(label, eval.json under results/)`` rows, and a paper row if named."""
@@ -335,12 +420,19 @@ def against(a: Mapping[str, Any] | None, b: Mapping[str, Any] | None, measure: s
     """
     if a is None:
         return '-'
+    values, p = measured(a, b, measure)
+    return values if p is None else f'{values} ({p})'
+
+
+def measured(a: Mapping[str, Any], b: Mapping[str, Any] | None, measure: str
+             ) -> tuple[str, str | None]:
+    """Return ``('a / b', p)`` of one measure of two results (``against``), or ``('a', None)``."""
     if measure == 'rd':
         if b is None:
-            return table_number(a['average_rd'])
+            return table_number(a['average_rd']), None
         p = adaptability_p(a['average_rd'], b['average_rd'], a['malfunctions']['none']['trials'],
                            b['malfunctions']['none']['trials'])
-        return f'{table_number(a["average_rd"])} / {table_number(b["average_rd"])} ({format_p(p)})'
+        return f'{table_number(a["average_rd"])} / {table_number(b["average_rd"])}', format_p(p)
     if measure == 'sr':
         counts = [(r['malfunctions']['none']['successes'], r['malfunctions']['none']['trials'])
                   for r in (a, b) if r is not None]
@@ -350,9 +442,9 @@ def against(a: Mapping[str, Any] | None, b: Mapping[str, Any] | None, measure: s
         shown = [str(won) for won, _ in counts]
         shown[-1] += f' of {counts[-1][1]}'
     if b is None:
-        return shown[0]
+        return shown[0], None
     (won_a, of_a), (won_b, of_b) = counts
-    return f'{shown[0]} / {shown[1]} ({format_p(generalizability_p(won_a, of_a, won_b, of_b))})'
+    return f'{shown[0]} / {shown[1]}', format_p(generalizability_p(won_a, of_a, won_b, of_b))
 
 
 def fault_aware_variants(results: Results) -> str:
@@ -454,6 +546,7 @@ TABLES: dict[str, Callable[[Results], str]] = {
     'table2-egg': lambda r: table2(r, 'egg'),
     'table2-paper-budget': table2_paper_budget,
     'paper-budget': paper_budget,
+    'claims-paper-budget': claims_paper_budget,
     'paper-budget-epochs': lambda r: paper_budget_windows(r, 'epoch'),
     'paper-budget-steps': lambda r: paper_budget_windows(r, 'env_steps'),
     'fig5-block': lambda r: fig5(r, 'block'),

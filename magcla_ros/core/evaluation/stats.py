@@ -92,6 +92,22 @@ def adaptability_p(average_rd_a: float, average_rd_b: float, trials_a: int,
         proportion_table(average_rd_a, average_rd_b, trials_a, trials_b))[1]
 
 
+def sign_test_p(wins: int, losses: int) -> float:
+    """Two-tailed exact sign test: p of ``wins`` against ``losses`` if both were equally likely.
+
+    For paired measurements (two runs' validations at the same epochs), ties left out: under
+    the null each pair favours either side with probability 1/2, so the count of one side is
+    Binomial(n, 1/2), and p doubles the smaller tail (at most 1). No pairs: p is 1.
+    """
+    if wins < 0 or losses < 0:
+        raise ValueError(f'counts must be non-negative, got {wins} and {losses}')
+    n = wins + losses
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, k) for k in range(min(wins, losses) + 1)) / 2 ** n
+    return min(1.0, 2.0 * tail)
+
+
 def format_p(p: float) -> str:
     """Format a p-value like Table II: one significant digit and a short exponent, ``6e-2``."""
     mantissa, exponent = f'{p:.0e}'.split('e')
