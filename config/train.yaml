@@ -43,6 +43,7 @@ defaults:
   train_fault_last_start: null # latest step a training fault starts at (0: from step 0); null: any
   fault_input: false    # true: every actor also sees which agents are disabled (one column each)
   fault_learners: all   # who learns from transitions with a fault: all | critics | actors
+  anchor_l2: 0.0        # > 0: healthy transitions keep the actors near the --init-from source's
   overlap_collection: false # true: collect the next cycle on a second thread during updates
   precision: auto       # fp32 | bf16 | auto (bf16 with AMX or a bf16 GPU)
   device: cpu

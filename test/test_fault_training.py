@@ -350,6 +350,59 @@ def test_fault_learners_is_validated_and_defaults_to_all() -> None:
         load_train_config('smoke', {'fault_learners': 'nobody'})
 
 
+@pytest.mark.parametrize('groups', [1, 6])
+def test_the_anchor_pulls_each_actor_towards_its_frozen_copy_on_untouched_transitions(
+        hand: HandPartition, groups: int) -> None:
+    learner = make_learner(hand, 'magcla', anchor_l2=2.0)
+    plain = make_learner(hand, 'magcla')
+    batch = random_batch(groups)
+    learner.set_anchor()
+    # At the anchor the term and its gradient are zero: the update is the plain one.
+    for got, want in zip(learner._losses(batch), plain._losses(batch)):
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
+    with torch.no_grad():                      # the actors move away from their anchor
+        for net in (learner.actor, plain.actor):
+            net.biases[-1].add_(0.3)
+    thumb = learner.layout.agent_index('thumb')
+    disabled = np.zeros((groups, BATCH, 6), dtype=bool)
+    disabled[:, :BATCH // 2, thumb] = True     # a fault touches the first half
+    for masked in (batch, with_mask(batch, disabled)):
+        got, want = learner._losses(masked)[1], plain._losses(masked)[1]
+        # By hand: per agent its own valid slots, only untouched samples, / (B * its size).
+        moved = learner.actor(learner._actor_input(learner._obs_goal(
+            learner._tensor(masked.obs), learner._tensor(masked.goal)),
+            learner._tensor(masked.prev_actions)))
+        anchored = learner.anchor_actor(learner._actor_input(learner._obs_goal(
+            learner._tensor(masked.obs), learner._tensor(masked.goal)),
+            learner._tensor(masked.prev_actions)))
+        drift = (moved - anchored).pow(2) * learner._valid
+        if masked.disabled is not None:
+            drift[:, :BATCH // 2] = 0
+        expected = 2.0 * drift.sum((1, 2)) / (BATCH * learner._action_sizes)
+        torch.testing.assert_close(got - want, expected.detach(), rtol=1e-4, atol=1e-6)
+        assert (got > want).all()
+
+
+def test_the_anchor_needs_one_and_is_kept_by_the_learner_state(hand: HandPartition) -> None:
+    learner = make_learner(hand, 'magcla', anchor_l2=1.0)
+    with pytest.raises(ConfigError, match='--init-from'):
+        learner._losses(random_batch(1))
+    learner.set_anchor()
+    with torch.no_grad():
+        learner.actor.biases[-1].add_(0.3)
+    state = learner.state_dict()
+    assert 'anchor_actor.0.weight' in state
+    copy = make_learner(hand, 'magcla', anchor_l2=1.0)
+    copy.load_state_dict(state)
+    for got, want in zip(copy._losses(random_batch(1)), learner._losses(random_batch(1))):
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
+    # A state without an anchor leaves none behind.
+    copy.load_state_dict(make_learner(hand, 'magcla').state_dict())
+    assert copy.anchor_actor is None
+    with pytest.raises(ConfigError, match='anchor_l2'):
+        load_train_config('smoke', {'anchor_l2': -1.0})
+
+
 def test_a_mask_of_the_wrong_width_is_refused(hand: HandPartition) -> None:
     learner = make_learner(hand, 'magcla')
     bad = with_mask(random_batch(1), np.zeros((1, BATCH, 3), dtype=bool))

@@ -216,3 +216,43 @@ def test_the_lifeboat_check_tool_trains_every_arm_once_and_tests_each(
     assert tool.main(args) == 0
     again = json.loads((tmp_path / 'summary.json').read_text())
     assert again['runs'] == runs and len(again['commands']) == 2
+
+
+def test_an_anchored_run_anchors_to_its_source_and_keeps_the_anchor_on_resume_and_lifeboat(
+        tmp_path: pathlib.Path) -> None:
+    from magcla_ros.core.files.config import ConfigError
+
+    source = tmp_path / 'source'
+    train(toy_config(epochs=2), source, progress_bar=False)
+    with pytest.raises(ConfigError, match='--init-from'):
+        train(toy_config(anchor_l2=1.0), tmp_path / 'alone', progress_bar=False)
+    straight, stopped = tmp_path / 'straight', tmp_path / 'stopped'
+    anchored = {'anchor_l2': 1.0, 'seed': 3}
+    train(toy_config(**anchored), straight, init_from=source, progress_bar=False)
+    boat = tmp_path / 'boat.safetensors'
+    train(toy_config(**anchored), stopped, init_from=source, progress_bar=False,
+          stop_after_epoch=2, lifeboat=boat)
+    # The anchor is the source's actors, in the run's checkpoint and (rounded) in its lifeboat.
+    source_state, end = checkpoint_learner(source), checkpoint_learner(straight)
+    actor_layers = [k for k in source_state if k.startswith('actor.')]
+    for name in actor_layers:
+        assert torch.equal(end[f'anchor_{name}'], source_state[name])
+        assert not torch.equal(end[name], source_state[name])      # the actors learned
+        assert read_lifeboat(boat).tensors[f'anchor_{name}'].dtype == torch.float16
+    # Resumed from its checkpoint, the run is the uninterrupted one, bit for bit.
+    train(toy_config(**anchored), stopped, resume=True, progress_bar=False)
+    resumed = checkpoint_learner(stopped)
+    assert all(torch.equal(resumed[k], end[k]) for k in end)
+    # Its folder lost, the lifeboat brings the anchor back (as float16 rounds it).
+    shutil.rmtree(stopped)
+    boarded = train(toy_config(**anchored), stopped, resume=True, progress_bar=False,
+                    lifeboat=boat, stop_after_epoch=2).learner.state_dict()
+    for name in actor_layers:
+        torch.testing.assert_close(boarded[f'anchor_{name}'],
+                                   source_state[name].half().float(), rtol=0, atol=0)
+    # A warm start from an anchored run anchors to that run's actors, not to its anchor.
+    learner = train(toy_config(**anchored), tmp_path / 'again', init_from=straight,
+                    progress_bar=False, stop_after_epoch=0).learner
+    again = learner.state_dict()
+    for name in actor_layers:
+        assert torch.equal(again[f'anchor_{name}'], end[name])

@@ -39,6 +39,12 @@ gradient from it: the actors learn from healthy transitions only) or 'actors' (i
 critic loss: the critics learn the healthy hand only). Either way the mean stays over the whole
 batch, as for the per-agent mask.
 
+An anchor (``config.anchor_l2`` > 0, a warm-started run: :meth:`MultiAgentDDPG.set_anchor`
+freezes a copy of the actors as the source left them) adds to each actor's loss
+``anchor_l2 * mean((mu_i(o_i) - anchor_i(o_i))**2)`` over its action slots and the
+transitions no fault touches, normalized as the action penalty: the actors may learn what to
+do with a finger broken while the healthy hand keeps the source's policy.
+
 With ``layout.fault_input`` the actors also *see* the mask (``layout.py``): the actor loss
 feeds each actor the ``disabled`` mask at t, the critic target feeds the target actors
 ``next_disabled`` at t + 1, and acting feeds the current one; a batch or call without a mask is
@@ -137,6 +143,8 @@ class MultiAgentDDPG:
         self._slot_index = as_tensor(layout.action_index, torch.int64)[:, None, :]  # (n, 1, a)
         # (weight versions, bound target networks): see _bound_targets.
         self._target_cache: tuple[tuple[int, ...], tuple[BoundMLP, BoundMLP]] | None = None
+        # The frozen actors that anchor_l2 keeps the healthy policy near (set_anchor).
+        self.anchor_actor: AgentMLP | None = None
 
     # ----------------------------------------------------------------------------------------
     # Inputs and outputs of the stacked networks
@@ -319,8 +327,8 @@ class MultiAgentDDPG:
             agents_now, agents_next = disabled
             # Per actuator: 1 where its agent is held open.
             held_now, held_next = (mask[..., self._fault_owner] for mask in disabled)
-            if self.config.fault_learners != 'all':
-                untouched = 1.0 - torch.maximum(agents_now.amax(-1), agents_next.amax(-1))
+            untouched = 1.0 - torch.maximum(agents_now.amax(-1), agents_next.amax(-1))
+        learners = self.config.fault_learners
         groups, batch_size = rewards.shape
         obs_goal = self._obs_goal(obs, goal)                      # (G, B, o + g)
         next_obs_goal = self._obs_goal(next_obs, goal)
@@ -346,10 +354,11 @@ class MultiAgentDDPG:
 
         q = critic(self._critic_input(obs_goal, actions)).squeeze(-1)
         critic_errors = (target - q).pow(2)
-        if untouched is not None and self.config.fault_learners == 'actors':
+        if untouched is not None and learners == 'actors':
             critic_errors = critic_errors * untouched
         critic_losses = critic_errors.mean(1)
-        policy = actor(self._actor_input(obs_goal, prev_actions, agents_now))
+        actor_input = self._actor_input(obs_goal, prev_actions, agents_now)
+        policy = actor(actor_input)
         live_slots = self._valid
         if held_now is None:
             # eq. 4: agent i's slots get its actor's output, the others the executed actions.
@@ -367,13 +376,32 @@ class MultiAgentDDPG:
         # The critics as constants: the actor loss moves the actors only, so one backward
         # pass of the summed losses gives both gradients.
         q_policy = critic.detached()(self._critic_input(obs_goal, actor_actions)).squeeze(-1)
-        if untouched is not None and self.config.fault_learners == 'critics':
+        if untouched is not None and learners == 'critics':
             q_policy = q_policy * untouched
             live_slots = live_slots * untouched[..., None]
         action_penalty = ((policy * live_slots).pow(2).sum((1, 2))
                           / (batch_size * self._action_sizes))
         actor_losses = -q_policy.mean(1) + self.action_l2 * action_penalty
+        if self.config.anchor_l2 > 0:
+            actor_losses = actor_losses + self.config.anchor_l2 * self._anchor_drift(
+                actor_input, policy, untouched)
         return critic_losses, actor_losses, q.mean()
+
+    def set_anchor(self) -> None:
+        """Freeze a copy of the actors as they are now: what ``anchor_l2`` keeps them near."""
+        self.anchor_actor = copy.deepcopy(self.actor).requires_grad_(False)
+
+    def _anchor_drift(self, actor_input: torch.Tensor, policy: torch.Tensor,
+                      untouched: torch.Tensor | None) -> torch.Tensor:
+        """Per agent, the mean squared distance of ``policy`` from the anchor's (module doc)."""
+        if self.anchor_actor is None:
+            raise ConfigError('anchor_l2: the run has no anchor: it needs a warm start '
+                              '(--init-from), whose actors become the anchor')
+        with torch.no_grad():
+            anchored = self.anchor_actor.bind(self.amp_dtype)(actor_input)
+        slots = self._valid if untouched is None else self._valid * untouched[..., None]
+        return ((policy - anchored).pow(2) * slots).sum((1, 2)) / (
+            policy.shape[1] * self._action_sizes)
 
     def update(self, batch: TransitionBatch, all_reduce: AllReduce | None = None
                ) -> dict[str, float]:
@@ -461,8 +489,11 @@ class MultiAgentDDPG:
     # Checkpoints and export
 
     def _networks(self) -> dict[str, AgentMLP]:
-        return {'actor': self.actor, 'critic': self.critic,
-                'target_actor': self.target_actor, 'target_critic': self.target_critic}
+        networks = {'actor': self.actor, 'critic': self.critic,
+                    'target_actor': self.target_actor, 'target_critic': self.target_critic}
+        if self.anchor_actor is not None:
+            networks['anchor_actor'] = self.anchor_actor
+        return networks
 
     def _dims(self) -> torch.Tensor:
         layout = self.layout
@@ -474,7 +505,8 @@ class MultiAgentDDPG:
 
         Loadable by safetensors or ``torch.load(weights_only=True)`` (no pickled objects).
         Holds every network and target (stacked ``<net>.<k>.weight`` (n, in, out) /
-        ``<net>.<k>.bias`` (n, 1, out)), both optimizers' Adam moments and steps
+        ``<net>.<k>.bias`` (n, 1, out)), the anchor's actors if set (``anchor_actor``), both
+        optimizers' Adam moments and steps
         (``<optim>.<param>.<key>``), the normalizers' running sums and ``meta.*``.
         """
         state: dict[str, torch.Tensor] = {'meta.dims': self._dims(),
@@ -505,6 +537,10 @@ class MultiAgentDDPG:
                              f'match this learner {self._dims().tolist()} '
                              '(n_agents, actor in, critic in, max action, hidden sizes)')
         self.n_updates = int(state['meta.n_updates'][0])
+        if 'anchor_actor.0.weight' in state:
+            self.set_anchor()       # its weights follow with the other networks'
+        else:
+            self.anchor_actor = None
         for name, net in self._networks().items():
             tensors = [(state[f'{name}.{k}.weight'].to(self.device),
                         state[f'{name}.{k}.bias'].to(self.device))

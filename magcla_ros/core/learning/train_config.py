@@ -22,7 +22,8 @@ RANDOM_SCOPES: tuple[str, ...] = ('joint', 'agent')
 FAULT_LEARNERS: tuple[str, ...] = ('all', 'critics', 'actors')
 LEGACY_DEFAULTS: dict[str, Any] = {'random_scope': 'agent', 'train_faults': 0.0,
                                    'train_fault_agents': FINGERS, 'init_refill_epochs': 0,
-                                   'fault_input': False, 'fault_learners': 'all'}
+                                   'fault_input': False, 'fault_learners': 'all',
+                                   'anchor_l2': 0.0}
 """Values of fields that run.json files written before the field existed were trained with."""
 DEFAULT_PRESET = 'paper'
 TRAIN_YAML = 'train.yaml'
@@ -135,6 +136,10 @@ class TrainConfig:
     t + 1): 'all' (the default); 'critics': the actors learn from healthy transitions only;
     'actors': the critics learn the healthy hand only (``learner.py``). Without faults in the
     batch it changes nothing."""
+    anchor_l2: float = 0.0
+    """Keep the healthy policy near the warm start's source: on transitions no fault touches,
+    each actor's loss adds this weight times the mean squared distance of its output from the
+    source actor's (normalized as ``action_l2``). Needs ``--init-from``; 0 (the default): off."""
 
     overlap_collection: bool = False
     """Collect the next cycle's episodes on a second thread while this cycle's updates run,
@@ -199,7 +204,7 @@ class TrainConfig:
         for key in positive:
             if getattr(self, key) <= 0:
                 raise ConfigError(f'{key}: must be positive, got {getattr(self, key)!r}')
-        non_negative = ('replay_k', 'validation_trials', 'action_l2', 'noise_eps',
+        non_negative = ('replay_k', 'validation_trials', 'action_l2', 'anchor_l2', 'noise_eps',
                         'lifeboat_refill_epochs', 'lifeboat_adam_warmup', 'init_refill_epochs')
         for key in non_negative:
             if getattr(self, key) < 0:

@@ -50,6 +50,8 @@ LifeboatContents = Literal['weights', 'full']
 LIFEBOAT_CONTENTS: tuple[str, ...] = ('weights', 'full')
 ONLINE_NETWORKS = ('actor', 'critic')
 """The networks every lifeboat keeps (``learner.state_dict`` prefixes)."""
+KEPT_NETWORKS = (*ONLINE_NETWORKS, 'anchor_actor')
+"""... and, in the same dtype, the frozen actors of a run with ``anchor_l2``."""
 EXACT_PREFIXES = ('obs_norm.', 'goal_norm.', 'meta.')
 """Learner tensors a lifeboat keeps as they are: normalizer sums (float64) and counters."""
 TEXT_FILES = (RUN_FILE, PROGRESS_FILE, SESSIONS_FILE)
@@ -138,7 +140,7 @@ def write_lifeboat(run_dir: str | os.PathLike[str], path: str | os.PathLike[str]
         name = key.removeprefix('learner.')
         if name.startswith(EXACT_PREFIXES):
             kept[name] = tensor
-        elif name.split('.')[0] in ONLINE_NETWORKS:
+        elif name.split('.')[0] in KEPT_NETWORKS:
             kept[name] = tensor.to(weights_dtype)
         elif contents == 'full':
             kept[name] = tensor

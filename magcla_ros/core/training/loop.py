@@ -262,9 +262,14 @@ class TrainingRun:
         """Start a new run: warm start, run.json, then the recorded episodes into the buffer."""
         learner, workers, recorded = self.learner, self.workers, self.recorded
         seen_by_normalizers: set[str] = set()
+        if init_path is None and self.config.anchor_l2 > 0:
+            raise ConfigError('anchor_l2: keeps the actors near a warm start\'s source; give '
+                              'the source with --init-from (or set anchor_l2=0)')
         if init_path is not None:
             init = read_init_source(init_path)
             warm_start(learner, init, self.config)
+            if self.config.anchor_l2 > 0:
+                learner.set_anchor()
             self.manifest['init'] = init.manifest()
             seen_by_normalizers = init.normalized_sources()
         own_sources = recorded.sha256s() if recorded is not None else set()

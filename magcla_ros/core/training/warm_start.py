@@ -181,7 +181,9 @@ def warm_start(learner: MultiAgentDDPG, init: InitSource, config: TrainConfig) -
     uninterrupted run.
     """
     check_init_source(init, config, learner.layout)
-    tensors = init.tensors
+    # A source's own anchor is its source's policy, not this run's (set_anchor sets ours).
+    tensors = {name: tensor for name, tensor in init.tensors.items()
+               if not name.startswith('anchor_actor.')}
     if learner.layout.fault_input and not source_fault_input(init):
         tensors = with_mask_columns(tensors, learner)
     try:
