@@ -528,6 +528,17 @@ def lifeboat_check(results: Results) -> str:
         lines.append(f'| {name.removesuffix("-" + run["arm"])} | {arms[run["arm"]]} | '
                      f'{table_number(run["test_successes"] / run["test_trials"])} | {p} | '
                      f'{validation} | {losses} |')
+    # Every seed's lifeboat arm against its reference, pooled (the seeds that have both).
+    seeds = [name.removesuffix('-lifeboat') for name, run in runs.items()
+             if run['arm'] == 'lifeboat' and name.removesuffix('-lifeboat') + '-reference' in runs]
+    if len(seeds) > 1:
+        (won_a, of_a), (won_b, of_b) = (
+            (sum(runs[f'{seed}-{arm}']['test_successes'] for seed in seeds),
+             sum(runs[f'{seed}-{arm}']['test_trials'] for seed in seeds))
+            for arm in ('lifeboat', 'reference'))
+        lines.append(f'| {len(seeds)} seeds pooled | lifeboat against uninterrupted | '
+                     f'{won_a} / {won_b} of {of_a} | '
+                     f'{format_p(generalizability_p(won_a, of_a, won_b, of_b))} | | |')
     return '\n'.join(lines) + '\n'
 
 
