@@ -80,7 +80,7 @@ def draw_variants(manifest_path: pathlib.Path, out: str) -> None:
 
     folder = manifest_path.parent
     variants = json.loads(manifest_path.read_text())['variants']
-    figure, axes = plt.subplots(1, 2, figsize=(12, 5), sharey=True)
+    figure, axes = plt.subplots(1, 2, figsize=(15, 5), sharey=True)
     for axis, start in zip(axes, (0, 30)):
         goal_floor = [(1 - GOAL_AVERAGE_RD) * GOAL_HEALTHY, 1 - GOAL_AVERAGE_RD]
         axis.fill_between([GOAL_HEALTHY, 1.0], goal_floor, [1.0, 1.0], color='tab:green',
@@ -112,8 +112,9 @@ def draw_variants(manifest_path: pathlib.Path, out: str) -> None:
         axis.set_ylim(0.0, 1.0)
         axis.grid(alpha=0.3)
     axes[0].set_ylabel('success with a finger broken (five tests pooled, 500 trials)')
-    axes[1].legend(fontsize=8, loc='upper left',
-                   title='filled: with faults; hollow: its control (arrow: control to faults)',
+    # Beside the plots: with a dozen variants a legend inside would hide their points.
+    axes[1].legend(fontsize=8, loc='upper left', bbox_to_anchor=(1.02, 1.0),
+                   title='filled: with faults; hollow: its control\n(arrow: control to faults)',
                    title_fontsize=7)
     figure.tight_layout()
     figure.savefig(out, dpi=100)
