@@ -74,6 +74,8 @@ def test_report_and_replay_refuse_what_the_bag_does_not_hold_before_any_work(
             ('replay', ['--rate', 'nan'], 'rate must be positive, got nan'),
             ('replay', ['--rate', '0'], 'rate must be positive, got 0.0'),
             ('replay', ['--wait', '-1'], 'the wait for subscribers must not be negative, got -1'),
+            ('replay', ['--wait-for-all-acked', '0'],
+             'the wait for acknowledgements must be positive, got 0.0'),
             # ros2 bag play's spellings reach the same checks.
             ('play', ['--topics', '/hand/joint_states', '/no/such'], "no topic ['/no/such']"),
             ('play', ['--topics', '/no/such', '--topic', '/hand/joint_states'],
@@ -259,7 +261,7 @@ def test_replay_publishes_the_recorded_bytes_with_the_recorded_qos(fault_bag) ->
         thread = threading.Thread(target=spin, daemon=True)
         thread.start()
         result = replay(fault_bag, rate=20.0, domain_id=domain, topics=[topics.JOINT_STATES],
-                        discovery_wait_s=30.0, wait_for_subscribers=True,
+                        discovery_wait_s=30.0, wait_for_subscribers=True, wait_acked_s=5.0,
                         say=lambda line: None)
         # replay() returns once the last message is written; the spinning thread may still
         # be taking the last ones from DDS (seen on a loaded CI machine).

@@ -65,8 +65,11 @@ class ReplayError(ValueError):
 
 
 def check_replay(path: str | os.PathLike[str], rate: float, topics: Iterable[str] | None,
-                 discovery_wait_s: float) -> reader.BagContents:
+                 discovery_wait_s: float, wait_acked_s: float | None = None
+                 ) -> reader.BagContents:
     """Return the bag's contents, or raise :class:`ReplayError` saying why it cannot replay."""
+    if wait_acked_s is not None and not wait_acked_s > 0:
+        raise ReplayError(f'the wait for acknowledgements must be positive, got {wait_acked_s}')
     if not rate > 0:  # NaN too: it never slept, a replay at full speed
         raise ReplayError(f'rate must be positive, got {rate}')
     if not discovery_wait_s >= 0:
@@ -84,16 +87,24 @@ def check_replay(path: str | os.PathLike[str], rate: float, topics: Iterable[str
 def replay(path: str | os.PathLike[str], rate: float = 1.0, domain_id: int | None = None,
            topics: Iterable[str] | None = None, discovery_wait_s: float = 1.0,
            linger_s: float = 1.0, say: Callable[[str], None] = print,
-           wait_for_subscribers: bool = False) -> ReplayResult:
+           wait_for_subscribers: bool = False, wait_acked_s: float | None = None
+           ) -> ReplayResult:
     """Publish the bag's messages (or those of ``topics``) at ``rate`` x recorded speed.
 
     Publishing starts ``discovery_wait_s`` after the publishers are created, or, with
     ``wait_for_subscribers``, as soon as every topic has a subscriber (at most that long).
+    ``wait_acked_s`` (as ``ros2 bag play --wait-for-all-acked``): after each message of a
+    reliable topic, wait at most that long until every subscriber acknowledged it. Without it a
+    fast replay can lose a reliable topic's first messages: a writer keeps only its depth of
+    unacknowledged samples while a just-matched reader completes its side of the match.
     """
+    from rclpy.duration import Duration
+    from rclpy.qos import ReliabilityPolicy
+
     import rclpy
     from rclpy.context import Context
 
-    contents = check_replay(path, rate, topics, discovery_wait_s)
+    contents = check_replay(path, rate, topics, discovery_wait_s, wait_acked_s)
     wanted = set(topics) if topics else None
     context = Context()
     kwargs = {'domain_id': domain_id} if domain_id is not None else {}
@@ -135,6 +146,9 @@ def replay(path: str | os.PathLike[str], rate: float = 1.0, domain_id: int | Non
             if delay > 0:
                 time.sleep(delay)
             publisher.publish(bytes(message.data))
+            if (wait_acked_s is not None
+                    and publisher.qos_profile.reliability == ReliabilityPolicy.RELIABLE):
+                publisher.wait_for_all_acked(Duration(nanoseconds=int(wait_acked_s * 1e9)))
             result.published[message.topic] = result.published.get(message.topic, 0) + 1
         time.sleep(linger_s)  # reliable writers hand out their last samples
         result.wall_time_s = time.monotonic() - started

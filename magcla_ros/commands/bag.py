@@ -56,6 +56,10 @@ def add_parser(subparsers: Any, name: str) -> argparse.ArgumentParser:
                         help='seconds to wait for subscribers before publishing (default: 1)')
     replay.add_argument('--wait-for-subscribers', action='store_true',
                         help='start as soon as every topic has a subscriber (at most --wait)')
+    replay.add_argument('--wait-for-all-acked', type=float, default=None, metavar='S',
+                        help='after each message of a reliable topic wait at most S seconds '
+                             'until every subscriber acknowledged it (ros2 bag play '
+                             '--wait-for-all-acked): none lost, at the cost of timing')
     replay.set_defaults(run=run_replay)
     record = actions.add_parser(
         'record', help='record every topic of a running graph until Ctrl-C (ros2 bag record -a)')
@@ -155,7 +159,7 @@ def run_replay(args: argparse.Namespace) -> int:
     if code is not None:
         return code
     try:
-        check_replay(args.bag, args.rate, args.topic, args.wait)
+        check_replay(args.bag, args.rate, args.topic, args.wait, args.wait_for_all_acked)
     except ValueError as error:  # ReplayError
         print(f'magcla bag replay: {error}', file=sys.stderr)
         return 2
@@ -167,7 +171,8 @@ def run_replay(args: argparse.Namespace) -> int:
     try:
         result = replay(args.bag, rate=args.rate, domain_id=domain, topics=args.topic,
                         discovery_wait_s=args.wait,
-                        wait_for_subscribers=args.wait_for_subscribers)
+                        wait_for_subscribers=args.wait_for_subscribers,
+                        wait_acked_s=args.wait_for_all_acked)
     except KeyboardInterrupt:
         print('magcla bag replay: interrupted', file=sys.stderr)
         return 130
