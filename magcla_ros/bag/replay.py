@@ -98,11 +98,10 @@ def replay(path: str | os.PathLike[str], rate: float = 1.0, domain_id: int | Non
     fast replay can lose a reliable topic's first messages: a writer keeps only its depth of
     unacknowledged samples while a just-matched reader completes its side of the match.
     """
-    from rclpy.duration import Duration
-    from rclpy.qos import ReliabilityPolicy
-
     import rclpy
     from rclpy.context import Context
+    from rclpy.duration import Duration
+    from rclpy.qos import ReliabilityPolicy
 
     contents = check_replay(path, rate, topics, discovery_wait_s, wait_acked_s)
     wanted = set(topics) if topics else None

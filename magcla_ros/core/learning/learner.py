@@ -323,12 +323,13 @@ class MultiAgentDDPG:
         """
         agents_now = agents_next = held_now = held_next = None
         untouched = None       # (G, B): 1 where nobody is held open at t nor at t + 1
+        learners = self.config.fault_learners
         if disabled is not None:
             agents_now, agents_next = disabled
             # Per actuator: 1 where its agent is held open.
             held_now, held_next = (mask[..., self._fault_owner] for mask in disabled)
-            untouched = 1.0 - torch.maximum(agents_now.amax(-1), agents_next.amax(-1))
-        learners = self.config.fault_learners
+            if learners != 'all' or self.config.anchor_l2 > 0:
+                untouched = 1.0 - torch.maximum(agents_now.amax(-1), agents_next.amax(-1))
         groups, batch_size = rewards.shape
         obs_goal = self._obs_goal(obs, goal)                      # (G, B, o + g)
         next_obs_goal = self._obs_goal(next_obs, goal)
